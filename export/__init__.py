@@ -1,0 +1,1 @@
+"""memvln_export: the export toolchain (torch -> ONNX -> quantised bundle). Needs torch."""

@@ -1,0 +1,1 @@
+"""Device profiles shipped with memvln-edge (TOML files beside this one; see docs/profiles.md)."""
