@@ -1,0 +1,81 @@
+"""A folder of still images as a finite frame source (pillow only: no OpenCV needed).
+
+Files are *.png, *.jpg and *.jpeg (any case), in natural order (``frame_2`` before ``frame_10``;
+for zero-padded names that is plain sorted order). One image per read, then SourceEnded.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+from memvln_edge.errors import SourceError
+from memvln_edge.sources.base import Frame, FrameInvalid, FrameSource, SourceEnded
+
+EXTENSIONS = (".png", ".jpg", ".jpeg")
+
+
+def _natural_key(path: Path) -> list[int | str]:
+    # (0, "") style tuples would be clearer but split() on digits alternates str, int, str, ...
+    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", path.name)]
+
+
+def list_images(directory: Path) -> list[Path]:
+    """The image files directly in ``directory``, in natural order."""
+    files = [p for p in directory.iterdir() if p.is_file() and p.suffix.lower() in EXTENSIONS]
+    return sorted(files, key=_natural_key)
+
+
+class ImageFolderSource(FrameSource):
+    """Each image of ``directory`` once, in natural file-name order; ``loop=True`` repeats.
+
+    Raises SourceError at open() if the folder is missing or holds no images, FrameInvalid for a
+    file pillow cannot decode (the next read moves on), SourceEnded after the last image.
+    """
+
+    def __init__(self, directory: str | Path, loop: bool = False) -> None:
+        self.directory = Path(directory)
+        self.loop = bool(loop)
+        self._files: list[Path] | None = None
+        self._position = 0  # index of the next read; keeps counting across loops
+
+    @property
+    def name(self) -> str:
+        return f"images {self.directory}"
+
+    def open(self) -> None:
+        if self._files is not None:
+            return
+        if not self.directory.is_dir():
+            what = "is not a folder" if self.directory.exists() else "no such folder"
+            raise SourceError(f"{self.name}: {what}; expected a folder of .png/.jpg/.jpeg frames")
+        files = list_images(self.directory)
+        if not files:
+            raise SourceError(f"{self.name}: no .png/.jpg/.jpeg files; expected a folder of frames")
+        self._files, self._position = files, 0
+
+    def read(self, timeout: float = 1.0) -> Frame:
+        """The next image as RGB. ``timeout`` is unused: decoding a file does not wait."""
+        files = self._files
+        if files is None:
+            raise SourceError(f"{self.name}: read() before open(); expected open() first")
+        index = self._position
+        if index >= len(files) and not self.loop:
+            raise SourceEnded(self.name)
+        self._position += 1
+        path = files[index % len(files)]
+        try:
+            with Image.open(path) as img:
+                image = np.asarray(img.convert("RGB"))
+        except (OSError, UnidentifiedImageError) as err:
+            raise FrameInvalid(
+                f"images {path}: cannot decode ({err}); expected a PNG or JPEG image"
+            ) from None
+        return Frame(np.ascontiguousarray(image), index, time.monotonic())
+
+    def close(self) -> None:
+        self._files = None
