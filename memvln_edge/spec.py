@@ -156,8 +156,8 @@ def _parse_spec(data: Any, multiple: int) -> MemVLNSpec:
     prompt = data.get("prompt", DEFAULT_PROMPT)
     if not isinstance(prompt, str) or prompt.count("{instruction}") != 1 or prompt.count("{frames}") != 1:
         raise MemVLNError(
-            "prompt must be a string containing {instruction} once and {frames} once, "
-            "with {instruction} before {frames}"
+            f"prompt = {str(prompt)[:60]!r}; expected a string containing {{instruction}} once "
+            "and {frames} once, with {instruction} before {frames}"
         )
     if prompt.index("{instruction}") > prompt.index("{frames}"):
         raise MemVLNError("prompt has {frames} before {instruction}; expected the instruction first")

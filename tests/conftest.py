@@ -1,0 +1,26 @@
+"""Shared fixtures: tiny checkpoints made here (never downloaded), frames from a seeded RNG."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
+
+
+@pytest.fixture(scope="session")
+def tiny_ckpt(tmp_path_factory):
+    """A random 'tiny' MemVLN checkpoint (seed 0), built once per session."""
+    from memvln_export.tiny import make_checkpoint
+
+    return make_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny", "tiny", seed=0)
+
+
+@pytest.fixture
+def frames():
+    """A deterministic list of 12 random RGB frames of a non-square camera size."""
+    rng = np.random.default_rng(1234)
+    return [rng.integers(0, 256, (90, 120, 3), dtype=np.uint8) for _ in range(12)]
