@@ -1,0 +1,533 @@
+"""Procedural MiniWorld episodes, the shortest-path planner they share, and env specs.
+
+An episode is a pure function of (family, seed): generation uses only ``numpy.random`` seeded from
+the pair, never the renderer, so episodes can be listed, hashed and compared without a GL context.
+
+Families (``list_families()``):
+
+- ``hallway``: a 2.5 m wide corridor, straight or with one left/right turn, one box at its end.
+- ``rooms``: one 6-9 m room with two or three coloured boxes/balls; the instruction names one.
+- ``maze``: a 3x3 maze of 3 m cells with 2 m doorways and one box in the farthest cell.
+
+``DEFAULT_FAMILY`` is ``rooms``: it is the only family where the instruction decides the goal (the
+other objects are distractors), which is what a vision-and-language policy must be tested on.
+
+Distances are geodesic: shortest paths through the free space, i.e. the rooms and doorways shrunk
+by ``PLAN_RADIUS`` (the agent's 0.4 m radius plus a 0.15 m margin so the expert never grazes a
+wall), like a navmesh eroded by the agent radius. Objects are not obstacles for the planner; the
+generators keep the reference path clear of them.
+"""
+
+from __future__ import annotations
+
+import functools
+import heapq
+import math
+import zlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from memvln_edge.actions import FORWARD_STEP_M
+from memvln_edge.errors import MemVLNError
+from memvln_edge.sim.base import Episode, Point, Portal, Pose, Rect, Scene, SceneObject
+
+AGENT_RADIUS = 0.4  # MiniWorld's Agent.radius
+PLAN_RADIUS = AGENT_RADIUS + 0.15
+# 1.0 m: MiniWorld scenes are 6-12 m across, about a third of a Matterport house, so VLN-CE's 3 m
+# would count most of a room as success. 1 m is four forward steps and still excludes the
+# distractors, which the generator keeps at least 2 m from the goal.
+MINIWORLD_SUCCESS_DISTANCE = 1.0
+# Collision radii of MiniWorld's Box(size=0.8) and Ball(size=0.6), measured from the entities.
+OBJECT_RADIUS = {"box": 0.5657, "ball": 0.4252}
+OBJECT_SIZE = {"box": 0.8, "ball": 0.6}
+COLORS = ("red", "green", "blue", "yellow", "purple")
+# Where the agent stands to "reach" an object: clear of it by 0.15 m.
+GOAL_CLEARANCE = AGENT_RADIUS + 0.15
+_LOS_STEP = 0.05
+_EPS = 1e-6
+
+
+# --------------------------------------------------------------------------------------------
+# Free space and shortest paths
+# --------------------------------------------------------------------------------------------
+
+
+def _free_rects(scene: Scene, radius: float) -> np.ndarray:
+    """Rooms and doorway passages shrunk by ``radius``, as an (N, 4) array min_x,max_x,min_z,max_z.
+
+    A doorway passage spans the portal (shrunk by radius) across both rooms, which covers the
+    agent's centre anywhere it can stand while passing through.
+    """
+    rects = [
+        (r.min_x + radius, r.max_x - radius, r.min_z + radius, r.max_z - radius)
+        for r in scene.rooms
+    ]
+    for p in scene.portals:
+        a, b = scene.rooms[p.room_a], scene.rooms[p.room_b]
+        if p.min_x is not None and p.max_x is not None:
+            z0, z1 = min(a.min_z, b.min_z), max(a.max_z, b.max_z)
+            rects.append((p.min_x + radius, p.max_x - radius, z0 + radius, z1 - radius))
+        elif p.min_z is not None and p.max_z is not None:
+            x0, x1 = min(a.min_x, b.min_x), max(a.max_x, b.max_x)
+            rects.append((x0 + radius, x1 - radius, p.min_z + radius, p.max_z - radius))
+    arr = np.array(rects, dtype=float)
+    return arr[(arr[:, 0] <= arr[:, 1]) & (arr[:, 2] <= arr[:, 3])]
+
+
+def _inside(rects: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """For each point (M, 2), whether it lies in any rect (closed, with a tolerance)."""
+    x, z = pts[:, 0:1], pts[:, 1:2]
+    ok = (
+        (x >= rects[:, 0] - _EPS)
+        & (x <= rects[:, 1] + _EPS)
+        & (z >= rects[:, 2] - _EPS)
+        & (z <= rects[:, 3] + _EPS)
+    )
+    return ok.any(axis=1)
+
+
+class Planner:
+    """Shortest paths to one goal through a union of rectangles (a visibility graph).
+
+    The vertices are the reflex corners of the free space; distances from every vertex to the
+    goal are computed once (Dijkstra), so a query is one line-of-sight test per vertex.
+    """
+
+    def __init__(self, rects: np.ndarray, goal: Point) -> None:
+        self.rects = rects
+        self.goal = np.asarray(goal, dtype=float)
+        corners = self._reflex_corners()
+        self.vertices = (
+            np.vstack([self.goal[None, :], corners]) if len(corners) else self.goal[None, :]
+        )
+        self.dist, self.parent = self._dijkstra()
+
+    def _reflex_corners(self) -> np.ndarray:
+        out = []
+        d = 1e-3
+        # Reflex corners of a union of rectangles are rectangle corners or crossings of one
+        # rectangle's vertical edge with another's horizontal edge.
+        xs = {float(v) for v in self.rects[:, :2].ravel()}
+        zs = {float(v) for v in self.rects[:, 2:].ravel()}
+        for cx in xs:
+            for cz in zs:
+                probe = np.array([[cx + sx * d, cz + sz * d] for sx in (-1, 1) for sz in (-1, 1)])
+                # Three free quadrants out of four: a concave corner that paths bend around.
+                if _inside(self.rects, probe).sum() == 3:
+                    out.append((cx, cz))
+        return np.unique(np.round(np.array(out), 9), axis=0) if out else np.zeros((0, 2))
+
+    def visible(self, a: np.ndarray, b: np.ndarray) -> bool:
+        n = max(2, math.ceil(float(np.linalg.norm(b - a)) / _LOS_STEP) + 1)
+        t = np.linspace(0.0, 1.0, n)[:, None]
+        return bool(_inside(self.rects, a + t * (b - a)).all())
+
+    def _dijkstra(self) -> tuple[np.ndarray, np.ndarray]:
+        n = len(self.vertices)
+        dist = np.full(n, np.inf)
+        parent = np.full(n, -1)
+        dist[0] = 0.0
+        heap = [(0.0, 0)]
+        done = np.zeros(n, dtype=bool)
+        while heap:
+            d, i = heapq.heappop(heap)
+            if done[i]:
+                continue
+            done[i] = True
+            for j in range(n):
+                if done[j]:
+                    continue
+                if not self.visible(self.vertices[i], self.vertices[j]):
+                    continue
+                nd = d + float(np.linalg.norm(self.vertices[j] - self.vertices[i]))
+                if nd < dist[j]:
+                    dist[j], parent[j] = nd, i
+                    heapq.heappush(heap, (nd, j))
+        return dist, parent
+
+    def snap(self, p: np.ndarray) -> np.ndarray:
+        """The nearest free point (the agent can stand slightly outside the rectangles)."""
+        if _inside(self.rects, p[None, :])[0]:
+            return p
+        clamped = np.stack(
+            [
+                np.clip(p[0], self.rects[:, 0], self.rects[:, 1]),
+                np.clip(p[1], self.rects[:, 2], self.rects[:, 3]),
+            ],
+            axis=1,
+        )
+        return clamped[np.argmin(np.linalg.norm(clamped - p, axis=1))]
+
+    def path(self, x: float, z: float) -> tuple[list[Point], float]:
+        """Shortest path [(x, z), ..., goal] and its length; length inf if the goal is cut off."""
+        p = np.array([x, z], dtype=float)
+        q = self.snap(p)
+        extra = float(np.linalg.norm(q - p))
+        best, best_d = -1, math.inf
+        for i, v in enumerate(self.vertices):
+            d = float(np.linalg.norm(v - q)) + self.dist[i]
+            if d < best_d and self.visible(q, v):
+                best, best_d = i, d
+        pts: list[Point] = [(x, z)]
+        if extra > _EPS:
+            pts.append((float(q[0]), float(q[1])))
+        i = best
+        while i >= 0:
+            pts.append((float(self.vertices[i][0]), float(self.vertices[i][1])))
+            i = int(self.parent[i])
+        return pts, best_d + extra
+
+
+class _PolylinePlanner:
+    """For episodes without geometry (Habitat files): follow the reference path, euclidean distance."""
+
+    def __init__(self, reference: Sequence[Point], goal: Point) -> None:
+        self.reference = np.asarray(reference, dtype=float).reshape(-1, 2)
+        self.goal = np.asarray(goal, dtype=float)
+
+    def path(self, x: float, z: float) -> tuple[list[Point], float]:
+        p = np.array([x, z])
+        nearest = (
+            int(np.argmin(np.linalg.norm(self.reference - p, axis=1))) if len(self.reference) else 0
+        )
+        rest = [tuple(map(float, r)) for r in self.reference[nearest + 1 :]]
+        if not rest or rest[-1] != tuple(map(float, self.goal)):
+            rest.append((float(self.goal[0]), float(self.goal[1])))
+        return [(x, z), *rest], float(np.linalg.norm(self.goal - p))
+
+
+@functools.lru_cache(maxsize=64)
+def planner_for(episode: Episode) -> Planner | _PolylinePlanner:
+    """The cached planner of an episode (geodesic with a scene, euclidean without)."""
+    if episode.scene is None:
+        return _PolylinePlanner(episode.reference_path, episode.goal)
+    return Planner(_free_rects(episode.scene, PLAN_RADIUS), episode.goal)
+
+
+def shortest_path(episode: Episode, x: float, z: float) -> list[Point]:
+    """Waypoints of the shortest path from (x, z) to the episode's goal, both included."""
+    return planner_for(episode).path(x, z)[0]
+
+
+def geodesic_distance(episode: Episode, x: float, z: float) -> float:
+    """Shortest-path distance from (x, z) to the goal (euclidean for scene-less episodes)."""
+    return planner_for(episode).path(x, z)[1]
+
+
+def densify(points: Sequence[Point], step: float = FORWARD_STEP_M) -> tuple[Point, ...]:
+    """Resample a polyline every ``step`` metres along each segment, keeping every vertex.
+
+    Keeping the corners makes the dense path exactly as long as the polyline (the geodesic).
+    """
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    out = [pts[0]]
+    for a, b in zip(pts[:-1], pts[1:], strict=True):
+        length = float(np.linalg.norm(b - a))
+        if length < _EPS:  # repeated vertices (Habitat paths repeat the start and goal)
+            continue
+        n = max(1, math.ceil(length / step - 1e-9))
+        out.extend(a + (b - a) * (k / n) for k in range(1, n + 1))
+    return tuple((round(float(x), 6), round(float(z), 6)) for x, z in out)
+
+
+# --------------------------------------------------------------------------------------------
+# Families
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Draft:
+    """What a family generator decides; ``_finish`` derives the paths and distances."""
+
+    instruction: str
+    start: Pose
+    goal: Point
+    scene: Scene
+
+
+def _rng(family: str, seed: int) -> np.random.Generator:
+    # crc32, not hash(): str hashes change between Python processes.
+    return np.random.default_rng([zlib.crc32(family.encode()), int(seed)])
+
+
+def _object(kind: str, color: str, x: float, z: float, yaw: float = 0.0) -> SceneObject:
+    return SceneObject(
+        kind, color, round(x, 6), round(z, 6), OBJECT_RADIUS[kind], OBJECT_SIZE[kind], yaw
+    )
+
+
+def _hallway(rng: np.random.Generator) -> _Draft:
+    w = 2.5
+    length = float(rng.uniform(8.0, 12.0))
+    turn = str(rng.choice(["straight", "left", "right"]))
+    color = str(rng.choice(COLORS))
+    main = Rect(0.0, length, -w / 2, w / 2)
+    start = Pose(
+        float(rng.uniform(0.8, 1.6)), float(rng.uniform(-0.4, 0.4)), float(rng.uniform(-45, 45))
+    )
+    if turn == "straight":
+        box = _object("box", color, length - 0.8, float(rng.uniform(-0.4, 0.4)))
+        goal = (box.x - box.radius - GOAL_CLEARANCE, box.z)
+        scene = Scene(rooms=(main,), objects=(box,), target=0)
+        text = f"go down the hallway and stop at the {color} box"
+    else:
+        arm = float(rng.uniform(4.0, 7.0))
+        # Facing +x, a left turn faces -z (MiniWorld's yaw convention), so the left arm is at -z.
+        sign = -1.0 if turn == "left" else 1.0
+        z_near, z_far = sign * w / 2, sign * (w / 2 + arm)
+        side = Rect(length - w, length, min(z_near, z_far), max(z_near, z_far))
+        box = _object("box", color, length - w / 2, z_far - sign * 0.8)
+        goal = (box.x, box.z - sign * (box.radius + GOAL_CLEARANCE))
+        portal = Portal(0, 1, min_x=length - w, max_x=length)
+        scene = Scene(rooms=(main, side), portals=(portal,), objects=(box,), target=0)
+        text = f"go down the hallway, turn {turn} at the end and stop at the {color} box"
+    return _Draft(text, start, (round(goal[0], 6), round(goal[1], 6)), scene)
+
+
+_ROOM_TEMPLATES = (
+    "walk to the {color} {kind} and stop",
+    "go to the {color} {kind} and stop in front of it",
+    "find the {color} {kind} and wait next to it",
+)
+
+
+def _seg_point_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> float:
+    ab = b - a
+    t = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(a + t * ab - p))
+
+
+def _rooms(rng: np.random.Generator) -> _Draft:
+    width, depth = float(rng.uniform(6.0, 9.0)), float(rng.uniform(6.0, 9.0))
+    room = Rect(0.0, width, 0.0, depth)
+    for _ in range(1000):
+        n = int(rng.integers(2, 4))
+        colors = rng.choice(COLORS, size=n, replace=False)
+        kinds = rng.choice(["box", "ball"], size=n)
+        pos = rng.uniform([1.0, 1.0], [width - 1.0, depth - 1.0], size=(n, 2))
+        if n > 1 and min(np.linalg.norm(pos[i] - pos[j]) for i in range(n) for j in range(i)) < 2.5:
+            continue
+        start = rng.uniform([0.8, 0.8], [width - 0.8, depth - 0.8])
+        target = int(rng.integers(n))
+        away = start - pos[target]
+        if np.linalg.norm(away) < 1e-6:
+            continue
+        goal = pos[target] + away / np.linalg.norm(away) * (
+            OBJECT_RADIUS[str(kinds[target])] + GOAL_CLEARANCE
+        )
+        if not (
+            PLAN_RADIUS <= goal[0] <= width - PLAN_RADIUS
+            and PLAN_RADIUS <= goal[1] <= depth - PLAN_RADIUS
+        ):
+            continue
+        if np.linalg.norm(goal - start) < 2.5 or np.linalg.norm(pos - start, axis=1).min() < 1.5:
+            continue
+        # Distractors stay off the straight path and 2 m from the goal, so reaching them is a fail.
+        others = [i for i in range(n) if i != target]
+        if any(
+            _seg_point_distance(start, goal, pos[i]) < OBJECT_RADIUS[str(kinds[i])] + PLAN_RADIUS
+            for i in others
+        ):
+            continue
+        if any(np.linalg.norm(pos[i] - goal) < 2.0 for i in others):
+            continue
+        objects = tuple(
+            _object(
+                str(kinds[i]),
+                str(colors[i]),
+                float(pos[i][0]),
+                float(pos[i][1]),
+                float(rng.uniform(0, 360)),
+            )
+            for i in range(n)
+        )
+        text = str(rng.choice(_ROOM_TEMPLATES)).format(color=colors[target], kind=kinds[target])
+        start_pose = Pose(
+            round(float(start[0]), 6), round(float(start[1]), 6), float(rng.uniform(-180, 180))
+        )
+        scene = Scene(
+            rooms=(room,),
+            objects=objects,
+            target=target,
+            wall_tex="white",
+            floor_tex="floor_tiles_bw",
+        )
+        return _Draft(text, start_pose, (round(float(goal[0]), 6), round(float(goal[1]), 6)), scene)
+    raise RuntimeError("rooms generator found no valid layout in 1000 tries")  # a bug, not input
+
+
+def _maze(rng: np.random.Generator) -> _Draft:
+    rows = cols = 3
+    cell, door = 3.0, 2.0
+    rooms = tuple(
+        Rect(i * cell, (i + 1) * cell, j * cell, (j + 1) * cell)
+        for j in range(rows)
+        for i in range(cols)
+    )
+    links: dict[int, list[int]] = {k: [] for k in range(rows * cols)}
+    portals: list[Portal] = []
+    stack, seen = [0], {0}
+    while stack:  # iterative recursive-backtracking maze
+        k = stack[-1]
+        i, j = k % cols, k // cols
+        nbrs = [(i + di, j + dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1))]
+        nbrs = [
+            (a, b) for a, b in nbrs if 0 <= a < cols and 0 <= b < rows and b * cols + a not in seen
+        ]
+        if not nbrs:
+            stack.pop()
+            continue
+        a, b = nbrs[int(rng.integers(len(nbrs)))]
+        n = b * cols + a
+        seen.add(n)
+        stack.append(n)
+        links[k].append(n)
+        links[n].append(k)
+        mid_x, mid_z = (
+            (max(i, a) * cell, (j + 0.5) * cell) if a != i else ((i + 0.5) * cell, max(j, b) * cell)
+        )
+        if a != i:
+            portals.append(Portal(k, n, min_z=mid_z - door / 2, max_z=mid_z + door / 2))
+        else:
+            portals.append(Portal(k, n, min_x=mid_x - door / 2, max_x=mid_x + door / 2))
+    start_cell = int(rng.integers(rows * cols))
+    # Breadth-first depths; the goal is the farthest cell, entered from its parent.
+    depth, parent, order = {start_cell: 0}, {start_cell: -1}, [start_cell]
+    for k in order:
+        for n in links[k]:
+            if n not in depth:
+                depth[n], parent[n] = depth[k] + 1, k
+                order.append(n)
+    goal_cell = max(order, key=lambda k: (depth[k], k))
+    gc = np.array([(goal_cell % cols + 0.5) * cell, (goal_cell // cols + 0.5) * cell])
+    pc = np.array(
+        [(parent[goal_cell] % cols + 0.5) * cell, (parent[goal_cell] // cols + 0.5) * cell]
+    )
+    entry = (pc - gc) / np.linalg.norm(pc - gc)
+    color = str(rng.choice(COLORS))
+    box_xz = gc - 0.3 * entry
+    box = _object("box", color, float(box_xz[0]), float(box_xz[1]))
+    goal = box_xz + entry * (box.radius + GOAL_CLEARANCE)
+    sc = np.array([(start_cell % cols + 0.5) * cell, (start_cell // cols + 0.5) * cell])
+    sxz = sc + rng.uniform(-0.5, 0.5, size=2)
+    start = Pose(
+        round(float(sxz[0]), 6),
+        round(float(sxz[1]), 6),
+        float(rng.choice(np.arange(-180, 180, 15))),
+    )
+    scene = Scene(rooms=rooms, portals=tuple(portals), objects=(box,), target=0)
+    text = f"find your way through the maze and stop at the {color} box"
+    return _Draft(text, start, (round(float(goal[0]), 6), round(float(goal[1]), 6)), scene)
+
+
+@dataclass(frozen=True)
+class Family:
+    """A registered episode family: its generator and a one-line description."""
+
+    name: str
+    description: str
+    generate: Callable[[np.random.Generator], _Draft]
+
+
+FAMILIES: dict[str, Family] = {
+    f.name: f
+    for f in (
+        Family("hallway", "a corridor, straight or with one turn, with a box at its end", _hallway),
+        Family(
+            "rooms",
+            "one room with two or three coloured objects; the instruction names one",
+            _rooms,
+        ),
+        Family("maze", "a 3x3 maze of 3 m cells with a box in the farthest cell", _maze),
+    )
+}
+DEFAULT_FAMILY = "rooms"
+
+
+def list_families() -> list[str]:
+    """Names of the registered MiniWorld episode families."""
+    return list(FAMILIES)
+
+
+def _family(name: str) -> Family:
+    if name not in FAMILIES:
+        raise MemVLNError(
+            f"unknown MiniWorld family {name!r}; expected one of {', '.join(FAMILIES)}"
+        )
+    return FAMILIES[name]
+
+
+def make_episode(family: str, seed: int) -> Episode:
+    """The episode of ``family`` for ``seed``; the same pair always gives the same episode."""
+    draft = _family(family).generate(_rng(family, seed))
+    probe = Episode(
+        f"{family}-{seed}",
+        family,
+        int(seed),
+        draft.instruction,
+        draft.start,
+        draft.goal,
+        (),
+        0.0,
+        0.0,
+        draft.scene,
+    )
+    path, length = planner_for(probe).path(draft.start.x, draft.start.z)
+    if not math.isfinite(length):
+        raise RuntimeError(f"{family} seed {seed}: goal unreachable from start")  # generator bug
+    return Episode(
+        episode_id=f"{family}-{seed}",
+        family=family,
+        seed=int(seed),
+        instruction=draft.instruction,
+        start=draft.start,
+        goal=draft.goal,
+        reference_path=densify(path),
+        success_distance=MINIWORLD_SUCCESS_DISTANCE,
+        geodesic_distance=round(length, 6),
+        scene=draft.scene,
+    )
+
+
+def make_episodes(family: str, seeds: range | Sequence[int]) -> list[Episode]:
+    """One episode per seed; raises MemVLNError for an unknown family."""
+    _family(family)
+    return [make_episode(family, s) for s in seeds]
+
+
+# --------------------------------------------------------------------------------------------
+# Env specs
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """A parsed ``"miniworld"`` / ``"miniworld:FAMILY"`` string."""
+
+    env: str
+    family: str
+
+
+# The simulators a spec may name, with the families each accepts.
+ENV_FAMILIES: dict[str, Callable[[], list[str]]] = {"miniworld": list_families}
+
+
+def parse_env_spec(spec: str) -> EnvSpec:
+    """Parse ``"miniworld"`` (the default family) or ``"miniworld:NAME"``.
+
+    Raises MemVLNError naming the allowed envs or families.
+    """
+    env, _, family = str(spec).strip().partition(":")
+    if env not in ENV_FAMILIES:
+        raise MemVLNError(
+            f"unknown env {env!r} in spec {spec!r}; expected one of {', '.join(ENV_FAMILIES)}"
+        )
+    family = family or DEFAULT_FAMILY
+    allowed = ENV_FAMILIES[env]()
+    if family not in allowed:
+        raise MemVLNError(
+            f"unknown {env} family {family!r} in spec {spec!r}; expected one of {', '.join(allowed)}"
+        )
+    return EnvSpec(env, family)
