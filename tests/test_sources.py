@@ -459,7 +459,7 @@ def test_open_source_dispatches_by_kind(tmp_path: Path) -> None:
 def test_unknown_kind_and_option_are_one_line() -> None:
     with pytest.raises(MemVLNError) as err:
         make_source("lidar", "x")
-    assert "expected one of camera, images, video" in one_line(err)
+    assert "expected one of camera, images, sim, video" in one_line(err)
     with pytest.raises(MemVLNError) as err:
         make_source("images", "x", fps=3)
     assert "option fps" in one_line(err) and "loop" in str(err.value)

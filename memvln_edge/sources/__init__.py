@@ -51,12 +51,21 @@ __all__ = [
 
 SourceFactory = Callable[..., FrameSource]
 
+
+def _sim(value: str, seed: int = 0, resolution: int | None = None) -> FrameSource:
+    """`miniworld[:FAMILY]`: the simulator imports only when a sim source is made."""
+    from memvln_edge.sources.sim import SimSource
+
+    return SimSource.from_spec(value, seed=seed, resolution=resolution)
+
+
 # kind -> factory(value, **options). The factories import nothing heavy: OpenCV is imported
 # when a camera or video is opened.
 _SOURCES: dict[str, SourceFactory] = {
     "camera": CameraSource,
     "video": VideoSource,
     "images": ImageFolderSource,
+    "sim": _sim,
 }
 
 

@@ -1,0 +1,189 @@
+"""memvln-edge: run a MemVLN policy on a camera, a video, an image folder or a simulator.
+
+    memvln-edge run  [--bundle DIR | --reference CKPT] [--camera DEV | --video F | --images D | --sim ENV]
+                     [--instruction TEXT] [--max-steps N] [--profile P] [--sink SPEC] ...
+    memvln-edge info --bundle DIR [--profile P]
+
+stdout carries only step records (JSON lines); logs and the summary go to stderr. Bad input is
+one line `error: ...` and exit status 2. `run` with no model and no source runs the embedded
+default (docs/cli.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from typing import Any
+
+from memvln_edge.errors import MemVLNError
+
+SOURCE_FLAGS = ("camera", "video", "images", "sim")
+DEFAULT_INSTRUCTION = "go down the hallway and stop at the red box"
+
+
+def _add_run(sub: Any) -> None:
+    p = sub.add_parser("run", help="drive a policy from a frame source, one JSON record per step")
+    model = p.add_mutually_exclusive_group()
+    model.add_argument("--bundle", help="exported bundle directory (onnxruntime; no torch)")
+    model.add_argument("--reference", metavar="CKPT", help="MemVLN checkpoint run with transformers")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--camera", help="V4L2 device (/dev/video0) or index")
+    src.add_argument("--video", help="video file, read one frame per decision")
+    src.add_argument("--images", help="folder of images, read in natural order")
+    src.add_argument("--sim", metavar="ENV", help="simulator, e.g. miniworld or miniworld:hallway")
+    p.add_argument("--instruction", default=None, help=f"navigation instruction (default: {DEFAULT_INSTRUCTION!r})")
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--ignore-stop", action="store_true", help="record STOP and keep going (benchmarks)")
+    p.add_argument("--profile", default="cpu", help="device profile name or .toml path (default: cpu)")
+    p.add_argument("--sink", default="-", help="'-' (stdout), file:PATH or udp:HOST:PORT")
+    p.add_argument("--on-fault", default="stop", choices=("stop", "retry"))
+    p.add_argument("--deadline-ms", type=float, default=None, help="override the profile's deadline")
+    p.add_argument("--read-timeout", type=float, default=2.0, help="seconds to wait for a frame")
+    p.add_argument("--strict-provider", action="store_true", help="refuse to fall back to CPU")
+    p.add_argument("--no-reuse", action="store_true", help="bundle: recompute everything every step")
+    p.add_argument("--text-action", action="store_true", help="reference: autoregressive text actions")
+    p.add_argument("--dtype", default="auto", choices=("auto", "fp32", "bf16", "fp16"), help="reference dtype")
+    p.add_argument("--quantisation", default="none", choices=("none", "bnb8", "bnb4"), help="reference bitsandbytes")
+    p.add_argument("--realtime", action="store_true", help="--video: replay at the file's frame rate, like a camera")
+    p.add_argument("--seed", type=int, default=0, help="--sim: episode seed")
+    p.set_defaults(func=cmd_run)
+
+
+def _add_info(sub: Any) -> None:
+    p = sub.add_parser("info", help="what a bundle will run where")
+    p.add_argument("--bundle", required=True)
+    p.add_argument("--profile", default="cpu")
+    p.set_defaults(func=cmd_info)
+
+
+COMMANDS: list[Callable[[Any], None]] = [_add_run, _add_info]
+
+
+def register_command(adder: Callable[[Any], None]) -> None:
+    """Let other modules add subcommands (eval, profile) without an if-chain here."""
+    COMMANDS.append(adder)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="memvln-edge", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for adder in COMMANDS:
+        adder(sub)
+    return parser
+
+
+# -- run -------------------------------------------------------------------------------------
+def make_policy(args: Any, profile: Any) -> Any:
+    """The policy named on the command line (or the embedded default bundle)."""
+    from memvln_edge.spec import PyramidConfig
+
+    pyramid = None
+    if profile.pyramid is not None and args.reference is None:
+        pyramid = profile.pyramid
+    if args.reference:
+        from memvln_edge.reference import ReferencePolicy
+
+        return ReferencePolicy(args.reference, dtype=args.dtype, quantisation=args.quantisation,
+                               text_action=args.text_action)
+    if args.text_action:
+        raise MemVLNError("--text-action is a reference-policy mode; expected it with --reference CKPT")
+    from memvln_edge.runtime.onnx_policy import OnnxPolicy
+    from memvln_edge.runtime.sessions import SessionConfig
+
+    bundle = args.bundle
+    if bundle is None:
+        from memvln_edge.defaults import default_bundle
+
+        bundle = default_bundle()
+    session = SessionConfig(
+        providers=tuple(profile.providers),
+        intra_op_threads=profile.threads.intra_op,
+        inter_op_threads=profile.threads.inter_op,
+        graph_optimization=profile.graph_optimization,
+        strict=args.strict_provider,
+    )
+    policy = OnnxPolicy(bundle, session=session, reuse=not args.no_reuse, io_binding=profile.io_binding or None)
+    if pyramid is not None:
+        merged = PyramidConfig(
+            counts=pyramid.counts or policy.pyramid.counts,
+            resolutions=pyramid.resolutions or policy.pyramid.resolutions,
+            variant=pyramid.variant or policy.pyramid.variant,
+            long_term_sampling=policy.pyramid.long_term_sampling,
+        )
+        policy = OnnxPolicy(policy.bundle, session=session, reuse=not args.no_reuse, pyramid=merged,
+                            io_binding=profile.io_binding or None)
+    return policy
+
+
+def make_source(args: Any, profile: Any) -> Any:
+    from memvln_edge.sources import make_source as make
+
+    if args.camera is not None:
+        device: Any = int(args.camera) if args.camera.isdigit() else args.camera
+        cam = profile.camera
+        return make("camera", device, width=cam.width, height=cam.height, fps=cam.fps)
+    if args.video is not None:
+        return make("video", args.video, realtime=args.realtime)
+    if args.images is not None:
+        return make("images", args.images)
+    return make("sim", args.sim or "miniworld", seed=args.seed)
+
+
+def cmd_run(args: Any) -> int:
+    from memvln_edge.profiles import load_profile
+    from memvln_edge.runtime.loop import ControlLoop, LoopConfig
+    from memvln_edge.sinks import make_sink
+
+    profile = load_profile(args.profile)
+    no_source = all(getattr(args, f) is None for f in SOURCE_FLAGS)
+    instruction = args.instruction
+    source = make_source(args, profile)
+    if instruction is None:
+        instruction = getattr(source, "instruction", None) if no_source or args.sim else None
+        instruction = instruction or DEFAULT_INSTRUCTION
+    config = LoopConfig(
+        instruction=instruction,
+        max_steps=args.max_steps if args.max_steps is not None else (50 if no_source else None),
+        ignore_stop=args.ignore_stop,
+        deadline_ms=args.deadline_ms if args.deadline_ms is not None else profile.deadline_ms,
+        read_timeout_s=args.read_timeout,
+        on_fault=args.on_fault,
+        executor=profile.executor,
+    )
+    policy = make_policy(args, profile)
+    sink = make_sink(args.sink)
+    print(f"memvln-edge: {policy.name} on {source.name}, instruction {instruction!r}", file=sys.stderr)
+    try:
+        with source:
+            summary = ControlLoop(policy, source, sink, config).run()
+    finally:
+        sink.close()
+    report = summary.as_dict()
+    if hasattr(source, "episode_metrics"):
+        report["episode"] = source.episode_metrics()
+    print("summary: " + json.dumps(report), file=sys.stderr)
+    return summary.exit_code
+
+
+# -- info ------------------------------------------------------------------------------------
+def cmd_info(args: Any) -> int:
+    from memvln_edge.runtime.info import bundle_info
+
+    print(json.dumps(bundle_info(args.bundle, args.profile), indent=2))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except MemVLNError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,53 @@
+"""The embedded default: what `memvln-edge run` uses when given no model.
+
+The shipped MiniWorld policy (memvln_edge/data/miniworld-policy, trained by
+tools/train_miniworld.py) when present, else a random tiny checkpoint, exported once to an int8
+bundle in the cache directory ($MEMVLN_EDGE_CACHE, default ~/.cache/memvln-edge). Building it
+needs the `export` extra (torch); running it afterwards does not.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+from memvln_edge.errors import MemVLNError
+
+SHIPPED_CHECKPOINT = Path(__file__).parent / "data" / "miniworld-policy"
+DEFAULT_PRECISION = "int8"
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("MEMVLN_EDGE_CACHE", Path.home() / ".cache" / "memvln-edge"))
+
+
+def default_checkpoint() -> Path:
+    """The shipped trained checkpoint, or a random tiny one built in the cache."""
+    if (SHIPPED_CHECKPOINT / "memvln.json").is_file():
+        return SHIPPED_CHECKPOINT
+    path = cache_dir() / "tiny-checkpoint"
+    if not (path / "memvln.json").is_file():
+        from memvln_export.tiny import make_checkpoint
+
+        print(f"memvln-edge: building a random tiny checkpoint in {path}", file=sys.stderr)
+        make_checkpoint(path, "tiny", seed=0, overwrite=True)
+    return path
+
+
+def default_bundle(precision: str = DEFAULT_PRECISION) -> Path:
+    """The default bundle directory, exported on first use."""
+    ckpt_name = "miniworld-policy" if (SHIPPED_CHECKPOINT / "memvln.json").is_file() else "tiny"
+    path = cache_dir() / f"{ckpt_name}-{precision}"
+    if (path / "manifest.json").is_file():
+        return path
+    try:
+        from memvln_export.api import export_bundle
+    except ImportError as exc:
+        raise MemVLNError(
+            f"no default bundle at {path} and the export toolchain is not installed ({exc.name} "
+            "missing); expected `pip install memvln-edge[export]` once, or pass --bundle DIR"
+        ) from None
+    print(f"memvln-edge: exporting the default {precision} bundle to {path} (once)", file=sys.stderr)
+    export_bundle(default_checkpoint(), path, precision=precision, overwrite=True)
+    return path

@@ -1,0 +1,77 @@
+"""onnxruntime sessions as a device profile asks for them.
+
+Provider order comes from the profile (e.g. TensorRT, CUDA, CPU). A requested provider that this
+onnxruntime build does not have is reported once on stderr and skipped, so the session falls back
+to the next one (ultimately CPU); with strict=True it is refused instead, as one line.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from memvln_edge.errors import MemVLNError
+
+GRAPH_OPTIMIZATION = ("disable", "basic", "extended", "all")
+_warned: set[str] = set()
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    providers: tuple[str, ...] = ("CPUExecutionProvider",)
+    intra_op_threads: int = 0  # 0 = onnxruntime's default (all cores)
+    inter_op_threads: int = 0
+    graph_optimization: str = "all"
+    strict: bool = False
+
+
+def available_providers() -> list[str]:
+    import onnxruntime as ort
+
+    return list(ort.get_available_providers())
+
+
+def resolve_providers(requested: tuple[str, ...], strict: bool = False) -> list[str]:
+    """The requested providers this build has, in order, CPU always last as the fallback."""
+    have = available_providers()
+    missing = [p for p in requested if p not in have]
+    if missing and strict:
+        raise MemVLNError(
+            f"provider(s) {missing} are not available in this onnxruntime build "
+            f"(available: {have}); expected one of those, or drop --strict-provider to fall back"
+        )
+    for p in missing:
+        if p not in _warned:
+            _warned.add(p)
+            print(f"memvln-edge: provider {p} is not available here; falling back", file=sys.stderr)
+    chosen = [p for p in requested if p in have]
+    if "CPUExecutionProvider" not in chosen:
+        chosen.append("CPUExecutionProvider")
+    return chosen
+
+
+def make_session(path: Path, config: SessionConfig):
+    """An InferenceSession for one graph. Raises MemVLNError if the graph cannot be loaded."""
+    import onnxruntime as ort
+
+    if config.graph_optimization not in GRAPH_OPTIMIZATION:
+        raise MemVLNError(
+            f"graph_optimization {config.graph_optimization!r} is unknown; expected one of {', '.join(GRAPH_OPTIMIZATION)}"
+        )
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = config.intra_op_threads
+    opts.inter_op_num_threads = config.inter_op_threads
+    opts.graph_optimization_level = {
+        "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+        "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+        "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+        "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+    }[config.graph_optimization]
+    opts.log_severity_level = 3
+    providers = resolve_providers(config.providers, config.strict)
+    try:
+        return ort.InferenceSession(str(path), sess_options=opts, providers=providers)
+    except Exception as exc:  # onnxruntime raises its own exception types for bad graphs
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise MemVLNError(f"{path}: cannot be loaded by onnxruntime ({first}); expected a valid ONNX graph") from None
