@@ -138,6 +138,9 @@ def make_checkpoint(out: str | Path, size: str = "tiny", seed: int = 0, shard_si
     tmp.chmod(0o755)
     try:
         kwargs = {"max_shard_size": shard_size} if shard_size else {}
+        from transformers.utils import logging as hf_logging
+
+        hf_logging.disable_progress_bar()
         model.save_pretrained(tmp, **kwargs)
         tokenizer.save(str(tmp / "tokenizer.json"))
         write_json(tmp / "tokenizer_config.json", {

@@ -37,6 +37,9 @@ def _ms(t0: float) -> float:
 def load_hf_model(ckpt: Checkpoint, dtype: str = "fp32", device: str = "cpu", quantisation: str = "none"):
     """Load the checkpoint into transformers (safetensors only), eval mode, on `device`."""
     from transformers import Qwen3VLForConditionalGeneration
+    from transformers.utils import logging as hf_logging
+
+    hf_logging.disable_progress_bar()  # stderr is for our logs; stdout only for step records
 
     if dtype not in DTYPES:
         raise MemVLNError(f"reference dtype {dtype!r} is unknown; expected one of {', '.join(DTYPES)}")
