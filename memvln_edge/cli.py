@@ -3,6 +3,8 @@
     memvln-edge run  [--bundle DIR | --reference CKPT] [--camera DEV | --video F | --images D | --sim ENV]
                      [--instruction TEXT] [--max-steps N] [--profile P] [--sink SPEC] ...
     memvln-edge info --bundle DIR [--profile P]
+    memvln-edge eval (--bundle DIR | --reference CKPT) --env miniworld[:FAMILY] --episodes N --out DIR
+    memvln-edge profile --bundle DIR [--bundle DIR ...] --reference CKPT --env ... --out DIR
 
 stdout carries only step records (JSON lines); logs and the summary go to stderr. Bad input is
 one line `error: ...` and exit status 2. `run` with no model and no source runs the embedded
@@ -58,12 +60,14 @@ def _add_info(sub: Any) -> None:
     p.set_defaults(func=cmd_info)
 
 
-COMMANDS: list[Callable[[Any], None]] = [_add_run, _add_info]
+def _add_evaluation(sub: Any) -> None:
+    from memvln_edge.evaluation.commands import add_eval, add_profile
+
+    add_eval(sub)
+    add_profile(sub)
 
 
-def register_command(adder: Callable[[Any], None]) -> None:
-    """Let other modules add subcommands (eval, profile) without an if-chain here."""
-    COMMANDS.append(adder)
+COMMANDS: list[Callable[[Any], None]] = [_add_run, _add_info, _add_evaluation]
 
 
 def build_parser() -> argparse.ArgumentParser:

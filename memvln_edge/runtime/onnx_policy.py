@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from memvln_edge.assembler import EpisodePrompt, Sequence, SequenceAssembler
+from memvln_edge.assembler import EpisodePrompt, Sequence
 from memvln_edge.memory import TIER_NAMES, EpisodicMemory
 from memvln_edge.policy import StepOutput, argmax_action
 from memvln_edge.preprocess import preprocess_frame
@@ -69,27 +69,32 @@ class OnnxPolicy:
         pyramid: PyramidConfig | None = None,
         io_binding: bool | None = None,
     ) -> None:
-        from memvln_edge.bundle import load_bundle
+        from memvln_edge.bundle import Bundle, vision_graph_name
 
-        self.bundle = load_bundle(bundle) if isinstance(bundle, (str, Path)) else bundle
+        self.bundle = Bundle.open(bundle) if isinstance(bundle, (str, Path)) else bundle
         b = self.bundle
         self.session_config = session or SessionConfig()
         self.reuse = reuse
         self.pyramid = (pyramid or b.spec.pyramid).validate(multiple=b.geometry.factor)
-        missing = sorted(set(self.pyramid.resolutions) - set(b.vision_graphs))
+        vision_graphs = b.vision_graphs()
+        missing = sorted(set(self.pyramid.resolutions) - set(vision_graphs))
         if missing:
             from memvln_edge.errors import BundleError
 
             raise BundleError(
-                f"{b.path}: no vision graph for resolution(s) {missing}; expected one of "
-                f"{sorted(b.vision_graphs)} (re-export for this pyramid)"
+                f"{b.root}: no vision graph for resolution(s) {missing}; expected one of "
+                f"{sorted(vision_graphs)} (re-export for this pyramid)"
             )
-        self.assembler = SequenceAssembler(b.tokenizer, b.spec.with_pyramid(self.pyramid), b.geometry, b.special)
+        self.assembler = b.assembler(b.spec.with_pyramid(self.pyramid))
         self.memory = EpisodicMemory(self.pyramid)
-        self.vision = {r: make_session(b.vision_graphs[r], self.session_config) for r in set(self.pyramid.resolutions)}
+        self.vision = {}
+        for res in sorted(set(self.pyramid.resolutions)):
+            self.vision[res] = make_session(vision_graphs[res], self.session_config)
+            b.check_session_io(vision_graph_name(res), self.vision[res])
         self.decoder = make_session(b.graph_path("decoder"), self.session_config)
+        b.check_session_io("decoder", self.decoder)
         self._lm_head = None
-        self.embed_table = b.load_embeddings()
+        self.embed_table = b.embeddings()
         self.dims = b.dims
         self.io_dtype = {i.name: i.type for i in self.decoder.get_inputs()}
         self.float_type = np.float16 if "float16" in self.io_dtype["inputs_embeds"] else np.float32

@@ -1,0 +1,358 @@
+"""`memvln-edge eval` and `memvln-edge profile` (docs/evaluation.md).
+
+    memvln-edge profile --reference CKPT --bundle DIR [--bundle DIR2 ...] [--compare-reference CKPT]
+                        --env miniworld[:NAME] --episodes N --seed S [--max-steps M] [--profile P]
+                        --out DIR [--overwrite]
+    memvln-edge eval    (--bundle DIR | --reference CKPT) --env ... --episodes N --seed S --out DIR
+    memvln-edge eval    --list-envs
+
+The CLI wires these in with ``register_command(add_eval)`` and ``register_command(add_profile)``;
+each subcommand's ``func`` returns the exit status. Bad input raises MemVLNError (the CLI prints
+``error: ...`` and exits 2) before any model is loaded. ``main(argv)`` runs them standalone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from memvln_edge.errors import MemVLNError
+from memvln_edge.metrics import VLNCE_MAX_STEPS
+
+EXIT_INTERRUPTED = 130
+MANIFEST = "manifest.json"
+
+
+# --------------------------------------------------------------------------------------------
+# Arguments
+# --------------------------------------------------------------------------------------------
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--env", default="miniworld", help="miniworld or miniworld:FAMILY (--list-envs)")
+    p.add_argument("--episodes", type=int, default=10, help="number of episodes (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="first episode seed; seeds S..S+N-1")
+    p.add_argument(
+        "--max-steps",
+        type=int,
+        default=VLNCE_MAX_STEPS,
+        help=f"low-level steps per episode, STOP included (default {VLNCE_MAX_STEPS})",
+    )
+    p.add_argument("--resolution", type=int, default=128, help="simulator frame side (default 128)")
+    p.add_argument("--profile", default="cpu", help="device profile for bundles (default: cpu)")
+    p.add_argument(
+        "--dtype",
+        default="fp32",
+        choices=("auto", "fp32", "bf16", "fp16"),
+        help="reference dtype (default fp32)",
+    )
+    p.add_argument(
+        "--fast-action-frames",
+        type=int,
+        default=3,
+        help="frames for the fast-action vs autoregressive timing; 0 skips it",
+    )
+    p.add_argument(
+        "--fast-action-repeats",
+        type=int,
+        default=3,
+        help="timed rounds per frame for that comparison (default 3)",
+    )
+    p.add_argument("--bootstrap", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    p.add_argument("--bootstrap-seed", type=int, default=0)
+    p.add_argument("--out", help="output directory (results.jsonl, report.json/md, plots)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="discard results in --out from other settings instead of refusing",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+
+
+def add_eval(sub: Any) -> None:
+    """Register `eval`: one model alone on an episode set."""
+    p = sub.add_parser("eval", help="closed-loop metrics and latency of one model")
+    model = p.add_mutually_exclusive_group()
+    model.add_argument("--bundle", help="exported bundle directory")
+    model.add_argument("--reference", metavar="CKPT", help="MemVLN checkpoint (transformers)")
+    p.add_argument("--list-envs", action="store_true", help="print the env families and exit")
+    _add_common(p)
+    p.set_defaults(func=cmd_eval)
+
+
+def add_profile(sub: Any) -> None:
+    """Register `profile`: the reference and each bundle on the same episodes, with deltas."""
+    p = sub.add_parser(
+        "profile", help="bundles vs the reference: speed, memory, fidelity, SR deltas"
+    )
+    p.add_argument("--reference", metavar="CKPT", help="MemVLN checkpoint: the ground truth")
+    p.add_argument("--bundle", action="append", default=[], help="bundle to compare (repeatable)")
+    p.add_argument(
+        "--compare-reference",
+        metavar="CKPT",
+        action="append",
+        default=[],
+        help="a checkpoint to compare as a model (repeatable; the same CKPT as "
+        "--reference is a self-check: agreement 1, deltas 0)",
+    )
+    _add_common(p)
+    p.set_defaults(func=cmd_profile)
+
+
+# --------------------------------------------------------------------------------------------
+# Models
+# --------------------------------------------------------------------------------------------
+
+
+def _require_dir(path: str, flag: str, what: str) -> Path:
+    p = Path(path)
+    if not p.is_dir():
+        raise MemVLNError(f"{flag} {path}: not a directory; expected {what}")
+    return p
+
+
+def directory_size(path: str | Path) -> int:
+    """Bytes on disk of a bundle: the sum of the sizes of every file under it."""
+    return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
+
+
+def _read_manifest(bundle: Path) -> dict[str, Any]:
+    path = bundle / MANIFEST
+    if not path.is_file():
+        raise MemVLNError(
+            f"--bundle {bundle}: no {MANIFEST}; expected an exported bundle directory"
+        )
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MemVLNError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(manifest, dict):
+        raise MemVLNError(f"{path}: expected a JSON object")
+    return manifest
+
+
+def bundle_action_tokens(bundle: str | Path) -> tuple[str, ...]:
+    """The ten action tokens of a bundle: ``manifest.json["actions"]["tokens"]``.
+
+    Also accepts ``actions`` as a plain list of strings, or of objects with a ``token`` field
+    (ordered by their ``id`` when every object has one), as memvln-export writes it.
+    Raises MemVLNError when the manifest has none.
+    """
+    path = Path(bundle)
+    actions = _read_manifest(path).get("actions")
+    tokens = actions.get("tokens") if isinstance(actions, dict) else actions
+    if isinstance(tokens, list) and all(isinstance(t, dict) for t in tokens):
+        if all(isinstance(t.get("id"), int) for t in tokens):
+            tokens = sorted(tokens, key=lambda t: t["id"])
+        tokens = [t.get("token") for t in tokens]
+    if not isinstance(tokens, list) or not all(isinstance(t, str) for t in tokens):
+        raise MemVLNError(
+            f"{path / MANIFEST}: actions.tokens = {tokens!r}; expected a list of token strings"
+        )
+    return tuple(tokens)
+
+
+def check_vocabulary(
+    model: Path,
+    model_tokens: Sequence[str],
+    ckpt: Path,
+    ref_tokens: Sequence[str],
+    flag: str = "--bundle",
+) -> None:
+    """Raise MemVLNError when a compared model's action tokens differ from the reference's."""
+    if tuple(model_tokens) == tuple(ref_tokens):
+        return
+    if len(model_tokens) != len(ref_tokens):
+        detail = f"{len(model_tokens)} tokens vs {len(ref_tokens)}"
+    else:
+        i = next(i for i, (a, b) in enumerate(zip(model_tokens, ref_tokens, strict=True)) if a != b)
+        detail = f"action {i} is {model_tokens[i]!r} there, {ref_tokens[i]!r} in the reference"
+    raise MemVLNError(
+        f"{flag} {model}: action vocabulary differs from the reference {ckpt}/memvln.json "
+        f"action_tokens ({detail}); expected the same ten tokens in the same order"
+    )
+
+
+def _unique(label: str, taken: set[str]) -> str:
+    out, k = label, 2
+    while out in taken:
+        out, k = f"{label}-{k}", k + 1
+    taken.add(out)
+    return out
+
+
+def _reference_entry(path: str, flag: str, dtype: str, label: str, cache: dict) -> Any:
+    """A ModelEntry for a checkpoint; policies of the same (checkpoint, dtype) share weights."""
+    from memvln_edge.checkpoint import load_checkpoint
+    from memvln_edge.evaluation.episodes_runner import ModelEntry
+
+    root = _require_dir(path, flag, "a MemVLN checkpoint directory")
+    ckpt = load_checkpoint(root)
+    key = (str(root.resolve()), dtype)
+
+    def factory():
+        from memvln_edge.reference import ReferencePolicy
+
+        policy = ReferencePolicy(ckpt, dtype=dtype, model=cache.get(key))
+        cache[key] = policy.model
+        return policy
+
+    entry = ModelEntry(
+        label,
+        "reference",
+        {"checkpoint": ckpt.digest(), "dtype": dtype},
+        factory,
+        str(root),
+        {"precision": dtype},
+    )
+    return entry, tuple(ckpt.spec.action_tokens)
+
+
+def _bundle_entry(path: str, label: str, profile: Any) -> Any:
+    import hashlib
+
+    from memvln_edge.evaluation.episodes_runner import ModelEntry
+
+    root = _require_dir(path, "--bundle", "an exported bundle directory")
+    tokens = bundle_action_tokens(root)
+    manifest = _read_manifest(root)
+    digest = hashlib.sha256((root / MANIFEST).read_bytes()).hexdigest()
+
+    def factory():
+        from memvln_edge.runtime.onnx_policy import OnnxPolicy
+        from memvln_edge.runtime.sessions import SessionConfig
+
+        session = SessionConfig(
+            providers=tuple(profile.providers),
+            intra_op_threads=profile.threads.intra_op,
+            inter_op_threads=profile.threads.inter_op,
+            graph_optimization=profile.graph_optimization,
+        )
+        return OnnxPolicy(root, session=session, io_binding=profile.io_binding or None)
+
+    info = {"precision": manifest.get("precision"), "bundle_size_bytes": directory_size(root)}
+    return ModelEntry(label, "bundle", {"manifest": digest}, factory, str(root), info), tokens
+
+
+# --------------------------------------------------------------------------------------------
+# Commands
+# --------------------------------------------------------------------------------------------
+
+
+def _settings(args: argparse.Namespace) -> Any:
+    from memvln_edge.evaluation.episodes_runner import EvalSettings
+    from memvln_edge.profiles import load_profile
+
+    settings = EvalSettings(
+        env=args.env,
+        episodes=args.episodes,
+        seed=args.seed,
+        max_steps=args.max_steps,
+        resolution=args.resolution,
+        profile=args.profile,
+        fast_action_frames=args.fast_action_frames,
+        fast_action_repeats=args.fast_action_repeats,
+    ).validate()
+    if args.bootstrap < 1:
+        raise MemVLNError(f"--bootstrap {args.bootstrap!r} is not valid; expected an integer >= 1")
+    if not args.out:
+        raise MemVLNError("--out is required; expected an output directory")
+    return settings, load_profile(args.profile)
+
+
+def _run(
+    args: argparse.Namespace, kind: str, settings: Any, models: list, reference: str | None
+) -> int:
+    from memvln_edge.evaluation.episodes_runner import RESULTS_FILE, run_models
+    from memvln_edge.evaluation.report import build_report, write_report
+
+    try:
+        run = run_models(
+            settings,
+            models,
+            args.out,
+            reference,
+            overwrite=args.overwrite,
+            progress=not args.no_progress,
+        )
+    except KeyboardInterrupt:
+        print(
+            f"interrupted: finished episodes are kept in {Path(args.out) / RESULTS_FILE}; "
+            "rerun the same command to continue",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
+    report = build_report(run, kind, args.bootstrap, args.bootstrap_seed)
+    for path in write_report(report, args.out):
+        print(f"memvln-edge {kind}: wrote {path}", file=sys.stderr)
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """One model alone: closed-loop metrics, latency, memory, fast-action timing."""
+    if args.list_envs:
+        from memvln_edge.sim import list_families
+
+        print("\n".join(list_families()))
+        return 0
+    if not (args.bundle or args.reference):
+        raise MemVLNError("eval needs a model; expected --bundle DIR or --reference CKPT")
+    settings, profile = _settings(args)
+    if args.reference:
+        entry, _ = _reference_entry(args.reference, "--reference", args.dtype, "reference", {})
+    else:
+        entry, _ = _bundle_entry(args.bundle, Path(args.bundle).resolve().name, profile)
+    return _run(args, "eval", settings, [entry], None)
+
+
+def cmd_profile(args: argparse.Namespace) -> int:
+    """The reference, then each compared model, on the same episodes, with deltas and fidelity."""
+    if not args.reference:
+        raise MemVLNError("profile needs --reference CKPT (the model the others are compared with)")
+    if not (args.bundle or args.compare_reference):
+        raise MemVLNError("profile needs a model to compare; expected --bundle DIR (repeatable)")
+    settings, profile = _settings(args)
+    cache: dict = {}
+    taken = {"reference"}
+    ref, ref_tokens = _reference_entry(
+        args.reference, "--reference", args.dtype, "reference", cache
+    )
+    models = [ref]
+    for path in args.compare_reference:
+        entry, tokens = _reference_entry(
+            path, "--compare-reference", args.dtype, _unique("reference-compare", taken), cache
+        )
+        check_vocabulary(
+            Path(path), tokens, Path(args.reference), ref_tokens, "--compare-reference"
+        )
+        models.append(entry)
+    for path in args.bundle:
+        entry, tokens = _bundle_entry(path, _unique(Path(path).resolve().name, taken), profile)
+        check_vocabulary(Path(path), tokens, Path(args.reference), ref_tokens)
+        models.append(entry)
+    return _run(args, "profile", settings, models, ref.label)
+
+
+ADDERS: tuple[Callable[[Any], None], ...] = (add_eval, add_profile)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Standalone entry point (``python -m memvln_edge.evaluation.commands``), as the CLI does."""
+    parser = argparse.ArgumentParser(prog="memvln-edge")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for adder in ADDERS:
+        adder(sub)
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except MemVLNError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,75 @@
+"""`memvln-edge info`: what a bundle will run where, before anything runs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from memvln_edge.memory import tokens_per_frame, visual_token_budget
+from memvln_edge.profiles import load_profile
+from memvln_edge.runtime.sessions import available_providers, resolve_providers
+from memvln_edge.spec import PyramidConfig
+
+
+def _bytes_of(root: Path, names: list[str]) -> int:
+    return sum((root / n).stat().st_size for n in names if (root / n).is_file())
+
+
+def bundle_info(bundle_dir: str | Path, profile_name: str = "cpu") -> dict[str, Any]:
+    """A JSON-able description: providers, graphs, precisions, token budget, memory estimate.
+
+    The memory estimate is the bundle's weights (graph files and embedding table as stored) plus
+    the fp32/fp16 KV cache of one full-pyramid sequence; activations are not included.
+    """
+    from memvln_edge.bundle import Bundle
+
+    bundle = Bundle.open(bundle_dir)
+    profile = load_profile(profile_name)
+    spec = bundle.spec
+    pyramid = spec.pyramid
+    if profile.pyramid is not None:
+        o = profile.pyramid
+        pyramid = PyramidConfig(o.counts or pyramid.counts, o.resolutions or pyramid.resolutions,
+                                o.variant or pyramid.variant, pyramid.long_term_sampling)
+    d = bundle.dims
+    visual = visual_token_budget(pyramid, d.patch_size, d.merge_size)
+    prompt_tokens = len(bundle.assembler().begin("x" * 40).head_ids) + 64  # head + tail, roughly
+    frames = sum(pyramid.counts)
+    seq_tokens = visual + prompt_tokens + 2 * frames
+    kv_bytes = 2 * d.num_layers * d.num_kv_heads * d.head_dim * seq_tokens * (2 if bundle.precision == "fp16" else 4)
+    graphs = {}
+    for name, g in bundle.manifest.graphs.items():
+        files = [g.file] + [f.file for f in g.external_data]
+        graphs[name] = {
+            "file": g.file,
+            "kind": g.kind,
+            "resolution": g.resolution,
+            "precision": g.precision,
+            "quantisation": g.quantisation.as_dict() if hasattr(g.quantisation, "as_dict") else g.quantisation,
+            "size_mb": _bytes_of(bundle.root, files) / 2**20,
+        }
+    weights = sum(v["size_mb"] for v in graphs.values()) + _bytes_of(bundle.root, [bundle.manifest.embeddings.file]) / 2**20
+    missing_tiers = sorted(set(pyramid.resolutions) - set(bundle.vision_graphs()))
+    return {
+        "bundle": str(bundle.root),
+        "precision": bundle.precision,
+        "profile": profile.name,
+        "providers": {
+            "requested": list(profile.providers),
+            "available": available_providers(),
+            "chosen": resolve_providers(tuple(profile.providers)),
+        },
+        "graphs": graphs,
+        "pyramid": pyramid.as_dict(),
+        "pyramid_runnable": not missing_tiers,
+        "missing_vision_resolutions": missing_tiers,
+        "tokens_per_frame": {str(r): tokens_per_frame(r, d.patch_size, d.merge_size) for r in pyramid.resolutions},
+        "visual_tokens": visual,
+        "sequence_tokens_estimate": seq_tokens,
+        "deadline_ms": profile.deadline_ms,
+        "memory_estimate_mb": {
+            "weights": weights,
+            "kv_cache": kv_bytes / 2**20,
+            "total": weights + kv_bytes / 2**20,
+        },
+    }
