@@ -1,0 +1,148 @@
+"""memvln-export: a MemVLN checkpoint -> a validated, self-describing ONNX bundle (docs/export.md).
+
+    memvln-export --ckpt DIR --out DIR (--fp32|--fp16|--int8|--int4) [--block-size 32]
+                  [--int4-algorithm rtn|hqq] [--keep-fp first,last,vision] [--force] [--overwrite]
+
+Exit status: 0 written; 2 bad input or a failed parity check (one line `error: ...` on stderr,
+nothing written at --out); 130/143 interrupted (nothing written at --out).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+from pathlib import Path
+
+from memvln_export.quantize import BLOCK_SIZES, INT4_ALGORITHMS, QuantConfig
+
+from memvln_edge.errors import MemVLNError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line and exit 2, like every other user error
+        raise MemVLNError(message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog="memvln-export", description="Export a MemVLN checkpoint to an onnxruntime bundle."
+    )
+    p.add_argument("--ckpt", required=True, type=Path, help="MemVLN checkpoint directory")
+    p.add_argument("--out", required=True, type=Path, help="bundle directory to create")
+    prec = p.add_mutually_exclusive_group(required=True)
+    for name in ("fp32", "fp16", "int8", "int4"):
+        prec.add_argument(f"--{name}", dest="precision", action="store_const", const=name)
+    p.add_argument(
+        "--block-size", type=int, default=32, help=f"int4 block size: one of {BLOCK_SIZES}"
+    )
+    p.add_argument(
+        "--int4-algorithm",
+        default="rtn",
+        help=f"int4 algorithm: one of {', '.join(INT4_ALGORITHMS)}",
+    )
+    p.add_argument("--keep-fp", default="", help="comma list of first,last,vision kept in fp32")
+    p.add_argument(
+        "--force", action="store_true", help="write the bundle even if a parity check fails"
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    p.add_argument("--steps", type=int, default=6, help="validation episode length (default 6)")
+    p.add_argument("--seed", type=int, default=0, help="validation seed")
+    p.add_argument(
+        "--threads", type=int, default=2, help="onnxruntime intra-op threads for validation"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    return p
+
+
+def _options(args: argparse.Namespace):
+    from memvln_export.writer import ExportOptions
+
+    keep = frozenset(k.strip() for k in args.keep_fp.split(",") if k.strip())
+    quant = QuantConfig(args.precision, args.block_size, args.int4_algorithm, keep).validate()
+    if args.block_size != 32 and args.precision != "int4":
+        raise MemVLNError(
+            f"--block-size {args.block_size} applies to --int4 only; got --{args.precision}"
+        )
+    if args.steps < 2:
+        raise MemVLNError(
+            f"--steps {args.steps}; expected at least 2 (the suffix check needs a previous step)"
+        )
+    if args.threads < 1:
+        raise MemVLNError(f"--threads {args.threads}; expected a positive integer")
+    if not args.ckpt.is_dir():
+        raise MemVLNError(
+            f"--ckpt {args.ckpt}: not a directory; expected a MemVLN checkpoint directory"
+        )
+    return ExportOptions(
+        args.ckpt,
+        args.out,
+        quant,
+        force=args.force,
+        overwrite=args.overwrite,
+        steps=args.steps,
+        seed=args.seed,
+        threads=args.threads,
+    )
+
+
+def _terminate(signum, _frame):
+    # SIGTERM unwinds like Ctrl-C so the temp dir is removed before exiting.
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        opts = _options(args)
+    except MemVLNError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    previous = signal.signal(signal.SIGTERM, _terminate) if _main_thread() else None
+    try:
+        from memvln_export.writer import export_bundle
+
+        def stage(msg: str) -> None:
+            if not args.quiet:
+                print(f"memvln-export: {msg}", file=sys.stderr, flush=True)
+
+        result = export_bundle(opts, on_stage=stage)
+    except MemVLNError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # disk full, permissions: the temp dir is already gone
+        print(
+            f"error: writing {opts.out} failed ({exc.strerror or exc}); nothing was written",
+            file=sys.stderr,
+        )
+        return 2
+    except KeyboardInterrupt as exc:
+        print(f"error: interrupted; nothing was written at {opts.out}", file=sys.stderr)
+        return 143 if "signal" in str(exc) else 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    parity = result.parity
+    print(
+        json.dumps(
+            {
+                "out": str(result.out),
+                "precision": opts.quant.precision,
+                "seconds": round(result.seconds, 2),
+                "parity_passed": parity.get("passed"),
+                "forced": parity.get("forced", False),
+            }
+        )
+    )
+    return 0
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

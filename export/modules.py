@@ -1,0 +1,497 @@
+"""Export-first torch modules for MemVLN's Qwen3-VL graphs, loaded from the checkpoint's safetensors.
+
+These re-implement the architecture of transformers' Qwen3-VL (the ground truth, see
+export/validate.py) in the shape the ONNX graphs need, without calling transformers:
+
+    VisionTower(resolution)   pixel_values [F, N, patch_dim] -> image_embeds [F, N/m^2, H_text],
+                              deepstack_embeds [F, n_ds, N/m^2, H_text]
+    DecoderStep               inputs_embeds [B, L, H] + past KV -> action_logits [B, 10],
+                              last_hidden_state [B, H], present KV
+    LMHead                    last_hidden_state [B, H] -> logits [B, vocab]
+
+Per-resolution host constants of the vision tower (bilinear position-embedding taps and weights,
+2D rotary cos/sin) are computed here in numpy/torch at construction and baked into each
+`vision_{res}.onnx` as constants: a vision graph serves exactly one square resolution, so nothing
+about them is dynamic. The decoder's M-RoPE is computed in-graph from `position_ids`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from memvln_edge.checkpoint import Checkpoint
+from memvln_edge.errors import CheckpointError
+
+VISION_PREFIX = "model.visual."
+TEXT_PREFIX = "model.language_model."
+
+
+def load_state_dict(ckpt: Checkpoint) -> dict[str, torch.Tensor]:
+    """All tensors of the checkpoint in float32 (safetensors only: never unpickles)."""
+    from safetensors.torch import load_file
+
+    state: dict[str, torch.Tensor] = {}
+    for shard in ckpt.weight_files:
+        for name, tensor in load_file(str(shard)).items():
+            state[name] = tensor.float()
+    return state
+
+
+def _take(state: dict[str, torch.Tensor], name: str) -> torch.Tensor:
+    try:
+        return state[name]
+    except KeyError:
+        raise CheckpointError(
+            f"weights: tensor {name!r} is missing; expected a Qwen3-VL checkpoint"
+        ) from None
+
+
+def _linear(state: dict[str, torch.Tensor], prefix: str, bias: bool = True) -> nn.Linear:
+    weight = _take(state, prefix + ".weight")
+    b = state.get(prefix + ".bias") if bias else None
+    if bias and b is None:
+        b = torch.zeros(weight.shape[0])
+    return _shared_linear(weight, b)
+
+
+def _shared_linear(weight: torch.Tensor, bias: torch.Tensor | None) -> nn.Linear:
+    """A Linear whose parameters share storage with the loaded tensors: exporting a large
+    checkpoint must not hold a second copy of its weights."""
+    layer = nn.Linear(1, 1, bias=bias is not None, device="meta")
+    layer.in_features, layer.out_features = weight.shape[1], weight.shape[0]
+    layer.weight = nn.Parameter(weight, requires_grad=False)
+    if bias is not None:
+        layer.bias = nn.Parameter(bias, requires_grad=False)
+    return layer
+
+
+def _layer_norm(state: dict[str, torch.Tensor], prefix: str, eps: float = 1e-6) -> nn.LayerNorm:
+    weight = _take(state, prefix + ".weight")
+    norm = nn.LayerNorm(weight.shape[0], eps=eps, device="meta")
+    norm.weight = nn.Parameter(weight, requires_grad=False)
+    norm.bias = nn.Parameter(_take(state, prefix + ".bias"), requires_grad=False)
+    return norm
+
+
+# --------------------------------------------------------------------------------------- dims
+
+
+@dataclass(frozen=True)
+class TextDims:
+    hidden_size: int
+    num_layers: int
+    num_heads: int
+    num_kv_heads: int
+    head_dim: int
+    vocab_size: int
+    rms_norm_eps: float
+    rope_theta: float
+    mrope_section: tuple[int, int, int]
+    attention_bias: bool
+
+    @staticmethod
+    def from_config(config: dict[str, Any]) -> TextDims:
+        tc = config["text_config"]
+        rope = tc.get("rope_parameters") or {
+            "rope_type": "default",
+            "rope_theta": tc.get("rope_theta", 5_000_000.0),
+            "mrope_section": (tc.get("rope_scaling") or {}).get("mrope_section", [24, 20, 20]),
+        }
+        if rope.get("rope_type", "default") != "default":
+            raise CheckpointError(
+                f"config.json: text_config.rope_parameters.rope_type = {rope.get('rope_type')!r}; "
+                "expected 'default' (the only M-RoPE variant the exporter implements)"
+            )
+        heads = tc["num_attention_heads"]
+        head_dim = tc.get("head_dim") or tc["hidden_size"] // heads
+        section = tuple(rope.get("mrope_section", [24, 20, 20]))
+        if len(section) != 3 or sum(section) != head_dim // 2:
+            raise CheckpointError(
+                f"config.json: mrope_section = {list(section)}; expected three integers summing to head_dim/2 = {head_dim // 2}"
+            )
+        return TextDims(
+            hidden_size=tc["hidden_size"],
+            num_layers=tc["num_hidden_layers"],
+            num_heads=heads,
+            num_kv_heads=tc.get("num_key_value_heads") or heads,
+            head_dim=head_dim,
+            vocab_size=tc["vocab_size"],
+            rms_norm_eps=float(tc.get("rms_norm_eps", 1e-6)),
+            rope_theta=float(rope["rope_theta"]),
+            mrope_section=section,  # type: ignore[arg-type]
+            attention_bias=bool(tc.get("attention_bias", False)),
+        )
+
+
+@dataclass(frozen=True)
+class VisionDims:
+    hidden_size: int
+    depth: int
+    num_heads: int
+    patch_size: int
+    merge_size: int
+    temporal_patch_size: int
+    in_channels: int
+    num_position_embeddings: int
+    deepstack_indexes: tuple[int, ...]
+    rope_theta: float
+    hidden_act: str
+
+    @property
+    def head_dim(self) -> int:
+        return self.hidden_size // self.num_heads
+
+    @staticmethod
+    def from_config(config: dict[str, Any]) -> VisionDims:
+        vc = config["vision_config"]
+        act = vc.get("hidden_act", "gelu_pytorch_tanh")
+        if act not in _VISION_ACTS:
+            raise CheckpointError(
+                f"config.json: vision_config.hidden_act = {act!r}; expected one of {sorted(_VISION_ACTS)}"
+            )
+        return VisionDims(
+            hidden_size=vc["hidden_size"],
+            depth=vc["depth"],
+            num_heads=vc.get("num_heads", 16),
+            patch_size=vc["patch_size"],
+            merge_size=vc["spatial_merge_size"],
+            temporal_patch_size=vc.get("temporal_patch_size", 2),
+            in_channels=vc.get("in_channels", 3),
+            num_position_embeddings=vc.get("num_position_embeddings", 2304),
+            deepstack_indexes=tuple(vc.get("deepstack_visual_indexes", [8, 16, 24])),
+            rope_theta=float((vc.get("rope_parameters") or {}).get("rope_theta", 10000.0)),
+            hidden_act=act,
+        )
+
+
+_VISION_ACTS = {
+    "gelu_pytorch_tanh": lambda: nn.GELU(approximate="tanh"),
+    "gelu": lambda: nn.GELU(),
+    "silu": lambda: nn.SiLU(),
+}
+
+
+# ------------------------------------------------------------------------------ host constants
+
+
+def merge_order_rows_cols(grid: int, merge: int) -> tuple[np.ndarray, np.ndarray]:
+    """(row, col) of every patch of a grid x grid frame in merge-block order (the HF order)."""
+    rows, cols = np.meshgrid(np.arange(grid), np.arange(grid), indexing="ij")
+    shape = (grid // merge, merge, grid // merge, merge)
+    rows = rows.reshape(shape).transpose(0, 2, 1, 3).ravel()
+    cols = cols.reshape(shape).transpose(0, 2, 1, 3).ravel()
+    return rows, cols
+
+
+def bilinear_taps(grid: int, side: int, merge: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices [N, 4] into the side x side position table and weights [N, 4] for a grid x grid
+    frame: bilinear, align_corners=True, as F.interpolate (and HF's precompute) does."""
+    rows, cols = merge_order_rows_cols(grid, merge)
+
+    def axis(coord: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        src = (
+            coord * ((side - 1) / (grid - 1))
+            if grid > 1
+            else np.zeros_like(coord, dtype=np.float64)
+        )
+        lo = np.clip(np.floor(src).astype(np.int64), 0, side - 1)
+        hi = np.clip(lo + 1, 0, side - 1)
+        frac = (src - lo).astype(np.float32)
+        return lo, hi, frac
+
+    h0, h1, dh = axis(rows)
+    w0, w1, dw = axis(cols)
+    idx = np.stack([h0 * side + w0, h0 * side + w1, h1 * side + w0, h1 * side + w1], axis=1)
+    wts = np.stack([(1 - dh) * (1 - dw), (1 - dh) * dw, dh * (1 - dw), dh * dw], axis=1)
+    return idx.astype(np.int64), wts.astype(np.float32)
+
+
+def vision_rotary(
+    grid: int, merge: int, head_dim: int, theta: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """cos, sin [N, head_dim] of the 2D axial rotary embedding (rows then cols, repeated twice)."""
+    rows, cols = merge_order_rows_cols(grid, merge)
+    spatial = head_dim // 2
+    inv_freq = 1.0 / (theta ** (torch.arange(0, spatial, 2, dtype=torch.float) / spatial))
+    pos = torch.from_numpy(np.stack([rows, cols], axis=-1))  # [N, 2]
+    freqs = (pos[..., None].float() * inv_freq).flatten(1)  # [N, head_dim / 2]
+    emb = torch.cat([freqs, freqs], dim=-1)
+    return emb.cos(), emb.sin()
+
+
+def mrope_axis_index(head_dim: int, section: tuple[int, int, int]) -> torch.Tensor:
+    """For each of the head_dim/2 rotary frequencies, which M-RoPE axis (0=t, 1=h, 2=w) drives it:
+    interleaved layout, frequency j belongs to h when j % 3 == 1 and j < 3*section[1], to w when
+    j % 3 == 2 and j < 3*section[2], else to t (Qwen3-VL's recomposition)."""
+    axis = torch.zeros(head_dim // 2, dtype=torch.long)
+    for dim, offset in ((1, 1), (2, 2)):
+        axis[offset : section[dim] * 3 : 3] = dim
+    return axis
+
+
+def rotate_half(x: torch.Tensor) -> torch.Tensor:
+    half = x.shape[-1] // 2
+    return torch.cat((-x[..., half:], x[..., :half]), dim=-1)
+
+
+# ------------------------------------------------------------------------------------- vision
+
+
+class VisionBlock(nn.Module):
+    def __init__(self, state: dict[str, torch.Tensor], prefix: str, dims: VisionDims) -> None:
+        super().__init__()
+        self.norm1 = _layer_norm(state, prefix + "norm1")
+        self.norm2 = _layer_norm(state, prefix + "norm2")
+        self.qkv = _linear(state, prefix + "attn.qkv")
+        self.proj = _linear(state, prefix + "attn.proj")
+        self.fc1 = _linear(state, prefix + "mlp.linear_fc1")
+        self.fc2 = _linear(state, prefix + "mlp.linear_fc2")
+        self.act = _VISION_ACTS[dims.hidden_act]()
+        self.heads = dims.num_heads
+        self.scale = dims.head_dim**-0.5
+
+    def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+        f, n, c = x.shape
+        qkv = self.qkv(self.norm1(x)).reshape(f, n, 3, self.heads, c // self.heads)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # [F, heads, N, hd]: per-frame attention
+        q = q * cos + rotate_half(q) * sin
+        k = k * cos + rotate_half(k) * sin
+        attn = torch.softmax(torch.matmul(q, k.transpose(-1, -2)) * self.scale, dim=-1)
+        out = torch.matmul(attn, v).transpose(1, 2).reshape(f, n, c)
+        x = x + self.proj(out)
+        return x + self.fc2(self.act(self.fc1(self.norm2(x))))
+
+
+class PatchMerger(nn.Module):
+    """LayerNorm (before or after the 2x2 shuffle), Linear, exact GELU, Linear."""
+
+    def __init__(
+        self, state: dict[str, torch.Tensor], prefix: str, unit: int, postshuffle: bool
+    ) -> None:
+        super().__init__()
+        self.norm = _layer_norm(state, prefix + "norm")
+        self.fc1 = _linear(state, prefix + "linear_fc1")
+        self.fc2 = _linear(state, prefix + "linear_fc2")
+        self.act = nn.GELU()
+        self.unit = unit
+        self.postshuffle = postshuffle
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        f, n, c = x.shape
+        if self.postshuffle:
+            x = self.norm(x.reshape(f, n // self.unit, c * self.unit))
+        else:
+            x = self.norm(x).reshape(f, n // self.unit, c * self.unit)
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class VisionTower(nn.Module):
+    """The Qwen3-VL vision tower for one square resolution; frames are independent."""
+
+    def __init__(self, state: dict[str, torch.Tensor], dims: VisionDims, resolution: int) -> None:
+        super().__init__()
+        if resolution % (dims.patch_size * dims.merge_size):
+            raise CheckpointError(
+                f"resolution {resolution} is not a multiple of patch x merge = {dims.patch_size * dims.merge_size}"
+            )
+        p = VISION_PREFIX
+        conv = _take(state, p + "patch_embed.proj.weight")
+        # Conv3d with kernel == stride over one patch is a dot product over the flattened
+        # (channel, temporal, row, col) patch: the order preprocess_frame lays out.
+        self.patch_embed = _shared_linear(
+            conv.reshape(conv.shape[0], -1), _take(state, p + "patch_embed.proj.bias")
+        )
+        self.pos_table = nn.Parameter(_take(state, p + "pos_embed.weight"), requires_grad=False)
+        grid = resolution // dims.patch_size
+        side = int(math.isqrt(dims.num_position_embeddings))
+        idx, wts = bilinear_taps(grid, side, dims.merge_size)
+        self.register_buffer("pos_idx", torch.from_numpy(idx))
+        self.register_buffer("pos_wts", torch.from_numpy(wts))
+        cos, sin = vision_rotary(grid, dims.merge_size, dims.head_dim, dims.rope_theta)
+        self.register_buffer("cos", cos[None])  # [1, N, hd] broadcasts over heads
+        self.register_buffer("sin", sin[None])
+        self.blocks = nn.ModuleList(
+            VisionBlock(state, f"{p}blocks.{i}.", dims) for i in range(dims.depth)
+        )
+        unit = dims.merge_size**2
+        self.merger = PatchMerger(state, p + "merger.", unit, postshuffle=False)
+        self.deepstack = nn.ModuleList(
+            PatchMerger(state, f"{p}deepstack_merger_list.{j}.", unit, postshuffle=True)
+            for j in range(len(dims.deepstack_indexes))
+        )
+        self.deepstack_at = {layer: j for j, layer in enumerate(dims.deepstack_indexes)}
+        self.num_patches = grid * grid
+        self.patch_dim = conv[0].numel()
+
+    def forward(self, pixel_values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self.patch_embed(pixel_values)
+        pos = (self.pos_table[self.pos_idx] * self.pos_wts[:, :, None]).sum(1)
+        x = x + pos
+        feats: list[torch.Tensor] = [x] * len(self.deepstack)
+        for i, block in enumerate(self.blocks):
+            x = block(x, self.cos, self.sin)
+            if i in self.deepstack_at:
+                j = self.deepstack_at[i]
+                feats[j] = self.deepstack[j](x)
+        return self.merger(x), torch.stack(feats, dim=1)
+
+
+# ------------------------------------------------------------------------------------ decoder
+
+
+class RMSNorm(nn.Module):
+    def __init__(self, weight: torch.Tensor, eps: float) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(weight, requires_grad=False)
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        variance = x.pow(2).mean(-1, keepdim=True)
+        return self.weight * (x * torch.rsqrt(variance + self.eps))
+
+
+class DecoderLayer(nn.Module):
+    def __init__(self, state: dict[str, torch.Tensor], prefix: str, dims: TextDims) -> None:
+        super().__init__()
+        eps, bias = dims.rms_norm_eps, dims.attention_bias
+        self.input_norm = RMSNorm(_take(state, prefix + "input_layernorm.weight"), eps)
+        self.post_norm = RMSNorm(_take(state, prefix + "post_attention_layernorm.weight"), eps)
+        a = prefix + "self_attn."
+        self.q_proj = _linear(state, a + "q_proj", bias)
+        self.k_proj = _linear(state, a + "k_proj", bias)
+        self.v_proj = _linear(state, a + "v_proj", bias)
+        self.o_proj = _linear(state, a + "o_proj", bias)
+        self.q_norm = RMSNorm(_take(state, a + "q_norm.weight"), eps)
+        self.k_norm = RMSNorm(_take(state, a + "k_norm.weight"), eps)
+        m = prefix + "mlp."
+        self.gate_proj = _linear(state, m + "gate_proj", False)
+        self.up_proj = _linear(state, m + "up_proj", False)
+        self.down_proj = _linear(state, m + "down_proj", False)
+        self.heads, self.kv_heads, self.head_dim = dims.num_heads, dims.num_kv_heads, dims.head_dim
+        self.scale = dims.head_dim**-0.5
+
+    def forward(self, h, cos, sin, bias, past_k, past_v):
+        b, n, _ = h.shape
+        x = self.input_norm(h)
+        q = self.q_norm(self.q_proj(x).reshape(b, n, self.heads, self.head_dim)).transpose(1, 2)
+        k = self.k_norm(self.k_proj(x).reshape(b, n, self.kv_heads, self.head_dim)).transpose(1, 2)
+        v = self.v_proj(x).reshape(b, n, self.kv_heads, self.head_dim).transpose(1, 2)
+        q = q * cos + rotate_half(q) * sin
+        k = k * cos + rotate_half(k) * sin
+        k = torch.cat([past_k, k], dim=2)
+        v = torch.cat([past_v, v], dim=2)
+        rep = self.heads // self.kv_heads
+        t = k.shape[2]
+        kr = (
+            k[:, :, None]
+            .expand(b, self.kv_heads, rep, t, self.head_dim)
+            .reshape(b, self.heads, t, self.head_dim)
+        )
+        vr = (
+            v[:, :, None]
+            .expand(b, self.kv_heads, rep, t, self.head_dim)
+            .reshape(b, self.heads, t, self.head_dim)
+        )
+        scores = torch.matmul(q, kr.transpose(-1, -2)) * self.scale + bias
+        out = torch.matmul(torch.softmax(scores, dim=-1), vr).transpose(1, 2).reshape(b, n, -1)
+        h = h + self.o_proj(out)
+        x = self.post_norm(h)
+        h = h + self.down_proj(nn.functional.silu(self.gate_proj(x)) * self.up_proj(x))
+        return h, k, v
+
+
+class DecoderStep(nn.Module):
+    """One decoder call over L new tokens after P cached ones; see the module docstring."""
+
+    def __init__(
+        self,
+        state: dict[str, torch.Tensor],
+        dims: TextDims,
+        action_token_ids: tuple[int, ...],
+        num_deepstack: int,
+    ) -> None:
+        super().__init__()
+        p = TEXT_PREFIX
+        self.layers = nn.ModuleList(
+            DecoderLayer(state, f"{p}layers.{i}.", dims) for i in range(dims.num_layers)
+        )
+        self.norm = RMSNorm(_take(state, p + "norm.weight"), dims.rms_norm_eps)
+        head = lm_head_weight(state)
+        # The pruned head: only the ten action-token rows of lm_head, in table order 0..9.
+        self.action_head = _shared_linear(head[list(action_token_ids)].contiguous(), None)
+        inv_freq = 1.0 / (
+            dims.rope_theta
+            ** (torch.arange(0, dims.head_dim, 2, dtype=torch.float) / dims.head_dim)
+        )
+        self.register_buffer("inv_freq", inv_freq)
+        self.register_buffer("mrope_axis", mrope_axis_index(dims.head_dim, dims.mrope_section))
+        self.num_deepstack = min(num_deepstack, dims.num_layers)
+        self.hidden = dims.hidden_size
+
+    def rotary(self, position_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        pos = position_ids.float()[self.mrope_axis]  # [hd/2, B, L]: each frequency's axis
+        freqs = pos.permute(1, 2, 0) * self.inv_freq
+        emb = torch.cat([freqs, freqs], dim=-1)[:, None]  # [B, 1, L, hd]
+        return emb.cos(), emb.sin()
+
+    def forward(
+        self, inputs_embeds, position_ids, attention_mask, visual_mask, deepstack_embeds, *past
+    ):
+        b, n, _ = inputs_embeds.shape
+        p = past[0].shape[2]
+        t = attention_mask.shape[1]
+        q_pos = torch.arange(n, device=inputs_embeds.device) + p
+        k_pos = torch.arange(t, device=inputs_embeds.device)
+        allowed = (k_pos[None, :] <= q_pos[:, None])[None, None] & attention_mask[
+            :, None, None, :
+        ].bool()
+        bias = torch.where(allowed, 0.0, torch.finfo(torch.float32).min)
+        cos, sin = self.rotary(position_ids)
+        # DeepStack: visual token r of the flattened (B, L) order takes row r of each feature map;
+        # every other position gathers the appended zero row (works for V = 0 too).
+        flat = visual_mask.reshape(-1)
+        v_count = deepstack_embeds.shape[1]
+        rank = torch.where(flat, torch.cumsum(flat.to(torch.int64), 0) - 1, v_count)
+        zero = torch.zeros(1, self.hidden, dtype=inputs_embeds.dtype, device=inputs_embeds.device)
+        h = inputs_embeds
+        presents: list[torch.Tensor] = []
+        for i, layer in enumerate(self.layers):
+            h, k, v = layer(h, cos, sin, bias, past[2 * i], past[2 * i + 1])
+            presents += [k, v]
+            if i < self.num_deepstack:
+                table = torch.cat([deepstack_embeds[i], zero], dim=0)
+                h = h + table[rank].reshape(b, n, self.hidden)
+        last = self.norm(h[:, -1, :])
+        return (self.action_head(last), last, *presents)
+
+
+def lm_head_weight(state: dict[str, torch.Tensor]) -> torch.Tensor:
+    """lm_head.weight, or the tied text embedding when the checkpoint ties them."""
+    if "lm_head.weight" in state:
+        return state["lm_head.weight"]
+    return _take(state, TEXT_PREFIX + "embed_tokens.weight")
+
+
+class LMHead(nn.Module):
+    def __init__(self, state: dict[str, torch.Tensor]) -> None:
+        super().__init__()
+        self.proj = _shared_linear(lm_head_weight(state), None)
+
+    def forward(self, last_hidden_state: torch.Tensor) -> torch.Tensor:
+        # Through a rank-3 activation so the export is a MatMul (which the int8/int4 passes
+        # quantise), not a Gemm.
+        return self.proj(last_hidden_state[:, None])[:, 0]
+
+
+def embed_tokens(state: dict[str, torch.Tensor]) -> np.ndarray:
+    return _take(state, TEXT_PREFIX + "embed_tokens.weight").numpy()
+
+
+def checkpoint_dims(ckpt: Checkpoint) -> tuple[TextDims, VisionDims]:
+    return TextDims.from_config(ckpt.config), VisionDims.from_config(ckpt.config)

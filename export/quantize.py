@@ -1,0 +1,260 @@
+"""Precision passes over the traced fp32 graphs: fp32 (copy), fp16, int8, int4.
+
+    fp32  the traced graph as is
+    fp16  onnxruntime.transformers.float16 (weights and most ops in fp16; norms, softmax, rotary
+          angles, masks and the DeepStack gather stay fp32; graph I/O stays float32)
+    int8  onnxruntime.quantization.quantize_dynamic: per-channel QInt8 weights of every MatMul
+          with a constant weight, activations quantised per call (MatMulConstBOnly, so the
+          attention score/value products stay fp32)
+    int4  onnxruntime's MatMulNBitsQuantizer: 4-bit symmetric block-wise weights (block 16..256,
+          default 32); algorithm "rtn" (round to nearest, onnxruntime's DEFAULT quantiser) or
+          "hqq" (half-quadratic, needs torch: export-time only)
+
+Layers kept in fp32 (`keep_fp`): "first" / "last" = the first / last decoder layer, "vision" =
+every vision graph. The pruned 10-row action head is always kept in fp32: it is tiny and it is
+the decision.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import onnx
+from memvln_export.trace import TracedGraph
+
+from memvln_edge.bundle import Quantisation
+from memvln_edge.errors import MemVLNError
+
+KEEP_FP_CHOICES = ("first", "last", "vision")
+INT4_ALGORITHMS = ("rtn", "hqq")
+BLOCK_SIZES = (16, 32, 64, 128, 256)
+ALWAYS_FP_PREFIXES = ("/action_head/",)
+# Ops whose fp16 rounding costs parity (reductions, exponentials, trigonometry, index math).
+FP16_KEEP_OPS = (
+    "Softmax",
+    "ReduceMean",
+    "ReduceSum",
+    "Pow",
+    "Sqrt",
+    "Reciprocal",
+    "Cos",
+    "Sin",
+    "LayerNormalization",
+    "CumSum",
+    "Range",
+    "Erf",
+)
+
+
+@dataclass(frozen=True)
+class QuantConfig:
+    """What precision pass to apply; validate() raises MemVLNError naming the bad value."""
+
+    precision: str = "fp32"
+    block_size: int = 32
+    algorithm: str = "rtn"
+    keep_fp: frozenset[str] = field(default_factory=frozenset)
+
+    def validate(self) -> QuantConfig:
+        if self.precision not in QUANTISERS:
+            raise MemVLNError(
+                f"precision {self.precision!r} is unknown; expected one of {', '.join(QUANTISERS)}"
+            )
+        if self.block_size not in BLOCK_SIZES:
+            raise MemVLNError(
+                f"--block-size {self.block_size}; expected a power of two 16..256 ({', '.join(map(str, BLOCK_SIZES))})"
+            )
+        if self.algorithm not in INT4_ALGORITHMS:
+            raise MemVLNError(
+                f"--int4-algorithm {self.algorithm!r}; expected one of {', '.join(INT4_ALGORITHMS)}"
+            )
+        bad = sorted(self.keep_fp - set(KEEP_FP_CHOICES))
+        if bad:
+            raise MemVLNError(
+                f"--keep-fp {','.join(bad)}; expected a comma list of {', '.join(KEEP_FP_CHOICES)}"
+            )
+        return self
+
+
+def weight_matmuls(model: onnx.ModelProto) -> list[str]:
+    """Names of MatMul nodes whose second input is a constant weight (what quantisers touch)."""
+    inits = {i.name for i in model.graph.initializer}
+    return [n.name for n in model.graph.node if n.op_type == "MatMul" and n.input[1] in inits]
+
+
+def kept_prefixes(graph: TracedGraph, keep_fp: frozenset[str], num_layers: int) -> tuple[str, ...]:
+    if graph.kind == "vision":
+        return ("/",) if "vision" in keep_fp else ()
+    if graph.kind != "decoder":
+        return ()
+    prefixes = list(ALWAYS_FP_PREFIXES)
+    if "first" in keep_fp:
+        prefixes.append("/layers.0/")
+    if "last" in keep_fp:
+        prefixes.append(f"/layers.{num_layers - 1}/")
+    return tuple(prefixes)
+
+
+def split_nodes(model: onnx.ModelProto, prefixes: tuple[str, ...]) -> tuple[list[str], list[str]]:
+    """(quantised, kept) among the weight MatMuls."""
+    names = weight_matmuls(model)
+    kept = [n for n in names if n.startswith(prefixes)]
+    return [n for n in names if n not in kept], kept
+
+
+def quantize_graph(
+    src: Path, dst: Path, graph: TracedGraph, config: QuantConfig, num_layers: int
+) -> tuple[str, Quantisation]:
+    """Write `dst` from the fp32 `src`; return (graph precision, what was done)."""
+    with _quiet_onnxruntime():
+        return _quantize_graph(src, dst, graph, config, num_layers)
+
+
+@contextlib.contextmanager
+def _quiet_onnxruntime():
+    """onnxruntime's quantisers log one INFO line per node; keep stderr for our progress lines."""
+    root_level = logging.getLogger().level
+    import onnxruntime.quantization.matmul_nbits_quantizer  # noqa: F401  (its import calls basicConfig(INFO))
+
+    logging.getLogger().setLevel(root_level)
+    loggers = [
+        logging.getLogger(n)
+        for n in ("onnxruntime.quantization.matmul_nbits_quantizer", "onnxruntime", "")
+    ]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        for lg, level in zip(loggers, levels, strict=True):
+            lg.setLevel(level)
+
+
+def _quantize_graph(
+    src: Path, dst: Path, graph: TracedGraph, config: QuantConfig, num_layers: int
+) -> tuple[str, Quantisation]:
+    prefixes = kept_prefixes(graph, config.keep_fp, num_layers)
+    if config.precision == "fp32" or prefixes == ("/",):
+        _copy_graph(src, dst, graph.external_data)
+        kept = ("all",) if prefixes == ("/",) else ()
+        return "fp32", Quantisation(kept_fp=kept)
+    return config.precision, QUANTISERS[config.precision](src, dst, graph, config, prefixes)
+
+
+def _copy_graph(src: Path, dst: Path, external: bool) -> None:
+    if not external:
+        shutil.copyfile(src, dst)
+        return
+    model = onnx.load(str(src))
+    _save(model, dst, external)
+
+
+def _save(model: onnx.ModelProto, dst: Path, external: bool) -> None:
+    if external:
+        onnx.save(
+            model,
+            str(dst),
+            save_as_external_data=True,
+            all_tensors_to_one_file=True,
+            location=dst.name + ".data",
+            size_threshold=1024,
+        )
+    else:
+        onnx.save(model, str(dst))
+
+
+def _fp16(
+    src: Path, dst: Path, graph: TracedGraph, config: QuantConfig, prefixes: tuple[str, ...]
+) -> Quantisation:
+    from onnxruntime.transformers.float16 import DEFAULT_OP_BLOCK_LIST, convert_float_to_float16
+
+    model = onnx.load(str(src))
+    quantised, kept = split_nodes(model, prefixes)
+    # Nodes directly under the graph root (no module scope) build masks, M-RoPE angles and the
+    # DeepStack gather: positions up to thousands do not survive fp16, so they stay fp32.
+    root = [n.name for n in model.graph.node if n.name.count("/") == 1]
+    block = kept + [n.name for n in model.graph.node if n.name.startswith(prefixes)] + root
+    model = convert_float_to_float16(
+        model,
+        keep_io_types=True,
+        op_block_list=list(DEFAULT_OP_BLOCK_LIST) + list(FP16_KEEP_OPS),
+        node_block_list=sorted(set(block)),
+    )
+    _save(model, dst, graph.external_data)
+    return Quantisation(
+        method="fp16",
+        weight_type="float16",
+        quantised_nodes=tuple(quantised),
+        kept_fp=tuple(kept),
+        options={"keep_io_types": True, "op_block_list": list(FP16_KEEP_OPS)},
+    )
+
+
+def _int8(
+    src: Path, dst: Path, graph: TracedGraph, config: QuantConfig, prefixes: tuple[str, ...]
+) -> Quantisation:
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    model = onnx.load(str(src), load_external_data=False)
+    quantised, kept = split_nodes(model, prefixes)
+    del model
+    options = {"MatMulConstBOnly": True}
+    quantize_dynamic(
+        str(src),
+        str(dst),
+        op_types_to_quantize=["MatMul"],
+        per_channel=True,
+        reduce_range=False,
+        weight_type=QuantType.QInt8,
+        nodes_to_exclude=kept,
+        use_external_data_format=graph.external_data,
+        extra_options=options,
+    )
+    return Quantisation(
+        method="dynamic_int8",
+        weight_type="int8",
+        per_channel=True,
+        quantised_nodes=tuple(quantised),
+        kept_fp=tuple(kept),
+        options=options,
+    )
+
+
+def _int4(
+    src: Path, dst: Path, graph: TracedGraph, config: QuantConfig, prefixes: tuple[str, ...]
+) -> Quantisation:
+    from onnxruntime.quantization import matmul_nbits_quantizer as nbits
+
+    model = onnx.load(str(src))
+    quantised, kept = split_nodes(model, prefixes)
+    if config.algorithm == "hqq":
+        algo = nbits.HQQWeightOnlyQuantConfig(
+            block_size=config.block_size, bits=4, op_types_to_quantize=("MatMul",)
+        )
+    else:
+        algo = nbits.DefaultWeightOnlyQuantConfig(
+            block_size=config.block_size,
+            is_symmetric=True,
+            bits=4,
+            op_types_to_quantize=("MatMul",),
+        )
+    quantizer = nbits.MatMulNBitsQuantizer(model, nodes_to_exclude=kept, algo_config=algo)
+    quantizer.process()
+    _save(quantizer.model.model, dst, graph.external_data)
+    return Quantisation(
+        method="matmul_nbits",
+        weight_type="int4",
+        block_size=config.block_size,
+        algorithm=config.algorithm,
+        quantised_nodes=tuple(quantised),
+        kept_fp=tuple(kept),
+        options={"symmetric": config.algorithm == "rtn", "accuracy_level": 0},
+    )
+
+
+QUANTISERS = {"fp32": None, "fp16": _fp16, "int8": _int8, "int4": _int4}

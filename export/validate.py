@@ -1,0 +1,482 @@
+"""Export-time validation: onnxruntime CPU sessions against the transformers reference.
+
+Like optimum's `_run_validation`: open a session per graph, check output names and dynamic axes,
+then values. The values come from a short episode (random frames, a random instruction) run
+through the shared SequenceAssembler and preprocessing, so every pyramid tier is exercised:
+
+    reference  transformers' Qwen3VLForConditionalGeneration (fp32, CPU) = ground truth
+    vision     each vision_{res}.onnx on all frames of that tier, vs get_image_features
+    prefill    decoder.onnx on the whole sequence (P = 0), fed by the ONNX vision outputs
+    suffix     decoder.onnx on the tokens after the prefix unchanged since the previous step,
+               with the previous step's present KV truncated to that prefix
+    one_token  decoder.onnx on one appended token (L = 1) after the full sequence, vs a full
+               transformers recompute of the sequence plus that token; lm_head.onnx on its
+               last_hidden_state vs the reference logits
+
+Metrics over all steps of a check: max_abs = max |x - ref|; max_rel = max_abs / max |ref|
+(relative to the largest reference magnitude, so near-zero entries do not blow it up); SQNR dB =
+10 log10(sum ref^2 / sum (ref - x)^2). Thresholds per precision are in THRESHOLDS with why.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from memvln_export.trace import TracedGraph
+
+from memvln_edge import bundle as B
+from memvln_edge.checkpoint import Checkpoint
+
+INSTRUCTION_WORDS = (
+    "walk",
+    "past",
+    "the",
+    "red",
+    "chair",
+    "turn",
+    "left",
+    "stop",
+    "at",
+    "door",
+    "blue",
+    "table",
+    "go",
+    "down",
+    "hallway",
+    "into",
+    "kitchen",
+    "wait",
+)
+
+
+@dataclass(frozen=True)
+class Threshold:
+    metric: str  # max_rel | sqnr_db | rate
+    op: str  # <= | >= | report
+    value: float
+    why: str
+
+    def passes(self, measured: float) -> bool:
+        if self.op == "report":  # measured and recorded, not a gate
+            return True
+        if math.isnan(measured):
+            return False
+        return measured <= self.value if self.op == "<=" else measured >= self.value
+
+
+_FP32 = Threshold(
+    "max_rel", "<=", 1e-4, "same math in fp32; only summation order differs (measured ~1e-6)"
+)
+THRESHOLDS: dict[str, dict[str, Threshold]] = {
+    "fp32": {
+        "values": _FP32,
+        "agreement": Threshold("rate", ">=", 1.0, "fp32 must pick the reference's action"),
+    },
+    "fp16": {
+        "values": Threshold(
+            "sqnr_db", ">=", 30.0, "fp16 weights/activations with fp32 norms: ~11 bits"
+        ),
+        "agreement": Threshold("rate", ">=", 0.75, "near-tied random-model logits may flip"),
+    },
+    "int8": {
+        "values": Threshold("sqnr_db", ">=", 20.0, "torchao's int8 bar (compute_error > 20 dB)"),
+        "agreement": Threshold("rate", ">=", 0.5, "near-tied random-model logits may flip"),
+    },
+    "int4": {
+        "values": Threshold("sqnr_db", ">=", 10.0, "4-bit weights: reported, loose bar"),
+        "agreement": Threshold(
+            "rate",
+            "report",
+            0.0,
+            "reported only: on a random checkpoint the ten logits are "
+            "near-tied and steps are correlated, so 4-bit flips are not a parity signal",
+        ),
+    },
+}
+
+
+class ErrorStat:
+    """Accumulates max_abs, max |ref| and the SQNR sums over several arrays."""
+
+    def __init__(self) -> None:
+        self.max_abs = 0.0
+        self.max_ref = 0.0
+        self.sig = 0.0
+        self.noise = 0.0
+        self.count = 0
+
+    def add(self, ref: np.ndarray, x: np.ndarray) -> None:
+        ref64, x64 = np.asarray(ref, np.float64), np.asarray(x, np.float64)
+        if ref64.shape != x64.shape:
+            raise ValueError(f"shape {x64.shape} != reference {ref64.shape}")
+        if ref64.size == 0:
+            return
+        err = np.abs(ref64 - x64)
+        self.max_abs = max(self.max_abs, float(np.nan_to_num(err, nan=np.inf).max()))
+        self.max_ref = max(self.max_ref, float(np.abs(ref64).max()))
+        self.sig += float((ref64**2).sum())
+        self.noise += float(np.nan_to_num((ref64 - x64) ** 2, nan=np.inf).sum())
+        self.count += 1
+
+    def as_dict(self) -> dict[str, float]:
+        rel = (
+            self.max_abs / self.max_ref
+            if self.max_ref > 0
+            else (0.0 if self.max_abs == 0 else math.inf)
+        )
+        if self.noise == 0:
+            sqnr = math.inf
+        elif math.isinf(self.noise):
+            sqnr = -math.inf
+        else:
+            sqnr = 10 * math.log10(self.sig / self.noise) if self.sig > 0 else -math.inf
+        return {"max_abs": self.max_abs, "max_rel": rel, "sqnr_db": sqnr, "arrays": self.count}
+
+
+@dataclass
+class ParityReport:
+    precision: str
+    steps: int
+    seed: int
+    instruction: str
+    metrics: dict[str, dict[str, float]] = field(default_factory=dict)
+    checks: list[dict[str, Any]] = field(default_factory=list)
+    agreement: dict[str, Any] = field(default_factory=dict)
+    cases: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def passed(self) -> bool:
+        return all(c["passed"] for c in self.checks)
+
+    def first_failure(self) -> str | None:
+        for c in self.checks:
+            if not c["passed"]:
+                return (
+                    f"parity check {c['name']} failed: {c['metric']} = {_fmt(c['value'])}, expected "
+                    f"{c['op']} {_fmt(c['threshold'])} for {self.precision}"
+                )
+        return None
+
+    def add_check(self, name: str, threshold: Threshold, value: float, detail: str = "") -> None:
+        self.checks.append(
+            {
+                "name": name,
+                "metric": threshold.metric,
+                "op": threshold.op,
+                "threshold": threshold.value,
+                "value": _json_float(value),
+                "passed": threshold.passes(value),
+                "why": detail or threshold.why,
+            }
+        )
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "reference": "transformers Qwen3VLForConditionalGeneration, fp32, CPU, same SequenceAssembler",
+            "provider": "CPUExecutionProvider",
+            "precision": self.precision,
+            "steps": self.steps,
+            "seed": self.seed,
+            "instruction": self.instruction,
+            "definitions": {
+                "max_abs": "max over elements and steps of |onnx - reference|",
+                "max_rel": "max_abs / max |reference| over the same elements and steps",
+                "sqnr_db": "10*log10(sum reference^2 / sum (reference - onnx)^2) over all steps",
+                "rate": "fraction of steps whose argmax action equals the reference's",
+            },
+            "cases": dict(self.cases),
+            "metrics": {
+                k: {m: _json_float(v) for m, v in d.items()} for k, d in self.metrics.items()
+            },
+            "agreement": self.agreement,
+            "checks": self.checks,
+            "passed": self.passed,
+        }
+
+
+def _json_float(v: float) -> float | str:
+    return v if math.isfinite(v) else ("inf" if v > 0 else "-inf" if v < 0 else "nan")
+
+
+def _fmt(v: Any) -> str:
+    return f"{v:.3g}" if isinstance(v, float) else str(v)
+
+
+# ---------------------------------------------------------------------------- structure
+
+
+def open_session(path: Path, threads: int = 2):
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.log_severity_level = 3
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+def check_structure(session, graph: TracedGraph) -> str | None:
+    """None, or why the session's I/O names or dynamic axes differ from the contract."""
+    for label, have, want in (
+        ("inputs", session.get_inputs(), graph.inputs),
+        ("outputs", session.get_outputs(), graph.outputs),
+    ):
+        names = [v.name for v in have]
+        if names != [t.name for t in want]:
+            return f"{graph.file} {label} {names[:4]} differ from the contract {[t.name for t in want][:4]}"
+        for v, spec in zip(have, want, strict=True):
+            if len(v.shape) != len(spec.shape):
+                return f"{graph.file} {v.name} has rank {len(v.shape)}; expected {len(spec.shape)}"
+            for axis, (got, dim) in enumerate(zip(v.shape, spec.shape, strict=True)):
+                if isinstance(dim, str) and not isinstance(got, str):
+                    return f"{graph.file} {v.name} axis {axis} is static {got}; expected dynamic {dim!r}"
+                if isinstance(dim, int) and got != dim:
+                    return f"{graph.file} {v.name} axis {axis} is {got}; expected {dim}"
+    return None
+
+
+# ---------------------------------------------------------------------------- values
+
+
+class _Episode:
+    """Reference and ONNX side by side over the same frames."""
+
+    def __init__(
+        self, ckpt: Checkpoint, model, sessions: dict[str, Any], embed: np.ndarray, seed: int
+    ) -> None:
+        import torch
+
+        from memvln_edge.reference import ReferencePolicy
+
+        self.torch = torch
+        self.ckpt = ckpt
+        self.model = model
+        self.sessions = sessions
+        self.embed = embed
+        self.policy = ReferencePolicy(ckpt, dtype="fp32", device="cpu", model=model)
+        self.rng = np.random.default_rng(seed)
+        self.action_ids = list(ckpt.action_token_ids)
+        self.num_layers = ckpt.text_config["num_hidden_layers"]
+
+    def frame(self) -> np.ndarray:
+        h, w = (int(x) for x in self.rng.integers(48, 160, size=2))
+        return self.rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
+
+    def reference(
+        self, inputs: dict, vision, input_ids, position_ids
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(final-norm hidden of the last position [H], full logits [vocab]) from transformers."""
+        with self.torch.inference_mode():
+            out = self.model.model(
+                input_ids=input_ids,
+                position_ids=position_ids,
+                image_grid_thw=inputs["image_grid_thw"],
+                mm_encoder_outputs={"image": vision},
+            )
+            last = out.last_hidden_state[0, -1]
+            logits = self.model.lm_head(last)
+        return last.numpy(), logits.numpy()
+
+    def vision(self, seq, inputs) -> tuple[list[np.ndarray], list[np.ndarray], dict[int, tuple]]:
+        """ONNX image/deepstack embeddings per frame (sequence order) and the per-tier batches."""
+        pv = inputs["pixel_values"].numpy()
+        offsets, off = [], 0
+        for slot in seq.frames:
+            n = slot.grid_thw[1] * slot.grid_thw[2]
+            offsets.append((off, n))
+            off += n
+        image: list[np.ndarray | None] = [None] * len(seq.frames)
+        deep: list[np.ndarray | None] = [None] * len(seq.frames)
+        batches = {}
+        for res in sorted({s.resolution for s in seq.frames}):
+            idx = [i for i, s in enumerate(seq.frames) if s.resolution == res]
+            batch = np.stack([pv[offsets[i][0] : offsets[i][0] + offsets[i][1]] for i in idx])
+            emb, ds = self.sessions[B.vision_graph_name(res)].run(None, {"pixel_values": batch})
+            for j, i in enumerate(idx):
+                image[i], deep[i] = emb[j], ds[j]
+            batches[res] = (idx, emb, ds)
+        return image, deep, batches  # type: ignore[return-value]
+
+    def decoder(self, embeds, positions, visual, deepstack, past: list[np.ndarray] | None):
+        h = self.ckpt.text_config["hidden_size"]
+        n = embeds.shape[0]
+        kv = (
+            self.ckpt.text_config.get("num_key_value_heads")
+            or self.ckpt.text_config["num_attention_heads"]
+        )
+        hd = (
+            self.ckpt.text_config.get("head_dim")
+            or h // self.ckpt.text_config["num_attention_heads"]
+        )
+        if past is None:
+            past = [np.zeros((1, kv, 0, hd), np.float32)] * (2 * self.num_layers)
+        p = past[0].shape[2]
+        feeds = {
+            "inputs_embeds": embeds[None].astype(np.float32),
+            "position_ids": positions[:, None].astype(np.int64),
+            "attention_mask": np.ones((1, p + n), np.int64),
+            "visual_mask": visual[None].astype(bool),
+            "deepstack_embeds": deepstack.astype(np.float32),
+        }
+        for i in range(self.num_layers):
+            k, v = B.past_names(i)
+            feeds[k], feeds[v] = past[2 * i], past[2 * i + 1]
+        out = self.sessions["decoder"].run(None, feeds)
+        return out[0][0], out[1][0], out[2:]
+
+
+def _check_every_vision_graph(ep: _Episode, graphs: list[TracedGraph], stat) -> None:
+    """Two more frames through every vision graph, so a tier the short episode never reached
+    (e.g. long-term frames after 12 steps) is still compared with the reference."""
+    from memvln_edge.preprocess import preprocess_frame
+
+    torch = ep.torch
+    for g in graphs:
+        if g.kind != "vision":
+            continue
+        pairs = [preprocess_frame(ep.frame(), g.resolution, ep.ckpt.vision) for _ in range(2)]
+        batch = np.stack([p for p, _ in pairs])
+        with torch.inference_mode():
+            ref = ep.model.model.get_image_features(
+                torch.from_numpy(np.concatenate([p for p, _ in pairs])),
+                torch.tensor([grid for _, grid in pairs]),
+                return_dict=True,
+            )
+        emb, ds = ep.sessions[g.name].run(None, {"pixel_values": batch})
+        stat(f"{g.name}.image_embeds").add(np.stack([t.numpy() for t in ref.pooler_output]), emb)
+        ref_ds = np.stack(
+            [np.stack([f[i].numpy() for f in ref.deepstack_features]) for i in range(2)]
+        )
+        stat(f"{g.name}.deepstack_embeds").add(ref_ds, ds)
+
+
+def validate_bundle(
+    ckpt: Checkpoint,
+    bundle_dir: Path,
+    graphs: list[TracedGraph],
+    precision: str,
+    steps: int = 6,
+    seed: int = 0,
+    model=None,
+    threads: int = 2,
+) -> ParityReport:
+    """Run every check; never raises for a failed check (the report says which failed)."""
+    from memvln_edge.reference import load_hf_model
+
+    words = random.Random(seed).choices(INSTRUCTION_WORDS, k=8)
+    report = ParityReport(precision, steps, seed, " ".join(words) + ".")
+    limits = THRESHOLDS[precision]
+    sessions = {}
+    for g in graphs:
+        sessions[g.name] = open_session(bundle_dir / g.file, threads)
+        problem = check_structure(sessions[g.name], g)
+        report.checks.append(
+            {
+                "name": f"io.{g.name}",
+                "metric": "contract",
+                "op": "==",
+                "threshold": "names+axes",
+                "value": problem or "ok",
+                "passed": problem is None,
+                "why": "I/O names and dynamic axes of the graph contract",
+            }
+        )
+    if not report.passed:
+        return report
+    model = model if model is not None else load_hf_model(ckpt, "fp32", "cpu")
+    embed = np.load(bundle_dir / B.EMBEDDINGS_FILE, allow_pickle=False)
+    ep = _Episode(ckpt, model, sessions, embed, seed)
+    stats: dict[str, ErrorStat] = {}
+
+    def stat(name: str) -> ErrorStat:
+        return stats.setdefault(name, ErrorStat())
+
+    ep.policy.reset(report.instruction)
+    prev_seq, prev_present = None, None
+    agree = []
+    for _ in range(steps):
+        inputs, seq = ep.policy.build_inputs(ep.frame())
+        torch = ep.torch
+        with torch.inference_mode():
+            vision = model.model.get_image_features(
+                inputs["pixel_values"], inputs["image_grid_thw"], return_dict=True
+            )
+        image, deep, batches = ep.vision(seq, inputs)
+        for res, (idx, emb, ds) in batches.items():
+            ref_emb = np.stack([vision.pooler_output[i].numpy() for i in idx])
+            ref_ds = np.stack(
+                [np.stack([f[i].numpy() for f in vision.deepstack_features], 0) for i in idx]
+            )
+            stat(f"vision_{res}.image_embeds").add(ref_emb, emb)
+            stat(f"vision_{res}.deepstack_embeds").add(ref_ds, ds)
+        ids = inputs["input_ids"]
+        ref_last, ref_logits = ep.reference(inputs, vision, ids, inputs["position_ids"])
+        ref_actions = ref_logits[ep.action_ids]
+
+        embeds = embed[seq.input_ids].astype(np.float32)
+        embeds[seq.visual_mask] = np.concatenate(image)
+        deepstack = np.concatenate(deep, axis=1)  # [n_ds, V, H], frames in sequence order
+        logits, last, present = ep.decoder(
+            embeds, seq.position_ids, seq.visual_mask, deepstack, None
+        )
+        stat("prefill.action_logits").add(ref_actions, logits)
+        stat("prefill.last_hidden_state").add(ref_last, last)
+        agree.append(int(np.argmax(logits)) == int(np.argmax(ref_actions)))
+        report.cases["prefill"] = report.cases.get("prefill", 0) + 1
+
+        cp = seq.common_prefix(prev_seq)
+        if prev_present is not None and 0 < cp < len(seq):
+            v0 = int(seq.visual_mask[:cp].sum())
+            past = [t[:, :, :cp] for t in prev_present]
+            s_logits, s_last, _ = ep.decoder(
+                embeds[cp:], seq.position_ids[:, cp:], seq.visual_mask[cp:], deepstack[:, v0:], past
+            )
+            stat("suffix.action_logits").add(ref_actions, s_logits)
+            stat("suffix.last_hidden_state").add(ref_last, s_last)
+            report.cases["suffix"] = report.cases.get("suffix", 0) + 1
+            report.cases["suffix_tokens_reused"] = report.cases.get("suffix_tokens_reused", 0) + cp
+
+        tok = ep.action_ids[int(np.argmax(ref_actions))]
+        pos = np.full((3, 1), seq.next_position, np.int64)
+        ids1 = torch.cat([ids, torch.tensor([[tok]])], dim=1)
+        pos1 = torch.cat([inputs["position_ids"], torch.from_numpy(pos)[:, None]], dim=2)
+        ref1_last, ref1_logits = ep.reference(inputs, vision, ids1, pos1)
+        o_logits, o_last, _ = ep.decoder(
+            embed[[tok]].astype(np.float32), pos, np.zeros(1, bool), deepstack[:, :0], present
+        )
+        stat("one_token.action_logits").add(ref1_logits[ep.action_ids], o_logits)
+        stat("one_token.last_hidden_state").add(ref1_last, o_last)
+        head = sessions["lm_head"].run(
+            None, {"last_hidden_state": o_last[None].astype(np.float32)}
+        )[0][0]
+        stat("lm_head.logits").add(ref1_logits, head)
+        report.cases["one_token"] = report.cases.get("one_token", 0) + 1
+        prev_seq, prev_present = seq, present
+
+    _check_every_vision_graph(ep, graphs, stat)
+    report.metrics = {k: s.as_dict() for k, s in sorted(stats.items())}
+    values = limits["values"]
+    for name, s in report.metrics.items():
+        report.add_check(name, values, s[values.metric])
+    for case in ("prefill", "suffix", "one_token"):
+        if not report.cases.get(case):
+            report.checks.append(
+                {
+                    "name": f"cases.{case}",
+                    "metric": "count",
+                    "op": ">=",
+                    "threshold": 1,
+                    "value": 0,
+                    "passed": False,
+                    "why": "the episode must exercise every decoder case",
+                }
+            )
+    rate = sum(agree) / len(agree) if agree else 0.0
+    report.agreement = {"rate": rate, "steps": len(agree), "agreed": int(sum(agree))}
+    report.add_check("actions.agreement", limits["agreement"], rate)
+    return report

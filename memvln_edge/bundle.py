@@ -1,0 +1,719 @@
+"""The bundle contract: what `memvln-export` writes and what the runtime trusts (docs/bundle.md).
+
+A bundle is a directory with `manifest.json`, the ONNX graphs (`vision_{res}.onnx`, `decoder.onnx`,
+`lm_head.onnx`, each optionally with external-data files), the text-embedding table
+(`embed_tokens.npy`) and the tokenizer files. This module defines the manifest as dataclasses,
+the graph I/O names, and the validation the runtime relies on: format and version, paths that stay
+inside the bundle, the I/O names each graph kind must have, and the sha256 of every file.
+
+It imports numpy and the standard library only (no torch, no onnx, no onnxruntime at import).
+Every violation raises BundleError with one line naming the file, the field and what was expected.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+import numpy as np
+
+from memvln_edge.checkpoint import SpecialTokens, VisionGeometry
+from memvln_edge.errors import BundleError, MemVLNError
+from memvln_edge.spec import MemVLNSpec, parse_spec
+
+FORMAT = "memvln-bundle"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+EMBEDDINGS_FILE = "embed_tokens.npy"
+DECODER_FILE = "decoder.onnx"
+LM_HEAD_FILE = "lm_head.onnx"
+PRECISIONS = ("fp32", "fp16", "int8", "int4")
+GRAPH_KINDS = ("vision", "decoder", "lm_head")
+DTYPES = ("float32", "float16", "int64", "bool")
+NUM_ACTIONS = 10
+
+VISION_INPUTS = ("pixel_values",)
+VISION_OUTPUTS = ("image_embeds", "deepstack_embeds")
+DECODER_INPUTS = (
+    "inputs_embeds",
+    "position_ids",
+    "attention_mask",
+    "visual_mask",
+    "deepstack_embeds",
+)
+DECODER_OUTPUTS = ("action_logits", "last_hidden_state")
+LM_HEAD_INPUTS = ("last_hidden_state",)
+LM_HEAD_OUTPUTS = ("logits",)
+
+
+def vision_graph_name(resolution: int) -> str:
+    return f"vision_{resolution}"
+
+
+def vision_file(resolution: int) -> str:
+    return f"vision_{resolution}.onnx"
+
+
+def past_names(layer: int) -> tuple[str, str]:
+    return f"past_key_values.{layer}.key", f"past_key_values.{layer}.value"
+
+
+def present_names(layer: int) -> tuple[str, str]:
+    return f"present.{layer}.key", f"present.{layer}.value"
+
+
+def required_io(kind: str, num_layers: int) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(input names, output names) a graph of this kind must have, in order."""
+    if kind == "vision":
+        return VISION_INPUTS, VISION_OUTPUTS
+    if kind == "lm_head":
+        return LM_HEAD_INPUTS, LM_HEAD_OUTPUTS
+    if kind == "decoder":
+        past = tuple(n for i in range(num_layers) for n in past_names(i))
+        present = tuple(n for i in range(num_layers) for n in present_names(i))
+        return DECODER_INPUTS + past, DECODER_OUTPUTS + present
+    raise BundleError(f"graph kind {kind!r} is unknown; expected one of {', '.join(GRAPH_KINDS)}")
+
+
+# ------------------------------------------------------------------------------ dataclasses
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    """One graph input or output; symbolic dims are strings (e.g. "batch", "past")."""
+
+    name: str
+    shape: tuple[int | str, ...]
+    dtype: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "shape": list(self.shape), "dtype": self.dtype}
+
+
+@dataclass(frozen=True)
+class FileRef:
+    file: str
+    sha256: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"file": self.file, "sha256": self.sha256}
+
+
+@dataclass(frozen=True)
+class Quantisation:
+    """How a graph's weights were stored. method: none | fp16 | dynamic_int8 | matmul_nbits."""
+
+    method: str = "none"
+    weight_type: str = "float32"
+    block_size: int | None = None
+    algorithm: str | None = None
+    per_channel: bool | None = None
+    quantised_nodes: tuple[str, ...] = ()
+    kept_fp: tuple[str, ...] = ()
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["quantised_nodes"] = list(self.quantised_nodes)
+        d["kept_fp"] = list(self.kept_fp)
+        return d
+
+
+@dataclass(frozen=True)
+class GraphEntry:
+    name: str
+    file: str
+    kind: str
+    resolution: int | None
+    precision: str
+    quantisation: Quantisation
+    inputs: tuple[TensorSpec, ...]
+    outputs: tuple[TensorSpec, ...]
+    sha256: str
+    external_data: tuple[FileRef, ...] = ()
+
+    def input(self, name: str) -> TensorSpec:
+        return _by_name(self.inputs, name, f"graphs.{self.name}.inputs")
+
+    def output(self, name: str) -> TensorSpec:
+        return _by_name(self.outputs, name, f"graphs.{self.name}.outputs")
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "file": self.file,
+            "kind": self.kind,
+            "resolution": self.resolution,
+            "precision": self.precision,
+            "quantisation": self.quantisation.as_dict(),
+            "inputs": [t.as_dict() for t in self.inputs],
+            "outputs": [t.as_dict() for t in self.outputs],
+            "sha256": self.sha256,
+            "external_data": [f.as_dict() for f in self.external_data],
+        }
+
+
+@dataclass(frozen=True)
+class ModelDims:
+    hidden_size: int
+    num_layers: int
+    num_heads: int
+    num_kv_heads: int
+    head_dim: int
+    vocab_size: int
+    num_deepstack: int
+    patch_size: int
+    merge_size: int
+    temporal_patch_size: int
+    in_channels: int
+    patch_dim: int
+    image_mean: tuple[float, float, float]
+    image_std: tuple[float, float, float]
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["image_mean"], d["image_std"] = list(self.image_mean), list(self.image_std)
+        return d
+
+
+@dataclass(frozen=True)
+class Embeddings:
+    file: str
+    dtype: str
+    shape: tuple[int, int]
+    sha256: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "file": self.file,
+            "dtype": self.dtype,
+            "shape": list(self.shape),
+            "sha256": self.sha256,
+        }
+
+
+@dataclass(frozen=True)
+class Manifest:
+    format_version: int
+    created_by: dict[str, str]
+    source: dict[str, str]  # {"path", "digest"}
+    precision: str
+    opset: int
+    graphs: dict[str, GraphEntry]
+    embeddings: Embeddings
+    tokenizer: tuple[FileRef, ...]
+    dims: ModelDims
+    memvln: dict[str, Any]  # the checkpoint's memvln.json content (normalised)
+    action_token_ids: tuple[int, ...]
+    actions: tuple[dict[str, Any], ...]
+    special: dict[str, int]
+    parity: dict[str, Any]
+    optimizer: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def spec(self) -> MemVLNSpec:
+        return parse_spec(self.memvln, f"{MANIFEST}: memvln")
+
+    def as_dict(self) -> dict[str, Any]:
+        spec = self.spec
+        return {
+            "format": FORMAT,
+            "format_version": self.format_version,
+            "created_by": dict(self.created_by),
+            "source": dict(self.source),
+            "precision": self.precision,
+            "opset": self.opset,
+            "graphs": {name: g.as_dict() for name, g in self.graphs.items()},
+            "embeddings": self.embeddings.as_dict(),
+            "tokenizer": [f.as_dict() for f in self.tokenizer],
+            "dims": self.dims.as_dict(),
+            "memvln": self.memvln,
+            "pyramid": spec.pyramid.as_dict(),
+            "prompt": spec.prompt,
+            "text_action_max_tokens": spec.text_action_max_tokens,
+            "actions": [dict(a) for a in self.actions],
+            "action_token_ids": list(self.action_token_ids),
+            "special": dict(self.special),
+            "optimizer": dict(self.optimizer),
+            "parity": self.parity,
+        }
+
+    def files(self) -> list[FileRef]:
+        """Every file the manifest vouches for, with its digest."""
+        refs = [FileRef(g.file, g.sha256) for g in self.graphs.values()]
+        refs += [f for g in self.graphs.values() for f in g.external_data]
+        refs.append(FileRef(self.embeddings.file, self.embeddings.sha256))
+        return refs + list(self.tokenizer)
+
+
+# ---------------------------------------------------------------------------------- parsing
+
+
+def _by_name(specs: tuple[TensorSpec, ...], name: str, where: str) -> TensorSpec:
+    for s in specs:
+        if s.name == name:
+            return s
+    raise BundleError(f"{MANIFEST}: {where} has no {name!r}; expected it in the graph I/O contract")
+
+
+class _Reader:
+    """Typed access to the manifest JSON with one-line errors naming the field."""
+
+    def __init__(self, data: Any, where: str) -> None:
+        if not isinstance(data, dict):
+            raise BundleError(
+                f"{MANIFEST}: {where or 'top level'} is not an object; expected a JSON object"
+            )
+        self.data, self.where = data, where
+
+    def _name(self, key: str) -> str:
+        return f"{self.where}.{key}" if self.where else key
+
+    def get(self, key: str, types: type | tuple[type, ...], default: Any = ...) -> Any:
+        if key not in self.data:
+            if default is not ...:
+                return default
+            raise BundleError(
+                f"{MANIFEST}: {self._name(key)} is missing; expected it (docs/bundle.md)"
+            )
+        value = self.data[key]
+        bad_bool = isinstance(value, bool) and bool not in (
+            types if isinstance(types, tuple) else (types,)
+        )
+        if not isinstance(value, types) or bad_bool:
+            raise BundleError(
+                f"{MANIFEST}: {self._name(key)} = {value!r:.80}; expected {_type_names(types)}"
+            )
+        return value
+
+    def sub(self, key: str) -> _Reader:
+        return _Reader(self.get(key, dict), self._name(key))
+
+
+def _type_names(types: type | tuple[type, ...]) -> str:
+    ts = types if isinstance(types, tuple) else (types,)
+    return " or ".join(
+        {
+            dict: "an object",
+            list: "a list",
+            str: "a string",
+            int: "an integer",
+            float: "a number",
+            bool: "a boolean",
+            type(None): "null",
+        }.get(t, t.__name__)
+        for t in ts
+    )
+
+
+def _rel_path(value: str, where: str) -> str:
+    """A bundle-relative POSIX path that cannot leave the bundle."""
+    p = PurePosixPath(value)
+    if (
+        not value
+        or p.is_absolute()
+        or "\\" in value
+        or any(part in ("..", "") for part in p.parts)
+        or ":" in value
+    ):
+        raise BundleError(
+            f"{MANIFEST}: {where} = {value!r}; expected a relative path inside the bundle"
+        )
+    return value
+
+
+def _sha(value: str, where: str) -> str:
+    if len(value) != 64 or any(c not in "0123456789abcdef" for c in value):
+        raise BundleError(f"{MANIFEST}: {where} = {value!r:.80}; expected a sha256 hex digest")
+    return value
+
+
+def _file_ref(r: _Reader) -> FileRef:
+    return FileRef(
+        _rel_path(r.get("file", str), r._name("file")),
+        _sha(r.get("sha256", str), r._name("sha256")),
+    )
+
+
+def _tensor(r: _Reader) -> TensorSpec:
+    shape = r.get("shape", list)
+    for d in shape:
+        if not (isinstance(d, str) and d) and not (
+            isinstance(d, int) and not isinstance(d, bool) and d >= 0
+        ):
+            raise BundleError(
+                f"{MANIFEST}: {r._name('shape')} = {shape!r}; expected non-negative ints or dim names"
+            )
+    dtype = r.get("dtype", str)
+    if dtype not in DTYPES:
+        raise BundleError(
+            f"{MANIFEST}: {r._name('dtype')} = {dtype!r}; expected one of {', '.join(DTYPES)}"
+        )
+    return TensorSpec(r.get("name", str), tuple(shape), dtype)
+
+
+def _quantisation(r: _Reader) -> Quantisation:
+    return Quantisation(
+        method=r.get("method", str),
+        weight_type=r.get("weight_type", str),
+        block_size=r.get("block_size", (int, type(None)), None),
+        algorithm=r.get("algorithm", (str, type(None)), None),
+        per_channel=r.get("per_channel", (bool, type(None)), None),
+        quantised_nodes=tuple(r.get("quantised_nodes", list, [])),
+        kept_fp=tuple(r.get("kept_fp", list, [])),
+        options=r.get("options", dict, {}),
+    )
+
+
+def _graph(name: str, r: _Reader, num_layers: int) -> GraphEntry:
+    kind = r.get("kind", str)
+    if kind not in GRAPH_KINDS:
+        raise BundleError(
+            f"{MANIFEST}: {r._name('kind')} = {kind!r}; expected one of {', '.join(GRAPH_KINDS)}"
+        )
+    inputs = tuple(
+        _tensor(_Reader(t, f"{r.where}.inputs[{i}]")) for i, t in enumerate(r.get("inputs", list))
+    )
+    outputs = tuple(
+        _tensor(_Reader(t, f"{r.where}.outputs[{i}]")) for i, t in enumerate(r.get("outputs", list))
+    )
+    want_in, want_out = required_io(kind, num_layers)
+    for label, want, have in (("inputs", want_in, inputs), ("outputs", want_out, outputs)):
+        names = [t.name for t in have]
+        missing = [n for n in want if n not in names]
+        if missing:
+            raise BundleError(
+                f"{MANIFEST}: {r.where}.{label} lacks {missing[:3]}{'...' if len(missing) > 3 else ''}; "
+                f"expected the {kind} graph I/O contract (docs/bundle.md)"
+            )
+    resolution = r.get("resolution", (int, type(None)), None)
+    if kind == "vision" and not (isinstance(resolution, int) and resolution > 0):
+        raise BundleError(
+            f"{MANIFEST}: {r.where}.resolution = {resolution!r}; expected a positive integer for a vision graph"
+        )
+    precision = r.get("precision", str)
+    if precision not in PRECISIONS:
+        raise BundleError(
+            f"{MANIFEST}: {r.where}.precision = {precision!r}; expected one of {', '.join(PRECISIONS)}"
+        )
+    ext = tuple(
+        _file_ref(_Reader(f, f"{r.where}.external_data[{i}]"))
+        for i, f in enumerate(r.get("external_data", list, []))
+    )
+    return GraphEntry(
+        name=name,
+        file=_rel_path(r.get("file", str), r._name("file")),
+        kind=kind,
+        resolution=resolution,
+        precision=precision,
+        quantisation=_quantisation(r.sub("quantisation")),
+        inputs=inputs,
+        outputs=outputs,
+        sha256=_sha(r.get("sha256", str), r._name("sha256")),
+        external_data=ext,
+    )
+
+
+def _dims(r: _Reader) -> ModelDims:
+    ints = {
+        k: r.get(k, int)
+        for k in (
+            "hidden_size",
+            "num_layers",
+            "num_heads",
+            "num_kv_heads",
+            "head_dim",
+            "vocab_size",
+            "num_deepstack",
+            "patch_size",
+            "merge_size",
+            "temporal_patch_size",
+            "in_channels",
+            "patch_dim",
+        )
+    }
+    for k, v in ints.items():
+        if v < (0 if k == "num_deepstack" else 1):
+            raise BundleError(f"{MANIFEST}: dims.{k} = {v}; expected a positive integer")
+    triples = {}
+    for k in ("image_mean", "image_std"):
+        v = r.get(k, list)
+        if len(v) != 3 or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in v
+        ):
+            raise BundleError(f"{MANIFEST}: dims.{k} = {v!r}; expected three numbers")
+        triples[k] = tuple(float(x) for x in v)
+    return ModelDims(**ints, **triples)
+
+
+def parse_manifest(data: Any) -> Manifest:
+    """Validate a loaded manifest.json object (structure, paths, I/O contract); no file access."""
+    r = _Reader(data, "")
+    fmt = r.get("format", str)
+    if fmt != FORMAT:
+        raise BundleError(f"{MANIFEST}: format = {fmt!r}; expected {FORMAT!r}")
+    version = r.get("format_version", int)
+    if version != FORMAT_VERSION:
+        raise BundleError(
+            f"{MANIFEST}: format_version = {version}; expected {FORMAT_VERSION} (re-export the bundle with this memvln-export)"
+        )
+    precision = r.get("precision", str)
+    if precision not in PRECISIONS:
+        raise BundleError(
+            f"{MANIFEST}: precision = {precision!r}; expected one of {', '.join(PRECISIONS)}"
+        )
+    dims = _dims(r.sub("dims"))
+    graphs_r = r.sub("graphs")
+    graphs = {name: _graph(name, graphs_r.sub(name), dims.num_layers) for name in graphs_r.data}
+    memvln = r.get("memvln", dict)
+    try:
+        spec = parse_spec(memvln, f"{MANIFEST}: memvln", dims.patch_size * dims.merge_size)
+    except MemVLNError as exc:
+        raise BundleError(str(exc)) from None
+    _check_graph_set(graphs, spec)
+    emb_r = r.sub("embeddings")
+    shape = emb_r.get("shape", list)
+    if len(shape) != 2 or shape != [dims.vocab_size, dims.hidden_size]:
+        raise BundleError(
+            f"{MANIFEST}: embeddings.shape = {shape!r}; expected [vocab_size, hidden_size] = "
+            f"[{dims.vocab_size}, {dims.hidden_size}]"
+        )
+    emb_dtype = emb_r.get("dtype", str)
+    if emb_dtype not in ("float32", "float16"):
+        raise BundleError(
+            f"{MANIFEST}: embeddings.dtype = {emb_dtype!r}; expected float32 or float16"
+        )
+    embeddings = Embeddings(
+        _rel_path(emb_r.get("file", str), "embeddings.file"),
+        emb_dtype,
+        (shape[0], shape[1]),
+        _sha(emb_r.get("sha256", str), "embeddings.sha256"),
+    )
+    tokenizer = tuple(
+        _file_ref(_Reader(f, f"tokenizer[{i}]")) for i, f in enumerate(r.get("tokenizer", list))
+    )
+    if "tokenizer.json" not in [t.file for t in tokenizer]:
+        raise BundleError(
+            f"{MANIFEST}: tokenizer lists no tokenizer.json; expected the tokenizer files"
+        )
+    ids = r.get("action_token_ids", list)
+    if len(ids) != NUM_ACTIONS or not all(
+        isinstance(i, int) and 0 <= i < dims.vocab_size for i in ids
+    ):
+        raise BundleError(
+            f"{MANIFEST}: action_token_ids = {ids!r:.80}; expected {NUM_ACTIONS} token ids < vocab_size"
+        )
+    special = r.get("special", dict)
+    for key in ("image", "video", "vision_start", "vision_end"):
+        if not isinstance(special.get(key), int):
+            raise BundleError(
+                f"{MANIFEST}: special.{key} = {special.get(key)!r}; expected an integer token id"
+            )
+    return Manifest(
+        format_version=version,
+        created_by=r.get("created_by", dict),
+        source=r.get("source", dict),
+        precision=precision,
+        opset=r.get("opset", int),
+        graphs=graphs,
+        embeddings=embeddings,
+        tokenizer=tokenizer,
+        dims=dims,
+        memvln=memvln,
+        action_token_ids=tuple(ids),
+        actions=tuple(r.get("actions", list)),
+        special={k: special[k] for k in ("image", "video", "vision_start", "vision_end")},
+        parity=r.get("parity", dict),
+        optimizer=r.get("optimizer", dict, {}),
+    )
+
+
+def _check_graph_set(graphs: dict[str, GraphEntry], spec: MemVLNSpec) -> None:
+    for name, kind in (("decoder", "decoder"), ("lm_head", "lm_head")):
+        if name not in graphs or graphs[name].kind != kind:
+            raise BundleError(f"{MANIFEST}: graphs.{name} is missing; expected a {kind} graph")
+    for res in sorted(set(spec.pyramid.resolutions)):
+        g = graphs.get(vision_graph_name(res))
+        if g is None or g.kind != "vision" or g.resolution != res:
+            raise BundleError(
+                f"{MANIFEST}: graphs.{vision_graph_name(res)} is missing; expected a vision graph for "
+                f"pyramid resolution {res}"
+            )
+
+
+# ------------------------------------------------------------------------------ file checks
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def resolve_inside(root: Path, rel: str) -> Path:
+    """root/rel, refusing anything (symlinks included) that resolves outside root."""
+    base = root.resolve()
+    target = (base / rel).resolve()
+    if target != base and base not in target.parents:
+        raise BundleError(
+            f"{root / MANIFEST}: {rel!r} resolves outside the bundle; expected a file inside {root}"
+        )
+    return target
+
+
+def verify_files(root: Path, manifest: Manifest) -> None:
+    """Every listed file exists inside the bundle and matches its sha256."""
+    for ref in manifest.files():
+        path = resolve_inside(root, ref.file)
+        if not path.is_file():
+            raise BundleError(
+                f"{root / ref.file}: file is missing; expected it as listed in {MANIFEST}"
+            )
+        digest = sha256_file(path)
+        if digest != ref.sha256:
+            raise BundleError(
+                f"{root / ref.file}: sha256 {digest[:12]}... does not match the manifest's {ref.sha256[:12]}...; "
+                "expected an unmodified bundle (re-export it)"
+            )
+
+
+def load_manifest(path: str | Path, verify: bool = True) -> Manifest:
+    """Read and validate `path/manifest.json`; with verify, check every file's digest too."""
+    root = Path(path)
+    if not root.is_dir():
+        raise BundleError(f"{root}: not a directory; expected a bundle written by memvln-export")
+    mf = root / MANIFEST
+    if not mf.is_file():
+        raise BundleError(f"{mf}: file is missing; expected a bundle written by memvln-export")
+    try:
+        data = json.loads(mf.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise BundleError(f"{mf}: invalid JSON ({exc}); expected a JSON object") from None
+    manifest = parse_manifest(data)
+    for ref in manifest.files():
+        resolve_inside(root, ref.file)
+    if verify:
+        verify_files(root, manifest)
+    return manifest
+
+
+def write_manifest(path: Path, manifest: Manifest) -> None:
+    path.write_text(json.dumps(manifest.as_dict(), indent=2) + "\n", encoding="utf-8")
+
+
+# ---------------------------------------------------------------------------------- Bundle
+
+
+class Bundle:
+    """A validated bundle: everything the runtime needs, no checkpoint required."""
+
+    def __init__(self, root: Path, manifest: Manifest) -> None:
+        self.root = root
+        self.manifest = manifest
+
+    @classmethod
+    def open(cls, path: str | Path, verify: bool = True) -> Bundle:
+        """Load and validate; raises BundleError (digests are checked unless verify=False)."""
+        return cls(Path(path), load_manifest(path, verify=verify))
+
+    @property
+    def dims(self) -> ModelDims:
+        return self.manifest.dims
+
+    @property
+    def precision(self) -> str:
+        return self.manifest.precision
+
+    def graph(self, name: str) -> GraphEntry:
+        try:
+            return self.manifest.graphs[name]
+        except KeyError:
+            raise BundleError(
+                f"{self.root / MANIFEST}: no graph {name!r}; expected one of {', '.join(sorted(self.manifest.graphs))}"
+            ) from None
+
+    def graph_path(self, name: str) -> Path:
+        return resolve_inside(self.root, self.graph(name).file)
+
+    def vision_graphs(self) -> dict[int, Path]:
+        """Resolution -> vision graph path."""
+        return {
+            g.resolution: resolve_inside(self.root, g.file)
+            for g in self.manifest.graphs.values()
+            if g.kind == "vision" and g.resolution is not None
+        }
+
+    def vision_graph(self, resolution: int) -> Path:
+        return self.graph_path(vision_graph_name(resolution))
+
+    def embeddings(self, mmap: bool = True) -> np.ndarray:
+        """The [vocab, hidden] text-embedding table (never unpickles)."""
+        path = resolve_inside(self.root, self.manifest.embeddings.file)
+        table = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+        want = self.manifest.embeddings
+        if table.shape != want.shape or str(table.dtype) != want.dtype:
+            raise BundleError(
+                f"{path}: array {table.dtype}{list(table.shape)}; expected {want.dtype}{list(want.shape)} as in {MANIFEST}"
+            )
+        return table
+
+    # The pieces the shared SequenceAssembler needs, rebuilt from the bundle alone.
+    def tokenizer(self) -> Any:
+        from tokenizers import Tokenizer
+
+        path = resolve_inside(self.root, "tokenizer.json")
+        try:
+            return Tokenizer.from_file(str(path))
+        except Exception as exc:  # tokenizers raises a bare Exception on malformed files
+            raise BundleError(
+                f"{path}: cannot be loaded ({exc}); expected a tokenizers JSON file"
+            ) from None
+
+    @property
+    def spec(self) -> MemVLNSpec:
+        return self.manifest.spec
+
+    @property
+    def geometry(self) -> VisionGeometry:
+        d = self.dims
+        return VisionGeometry(
+            d.patch_size,
+            d.merge_size,
+            d.temporal_patch_size,
+            d.in_channels,
+            d.image_mean,
+            d.image_std,
+        )
+
+    @property
+    def special(self) -> SpecialTokens:
+        return SpecialTokens(**self.manifest.special)
+
+    @property
+    def action_token_ids(self) -> tuple[int, ...]:
+        return self.manifest.action_token_ids
+
+    def assembler(self, spec: MemVLNSpec | None = None):
+        """A SequenceAssembler equal to the one the reference builds from the checkpoint."""
+        from memvln_edge.assembler import SequenceAssembler
+
+        return SequenceAssembler(self.tokenizer(), spec or self.spec, self.geometry, self.special)
+
+    def check_session_io(self, name: str, session: Any) -> None:
+        """An onnxruntime session's input/output names equal the manifest's for graph `name`."""
+        g = self.graph(name)
+        have_in = [i.name for i in session.get_inputs()]
+        have_out = [o.name for o in session.get_outputs()]
+        for label, want, have in (
+            ("inputs", [t.name for t in g.inputs], have_in),
+            ("outputs", [t.name for t in g.outputs], have_out),
+        ):
+            if sorted(want) != sorted(have):
+                raise BundleError(
+                    f"{self.root / g.file}: graph {label} {have[:4]}... differ from {MANIFEST} {want[:4]}...; "
+                    "expected the manifest's I/O names"
+                )

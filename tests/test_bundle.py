@@ -1,0 +1,177 @@
+"""The runtime side of the bundle contract: manifest round trip, the checkpoint-free pieces for
+the SequenceAssembler, and the checks that refuse a tampered or escaping bundle."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from memvln_export.quantize import QuantConfig
+from memvln_export.tiny import make_checkpoint
+from memvln_export.writer import ExportOptions, export_bundle
+
+from memvln_edge import bundle as B
+from memvln_edge.checkpoint import load_checkpoint
+from memvln_edge.errors import BundleError
+from memvln_edge.memory import select_frames
+
+
+@pytest.fixture(scope="session")
+def ckpt(tmp_path_factory) -> Path:
+    return make_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny", size="tiny", seed=1)
+
+
+@pytest.fixture(scope="session")
+def exported(tmp_path_factory, ckpt) -> Path:
+    # Parity is tested in test_export.py; here only the written contract matters.
+    out = tmp_path_factory.mktemp("bundles") / "fp32"
+    export_bundle(ExportOptions(ckpt, out, QuantConfig("fp32"), validate=False))
+    return out
+
+
+@pytest.fixture
+def bundle_copy(exported, tmp_path) -> Path:
+    dst = tmp_path / "bundle"
+    shutil.copytree(exported, dst)
+    return dst
+
+
+def _edit_manifest(root: Path, edit) -> None:
+    path = root / B.MANIFEST
+    data = json.loads(path.read_text())
+    edit(data)
+    path.write_text(json.dumps(data))
+
+
+def test_manifest_round_trips(exported):
+    m = B.load_manifest(exported)
+    again = B.parse_manifest(json.loads(json.dumps(m.as_dict())))
+    assert again == m
+    assert json.loads((exported / B.MANIFEST).read_text()) == m.as_dict()
+
+
+def test_bundle_rebuilds_what_the_assembler_needs_without_the_checkpoint(exported, ckpt):
+    c = load_checkpoint(ckpt)
+    b = B.Bundle.open(exported)
+    assert b.spec == c.spec and b.geometry == c.vision and b.special == c.special
+    assert b.action_token_ids == c.action_token_ids
+    assert (
+        b.tokenizer().encode("go to the red box").ids == c.tokenizer.encode("go to the red box").ids
+    )
+    assert set(b.vision_graphs()) == set(c.spec.pyramid.resolutions)
+    assert b.graph_path("decoder") == (exported / "decoder.onnx").resolve()
+    d = b.dims
+    assert (d.hidden_size, d.num_layers, d.vocab_size) == (64, 3, c.text_config["vocab_size"])
+    assert d.patch_dim == c.vision.patch_dim and d.num_deepstack == 2
+    table = b.embeddings()
+    assert table.shape == (d.vocab_size, d.hidden_size) and table.dtype == np.float32
+    from safetensors.numpy import load_file
+
+    want = load_file(str(c.weight_files[0]))["model.language_model.embed_tokens.weight"]
+    np.testing.assert_array_equal(table, want)
+    from memvln_edge.assembler import SequenceAssembler
+
+    ref = SequenceAssembler.from_checkpoint(c)
+    mine = b.assembler()
+    sel = select_frames(5, c.spec.pyramid)
+    a = ref.assemble(ref.begin("walk to the door"), sel)
+    m = mine.assemble(mine.begin("walk to the door"), sel)
+    np.testing.assert_array_equal(a.input_ids, m.input_ids)
+    np.testing.assert_array_equal(a.position_ids, m.position_ids)
+
+
+def test_session_io_matches_manifest(exported):
+    import onnxruntime as ort
+
+    b = B.Bundle.open(exported)
+    for name in b.manifest.graphs:
+        sess = ort.InferenceSession(str(b.graph_path(name)))
+        b.check_session_io(name, sess)
+    with pytest.raises(BundleError, match="differ"):
+        b.check_session_io("decoder", ort.InferenceSession(str(b.graph_path("lm_head"))))
+
+
+def test_tampered_file_is_refused(bundle_copy):
+    with open(bundle_copy / "decoder.onnx", "r+b") as fh:
+        fh.seek(200)
+        byte = fh.read(1)
+        fh.seek(200)
+        fh.write(bytes([byte[0] ^ 0xFF]))
+    with pytest.raises(BundleError, match="sha256") as info:
+        B.Bundle.open(bundle_copy)
+    assert "\n" not in str(info.value) and "decoder.onnx" in str(info.value)
+    B.Bundle.open(bundle_copy, verify=False)  # structure alone is still fine
+
+
+def test_missing_file_is_refused(bundle_copy):
+    (bundle_copy / "tokenizer.json").unlink()
+    with pytest.raises(BundleError, match="missing"):
+        B.load_manifest(bundle_copy)
+
+
+@pytest.mark.parametrize(
+    "path", ["../decoder.onnx", "/etc/passwd", "sub/../../x.onnx", "C:\\x.onnx", ""]
+)
+def test_path_escaping_the_bundle_is_refused(bundle_copy, path):
+    _edit_manifest(bundle_copy, lambda d: d["graphs"]["decoder"].__setitem__("file", path))
+    with pytest.raises(BundleError, match="inside the bundle"):
+        B.load_manifest(bundle_copy, verify=False)
+
+
+def test_symlink_escaping_the_bundle_is_refused(bundle_copy, tmp_path):
+    outside = tmp_path / "outside.onnx"
+    shutil.move(bundle_copy / "lm_head.onnx", outside)
+    os.symlink(outside, bundle_copy / "lm_head.onnx")
+    with pytest.raises(BundleError, match="outside the bundle"):
+        B.load_manifest(bundle_copy, verify=False)
+
+
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        (lambda d: d.__setitem__("format_version", 2), "format_version = 2"),
+        (lambda d: d.__setitem__("format", "other"), "format = 'other'"),
+        (lambda d: d["graphs"]["decoder"]["inputs"].pop(3), "visual_mask"),
+        (lambda d: d["graphs"]["decoder"]["outputs"].pop(), "present"),
+        (lambda d: d["graphs"].pop("vision_64"), "vision_64"),
+        (lambda d: d["graphs"]["lm_head"].__setitem__("sha256", "xyz"), "sha256"),
+        (lambda d: d["dims"].__setitem__("num_layers", "3"), "dims.num_layers"),
+        (lambda d: d["embeddings"].__setitem__("shape", [1, 2]), "embeddings.shape"),
+        (lambda d: d["graphs"]["decoder"]["inputs"][0].__setitem__("dtype", "float64"), "dtype"),
+        (lambda d: d.pop("action_token_ids"), "action_token_ids is missing"),
+        (lambda d: d["memvln"].__setitem__("prompt", "no placeholders"), "prompt"),
+    ],
+)
+def test_malformed_manifest_is_one_line_bundle_error(bundle_copy, edit, match):
+    _edit_manifest(bundle_copy, edit)
+    with pytest.raises(BundleError, match=match) as info:
+        B.load_manifest(bundle_copy)
+    assert "\n" not in str(info.value)
+
+
+def test_not_a_bundle(tmp_path):
+    with pytest.raises(BundleError, match="not a directory"):
+        B.load_manifest(tmp_path / "nope")
+    with pytest.raises(BundleError, match="manifest.json: file is missing"):
+        B.load_manifest(tmp_path)
+    (tmp_path / B.MANIFEST).write_text("{not json")
+    with pytest.raises(BundleError, match="invalid JSON"):
+        B.load_manifest(tmp_path)
+
+
+def test_embeddings_never_unpickle(bundle_copy):
+    np.save(bundle_copy / B.EMBEDDINGS_FILE, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    b = B.Bundle.open(bundle_copy, verify=False)
+    with pytest.raises(ValueError, match="pickle"):
+        b.embeddings(mmap=False)
+
+
+def test_bundle_module_imports_without_torch():
+    code = "import sys, memvln_edge.bundle; assert 'torch' not in sys.modules and 'onnx' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)

@@ -1,0 +1,450 @@
+"""memvln-export on a tiny random checkpoint: every precision, parity against transformers,
+dynamic decoder lengths, the atomic-write guarantee and the CLI's bad-input handling."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+from memvln_export import cli, writer
+from memvln_export.tiny import make_checkpoint
+
+from memvln_edge import bundle as B
+
+
+@pytest.fixture(scope="session")
+def ckpt(tmp_path_factory) -> Path:
+    return make_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny", size="tiny", seed=0)
+
+
+@pytest.fixture(scope="session")
+def exports(tmp_path_factory, ckpt):
+    """precision -> bundle dir, exported once per session through the CLI entry point."""
+    root = tmp_path_factory.mktemp("bundles")
+    made: dict[str, Path] = {}
+
+    def get(precision: str, *extra: str) -> Path:
+        key = precision + "".join(extra)
+        if key not in made:
+            out = root / key.replace(",", "_").replace("-", "")
+            assert (
+                cli.main(
+                    ["--ckpt", str(ckpt), "--out", str(out), f"--{precision}", "--quiet", *extra]
+                )
+                == 0
+            )
+            made[key] = out
+        return made[key]
+
+    return get
+
+
+def _metric(manifest: B.Manifest, name: str, metric: str) -> float:
+    return float(manifest.parity["metrics"][name][metric])
+
+
+def _op_types(path: Path) -> set[str]:
+    return {n.op_type for n in onnx.load(str(path)).graph.node}
+
+
+# ----------------------------------------------------------------------------- precisions
+
+
+def test_fp32_parity_is_tight_and_recorded(exports):
+    out = exports("fp32")
+    m = B.load_manifest(out)
+    assert m.precision == "fp32" and m.parity["passed"] is True
+    for case in ("prefill", "suffix", "one_token"):
+        assert m.parity["cases"][case] >= 1
+        assert _metric(m, f"{case}.action_logits", "max_rel") <= 1e-4
+    for res in sorted(set(m.spec.pyramid.resolutions)):
+        assert _metric(m, f"vision_{res}.image_embeds", "max_rel") <= 1e-4
+        assert _metric(m, f"vision_{res}.deepstack_embeds", "max_rel") <= 1e-4
+    assert _metric(m, "lm_head.logits", "max_rel") <= 1e-4
+    assert m.parity["agreement"]["rate"] == 1.0
+    check = {c["name"]: c for c in m.parity["checks"]}["prefill.action_logits"]
+    assert check["threshold"] == 1e-4 and check["metric"] == "max_rel" and check["passed"]
+
+
+def test_fp32_bundle_matches_reference_policy_on_a_fresh_episode(exports, ckpt):
+    """Independent of export/validate.py: rebuild the step from the bundle alone (its assembler,
+    embeddings and graphs) and compare with ReferencePolicy.step on other frames."""
+    import onnxruntime as ort
+
+    from memvln_edge.memory import EpisodicMemory
+    from memvln_edge.preprocess import preprocess_frame
+    from memvln_edge.reference import ReferencePolicy
+
+    bundle = B.Bundle.open(exports("fp32"))
+    ref = ReferencePolicy(ckpt, dtype="fp32", device="cpu")
+    asm = bundle.assembler()
+    sessions = {r: ort.InferenceSession(str(p)) for r, p in bundle.vision_graphs().items()}
+    decoder = ort.InferenceSession(str(bundle.graph_path("decoder")))
+    bundle.check_session_io("decoder", decoder)
+    table = bundle.embeddings()
+    d = bundle.dims
+    rng = np.random.default_rng(123)
+    instruction = "walk past the blue sofa and stop at the door."
+    ref.reset(instruction)
+    prompt, memory = asm.begin(instruction), EpisodicMemory(bundle.spec.pyramid)
+    for _ in range(5):
+        frame = rng.integers(0, 256, size=(72, 90, 3), dtype=np.uint8)
+        want = ref.step(frame)
+        seq = asm.assemble(prompt, memory.push(frame))
+        embeds = table[seq.input_ids].astype(np.float32)
+        images, deep = [], []
+        for slot in seq.frames:
+            patches, _ = preprocess_frame(memory[slot.frame], slot.resolution, bundle.geometry)
+            emb, ds = sessions[slot.resolution].run(None, {"pixel_values": patches[None]})
+            images.append(emb[0])
+            deep.append(ds[0])
+        embeds[seq.visual_mask] = np.concatenate(images)
+        feeds = {
+            "inputs_embeds": embeds[None],
+            "position_ids": seq.position_ids[:, None],
+            "attention_mask": np.ones((1, len(seq)), np.int64),
+            "visual_mask": seq.visual_mask[None],
+            "deepstack_embeds": np.concatenate(deep, axis=1),
+        }
+        for i in range(d.num_layers):
+            for name in B.past_names(i):
+                feeds[name] = np.zeros((1, d.num_kv_heads, 0, d.head_dim), np.float32)
+        logits = decoder.run(["action_logits"], feeds)[0][0]
+        assert np.abs(logits - want.logits).max() <= 1e-4 * np.abs(want.logits).max()
+        assert int(np.argmax(logits)) == want.action_id
+
+
+def test_int8_quantises_matmuls_with_sqnr_above_20db(exports):
+    out = exports("int8")
+    m = B.load_manifest(out)
+    assert m.parity["passed"] is True
+    assert _metric(m, "prefill.action_logits", "sqnr_db") > 20.0
+    assert _metric(m, "one_token.action_logits", "sqnr_db") > 20.0
+    assert m.parity["agreement"]["rate"] >= 0.5
+    dec = m.graphs["decoder"]
+    assert dec.quantisation.method == "dynamic_int8" and dec.quantisation.per_channel
+    assert "/layers.0/q_proj/MatMul" in dec.quantisation.quantised_nodes
+    assert "MatMulInteger" in _op_types(out / dec.file)
+    # the fp32 head is the decision: never quantised
+    assert not any(n.startswith("/action_head/") for n in dec.quantisation.quantised_nodes)
+
+
+def test_int4_with_kept_first_layer(exports):
+    out = exports("int4", "--keep-fp", "first", "--block-size", "16")
+    m = B.load_manifest(out)
+    assert m.parity["passed"] is True
+    assert _metric(m, "prefill.action_logits", "sqnr_db") > 10.0
+    dec = m.graphs["decoder"]
+    q = dec.quantisation
+    assert q.method == "matmul_nbits" and q.block_size == 16 and q.algorithm == "rtn"
+    assert "/layers.0/q_proj/MatMul" in q.kept_fp
+    assert "/layers.1/q_proj/MatMul" in q.quantised_nodes
+    model = onnx.load(str(out / dec.file))
+    kinds = {n.name: n.op_type for n in model.graph.node}
+    assert kinds["/layers.0/q_proj/MatMul"] == "MatMul"
+    assert "MatMulNBits" in kinds.values()
+    assert all(g.precision == "int4" for g in m.graphs.values())
+
+
+def test_fp16_runs_on_cpu_within_its_tolerance(exports):
+    m = B.load_manifest(exports("fp16"))
+    assert m.parity["passed"] is True
+    assert _metric(m, "prefill.action_logits", "sqnr_db") >= 30.0
+    # graph I/O stays float32 (keep_io_types): the runtime reads this from the manifest
+    assert {t.dtype for g in m.graphs.values() for t in g.inputs if t.name != "position_ids"} <= {
+        "float32",
+        "int64",
+        "bool",
+    }
+
+
+# ------------------------------------------------------------------------ dynamic lengths
+
+
+def test_decoder_serves_prefill_suffix_and_one_token(exports):
+    """Same logits from a full prefill, a prefix + suffix, and a prefix + one-token steps."""
+    import onnxruntime as ort
+
+    bundle = B.Bundle.open(exports("fp32"))
+    d = bundle.dims
+    sess = ort.InferenceSession(str(bundle.graph_path("decoder")))
+    rng = np.random.default_rng(0)
+    n = 12
+    embeds = rng.standard_normal((1, n, d.hidden_size)).astype(np.float32)
+    pos = np.tile(np.arange(n), (3, 1, 1)).astype(np.int64)
+    pos[1, 0, 3:7] += np.array([0, 0, 1, 1])  # a 2x2 visual grid: (t, t+row, t+col)
+    pos[2, 0, 3:7] += np.array([0, 1, 0, 1])
+    visual = np.zeros((1, n), bool)
+    visual[0, 3:7] = True
+    deep = rng.standard_normal((d.num_deepstack, 4, d.hidden_size)).astype(np.float32)
+
+    def run(lo, hi, past):
+        p = 0 if past is None else past[0].shape[2]
+        feeds = {
+            "inputs_embeds": embeds[:, lo:hi],
+            "position_ids": pos[:, :, lo:hi],
+            "attention_mask": np.ones((1, p + hi - lo), np.int64),
+            "visual_mask": visual[:, lo:hi],
+            "deepstack_embeds": deep[:, int(visual[0, :lo].sum()) : int(visual[0, :hi].sum())],
+        }
+        for i in range(d.num_layers):
+            k, v = B.past_names(i)
+            feeds[k] = (
+                past[2 * i] if past else np.zeros((1, d.num_kv_heads, 0, d.head_dim), np.float32)
+            )
+            feeds[v] = (
+                past[2 * i + 1]
+                if past
+                else np.zeros((1, d.num_kv_heads, 0, d.head_dim), np.float32)
+            )
+        out = sess.run(None, feeds)
+        assert out[2].shape == (1, d.num_kv_heads, p + hi - lo, d.head_dim)
+        return out[0], out[2:]
+
+    full, full_kv = run(0, n, None)
+    _, prefix_kv = run(0, 5, None)  # the prefix ends inside the visual span
+    suffix, _ = run(5, n, prefix_kv)
+    np.testing.assert_allclose(suffix, full, rtol=0, atol=1e-5 * np.abs(full).max())
+    kv = [t[:, :, : n - 3] for t in full_kv]
+    for j in range(n - 3, n):
+        step, kv = run(j, j + 1, kv)
+    np.testing.assert_allclose(step, full, rtol=0, atol=1e-5 * np.abs(full).max())
+    # a wrong past (token 4 dropped) must change the answer: the checks above can fail
+    bad, _ = run(5, n, [t[:, :, :4] for t in prefix_kv])
+    assert np.abs(bad - full).max() > 1e-3 * np.abs(full).max()
+
+
+# -------------------------------------------------------------------------- parity failure
+
+
+def _reuse_graphs(bundle_dir: Path):
+    """A build_graphs stand-in that copies an exported bundle's files (skips the slow tracing;
+    what runs after it, validation and writing, is the real code)."""
+    import shutil
+
+    from memvln_export.modules import checkpoint_dims
+    from memvln_export.trace import TracedGraph
+
+    m = B.load_manifest(bundle_dir)
+
+    def build(ckpt, tmp, quant, stage):
+        for ref in m.files():
+            shutil.copyfile(bundle_dir / ref.file, tmp / ref.file)
+        graphs = [
+            TracedGraph(g.name, g.file, g.kind, g.resolution, g.inputs, g.outputs, False)
+            for g in m.graphs.values()
+        ]
+        records = {g.name: (g.precision, g.quantisation) for g in m.graphs.values()}
+        text, vision = checkpoint_dims(ckpt)
+        return graphs, records, {"text": text, "vision": vision}
+
+    return build
+
+
+def test_failed_parity_exits_2_and_writes_nothing_unless_forced(
+    exports, ckpt, tmp_path, monkeypatch, capsys
+):
+    from memvln_export import validate
+
+    monkeypatch.setattr(writer, "build_graphs", _reuse_graphs(exports("fp32")))
+    strict = validate.Threshold("max_rel", "<=", 0.0, "impossible: exact equality")
+    monkeypatch.setitem(
+        validate.THRESHOLDS,
+        "fp32",
+        {"values": strict, "agreement": validate.THRESHOLDS["fp32"]["agreement"]},
+    )
+    out = tmp_path / "b"
+    argv = ["--ckpt", str(ckpt), "--out", str(out), "--fp32", "--quiet", "--steps", "2"]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: parity check ") and "max_rel" in err[0], err
+    assert not out.exists() and not list(tmp_path.glob(".b.partial-*"))
+    assert cli.main([*argv, "--force"]) == 0
+    m = B.load_manifest(out)
+    assert m.parity["passed"] is False and m.parity["forced"] is True
+
+
+def test_real_thresholds_pass_on_reused_graphs(exports, ckpt, tmp_path, monkeypatch):
+    """Control for the test above: the same path with the real thresholds writes a bundle."""
+    monkeypatch.setattr(writer, "build_graphs", _reuse_graphs(exports("fp32")))
+    out = tmp_path / "b"
+    assert (
+        cli.main(["--ckpt", str(ckpt), "--out", str(out), "--fp32", "--quiet", "--steps", "2"]) == 0
+    )
+    assert B.load_manifest(out).parity["passed"] is True
+
+
+# ------------------------------------------------------------------------- atomic writing
+
+
+def _failing_build(exc: BaseException):
+    def build(ckpt, tmp, quant, stage):
+        (tmp / "vision_32.onnx").write_bytes(b"half a graph")
+        raise exc
+
+    return build
+
+
+@pytest.mark.parametrize(
+    "exc, rc, text",
+    [
+        (OSError(28, "No space left on device"), 2, "No space left"),
+        (KeyboardInterrupt(), 130, "interrupted"),
+    ],
+)
+def test_failure_midway_leaves_no_bundle(ckpt, tmp_path, monkeypatch, capsys, exc, rc, text):
+    out = tmp_path / "b"
+    monkeypatch.setattr(writer, "build_graphs", _failing_build(exc))
+    assert cli.main(["--ckpt", str(ckpt), "--out", str(out), "--fp32", "--quiet"]) == rc
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and text in err[0] and err[0].startswith("error: ")
+    assert not out.exists() and not list(tmp_path.glob(".b.partial-*"))
+
+
+def _wait_for_partial(parent: Path, proc: subprocess.Popen, timeout: float = 120.0) -> Path:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        found = [
+            p
+            for p in parent.glob(".b.partial-*")
+            if (p / "vision_32.onnx").exists() or (p / ".fp32").exists()
+        ]
+        if found:
+            return found[0]
+        assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+        time.sleep(0.2)
+    raise AssertionError("export never started writing")
+
+
+@pytest.mark.slow
+def test_killed_export_leaves_no_bundle_and_the_next_run_cleans_up(ckpt, tmp_path):
+    out = tmp_path / "b"
+    cmd = [
+        sys.executable,
+        "-m",
+        "memvln_export.cli",
+        "--ckpt",
+        str(ckpt),
+        "--out",
+        str(out),
+        "--fp32",
+        "--quiet",
+    ]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    partial = _wait_for_partial(tmp_path, proc)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(60) == 143
+    assert proc.stderr.read().strip().splitlines()[-1].startswith("error: interrupted")
+    assert not out.exists() and not partial.exists()
+
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    partial = _wait_for_partial(tmp_path, proc)
+    proc.kill()  # SIGKILL: nothing can clean up in-process
+    proc.wait(60)
+    assert not out.exists() and partial.exists()
+    with writer.atomic_dir(out) as tmp:  # what the next export does first
+        (tmp / "x").write_text("new")
+    assert not partial.exists() and (out / "x").read_text() == "new"
+
+
+def test_overwrite_replaces_atomically_and_keeps_the_old_bundle_on_failure(tmp_path):
+    out = tmp_path / "b"
+    out.mkdir()
+    (out / "old").write_text("old")
+    with pytest.raises(Exception, match="already exists"), writer.atomic_dir(out):
+        pass
+    with pytest.raises(RuntimeError), writer.atomic_dir(out, overwrite=True) as tmp:
+        (tmp / "new").write_text("new")
+        raise RuntimeError("midway")
+    assert sorted(p.name for p in out.iterdir()) == ["old"]
+    with writer.atomic_dir(out, overwrite=True) as tmp:
+        (tmp / "new").write_text("new")
+    assert sorted(p.name for p in out.iterdir()) == ["new"]
+    assert [p.name for p in tmp_path.iterdir()] == ["b"]
+
+
+def test_stale_partial_of_a_live_process_is_kept(tmp_path):
+    out = tmp_path / "b"
+    live = tmp_path / ".b.partial-live"
+    live.mkdir()
+    (live / writer.PID_FILE).write_text(str(os.getppid()))
+    dead = tmp_path / ".b.partial-dead"
+    dead.mkdir()
+    (dead / writer.PID_FILE).write_text("999999999")
+    assert writer.clean_stale(out) == [dead]
+    assert live.exists()
+
+
+# ------------------------------------------------------------------------------- CLI input
+
+
+def _bad(argv: list[str], capsys) -> str:
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    return lines[0]
+
+
+def test_cli_rejects_bad_input_with_one_line(ckpt, tmp_path, capsys):
+    out = tmp_path / "out"
+    base = ["--ckpt", str(ckpt), "--out", str(out)]
+    assert "not a directory" in _bad(
+        ["--ckpt", str(tmp_path / "nope"), "--out", str(out), "--fp32"], capsys
+    )
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert "config.json" in _bad(["--ckpt", str(empty), "--out", str(out), "--fp32"], capsys)
+    assert "--block-size 48" in _bad([*base, "--int4", "--block-size", "48"], capsys)
+    assert "not allowed with" in _bad([*base, "--int8", "--int4"], capsys)
+    assert "required" in _bad(base, capsys)
+    assert "--keep-fp" in _bad([*base, "--int8", "--keep-fp", "first,middle"], capsys)
+    assert "applies to --int4 only" in _bad([*base, "--int8", "--block-size", "64"], capsys)
+    assert "inside the checkpoint" in _bad(
+        ["--ckpt", str(ckpt), "--out", str(ckpt / "b"), "--fp32"], capsys
+    )
+    assert "contains the checkpoint" in _bad(
+        ["--ckpt", str(ckpt), "--out", str(ckpt.parent), "--fp32", "--overwrite"], capsys
+    )
+    out.mkdir()
+    assert "already exists" in _bad([*base, "--fp32"], capsys)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "out"]
+    assert list(out.iterdir()) == []
+
+
+def test_manifest_is_self_describing(exports, ckpt):
+    from memvln_edge.actions import ACTIONS
+    from memvln_edge.checkpoint import load_checkpoint
+
+    out = exports("fp32")
+    raw = json.loads((out / B.MANIFEST).read_text())
+    assert raw["format"] == "memvln-bundle" and raw["format_version"] == 1
+    assert set(raw["created_by"]) == {
+        "memvln_export",
+        "torch",
+        "transformers",
+        "onnx",
+        "onnxruntime",
+    }
+    c = load_checkpoint(ckpt)
+    assert raw["source"]["digest"] == c.digest()
+    assert [a["name"] for a in raw["actions"]] == [a.name for a in ACTIONS]
+    assert raw["action_token_ids"] == list(c.action_token_ids)
+    assert raw["pyramid"] == c.spec.pyramid.as_dict() and raw["prompt"] == c.spec.prompt
+    dec = raw["graphs"]["decoder"]
+    shapes = {t["name"]: t["shape"] for t in dec["inputs"] + dec["outputs"]}
+    assert shapes["past_key_values.0.key"] == [
+        "batch",
+        c.text_config["num_key_value_heads"],
+        "past",
+        16,
+    ]
+    assert shapes["present.0.key"][2] == "total" and shapes["inputs_embeds"][:2] == ["batch", "seq"]
