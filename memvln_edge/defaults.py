@@ -42,12 +42,14 @@ def default_bundle(precision: str = DEFAULT_PRECISION) -> Path:
     if (path / "manifest.json").is_file():
         return path
     try:
-        from memvln_export.api import export_bundle
+        from memvln_export.quantize import QuantConfig
+        from memvln_export.writer import ExportOptions, export_bundle
     except ImportError as exc:
         raise MemVLNError(
             f"no default bundle at {path} and the export toolchain is not installed ({exc.name} "
             "missing); expected `pip install memvln-edge[export]` once, or pass --bundle DIR"
         ) from None
     print(f"memvln-edge: exporting the default {precision} bundle to {path} (once)", file=sys.stderr)
-    export_bundle(default_checkpoint(), path, precision=precision, overwrite=True)
+    quant = QuantConfig(precision=precision).validate()
+    export_bundle(ExportOptions(ckpt=default_checkpoint(), out=path, quant=quant, overwrite=True))
     return path

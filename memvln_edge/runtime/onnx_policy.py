@@ -35,7 +35,7 @@ class PolicyFault(RuntimeError):
     """A fault inside a step (NaN logits, a provider error): the control loop emits STOP."""
 
 
-@dataclass
+@dataclass(eq=False)
 class FrameEntry:
     """One kept frame: the raw image and its vision outputs per resolution (computed once)."""
 
@@ -165,7 +165,8 @@ class OnnxPolicy:
             if not self.reuse:
                 entry.embeds.clear()
                 entry.deepstack.clear()
-            if slot.resolution not in entry.embeds and entry not in todo.get(slot.resolution, []):
+            # A frame appears once per selection, so it is queued at most once.
+            if slot.resolution not in entry.embeds:
                 todo.setdefault(slot.resolution, []).append(entry)
         tier_of = {r: TIER_NAMES[i] for i, r in reversed(list(enumerate(self.pyramid.resolutions)))}
         for res, entries in todo.items():

@@ -1,0 +1,279 @@
+"""The ONNX runtime on a tiny fp32 bundle: parity with the reference, real reuse, bounded memory."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from memvln_edge.memory import select_frames
+from memvln_edge.runtime.onnx_policy import OnnxPolicy, PolicyFault
+
+# Relative to the largest |logit| of the reference at that step: the fp32 export tolerance.
+LOGIT_RTOL = 1e-4
+
+
+@pytest.fixture(scope="session")
+def fp32_bundle(tiny_ckpt, tmp_path_factory):
+    from memvln_export.cli import main
+
+    out = tmp_path_factory.mktemp("bundles") / "tiny-fp32"
+    assert main(["--ckpt", str(tiny_ckpt), "--out", str(out), "--fp32"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def reference(tiny_ckpt):
+    from memvln_edge.reference import ReferencePolicy
+
+    return ReferencePolicy(tiny_ckpt, dtype="fp32", device="cpu")
+
+
+def episode_frames(n, seed=7):
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, (72, 96, 3), dtype=np.uint8) for _ in range(n)]
+
+
+def run(policy, frames, instruction="walk past the blue ball and stop at the red box"):
+    policy.reset(instruction)
+    return [policy.step(f) for f in frames]
+
+
+def assert_close_logits(a, b):
+    scale = max(float(np.abs(b).max()), 1e-6)
+    assert float(np.abs(a - b).max()) / scale <= LOGIT_RTOL
+
+
+def test_parity_with_reference_and_with_itself_without_reuse(fp32_bundle, reference):
+    frames = episode_frames(14)  # enough to fill 2/2/4 and move frames across tiers
+    ref = run(reference, frames)
+    fast = run(OnnxPolicy(fp32_bundle, reuse=True), frames)
+    slow = run(OnnxPolicy(fp32_bundle, reuse=False), frames)
+    for r, f, s in zip(ref, fast, slow):
+        assert f.action_id == r.action_id == s.action_id
+        assert_close_logits(f.logits, r.logits)
+        assert_close_logits(s.logits, r.logits)
+    assert sum(f.tokens_reused for f in fast) > 0 and all(s.tokens_reused == 0 for s in slow)
+
+
+def test_io_binding_path_gives_the_same_logits(fp32_bundle):
+    frames = episode_frames(5)
+    plain = run(OnnxPolicy(fp32_bundle, io_binding=False), frames)
+    bound = run(OnnxPolicy(fp32_bundle, io_binding=True), frames)
+    for a, b in zip(plain, bound):
+        np.testing.assert_allclose(a.logits, b.logits, rtol=1e-6, atol=1e-7)
+
+
+def test_vision_runs_once_per_frame_and_resolution(fp32_bundle):
+    policy = OnnxPolicy(fp32_bundle, reuse=True)
+    n = 20
+    outs = run(policy, episode_frames(n))
+    pyramid = policy.pyramid
+    distinct = {(s.frame, s.resolution) for t in range(1, n + 1) for s in select_frames(t, pyramid)}
+    assert policy.counters.vision_frames == len(distinct)
+    assert policy.counters.vision_calls <= 3 * n  # at most one batched run per tier per step
+    noreuse = OnnxPolicy(fp32_bundle, reuse=False)
+    run(noreuse, episode_frames(n))
+    assert noreuse.counters.vision_frames == sum(len(select_frames(t, pyramid)) for t in range(1, n + 1))
+    assert policy.counters.vision_frames < noreuse.counters.vision_frames / 2
+
+
+def test_decoder_runs_only_after_the_unchanged_prefix(fp32_bundle):
+    policy = OnnxPolicy(fp32_bundle, reuse=True)
+    frames = episode_frames(12)
+    policy.reset("go to the red box")
+    prev = None
+    head = len(policy._prompt.head_ids)
+    recomputed = 0
+    for t, f in enumerate(frames):
+        out = policy.step(f)
+        recomputed += out.tokens_recomputed
+        seq = policy.assembler.assemble(policy._prompt, select_frames(t + 1, policy.pyramid))
+        expected = 0 if prev is None else min(seq.common_prefix(prev), len(seq) - 1)
+        assert out.tokens_reused == expected and out.tokens_recomputed == len(seq) - expected
+        if t > 0:
+            assert out.tokens_reused >= head and out.tokens_recomputed < len(seq)
+        prev = seq
+    assert policy.counters.decoder_calls == len(frames)
+    assert policy.counters.decoder_tokens == recomputed
+
+
+def test_instruction_is_embedded_once_per_episode(fp32_bundle, monkeypatch):
+    policy = OnnxPolicy(fp32_bundle)
+    calls = []
+    original = policy.assembler.tokenizer.encode
+
+    class Tok:
+        def encode(self, text, add_special_tokens=False):
+            calls.append(text)
+            return original(text, add_special_tokens=add_special_tokens)
+
+    policy.assembler.tokenizer = Tok()
+    run(policy, episode_frames(6))
+    assert len(calls) == 1  # the head with the instruction; the tail was tokenised at load
+
+
+def test_memory_is_bounded_over_1000_steps(fp32_bundle):
+    policy = OnnxPolicy(fp32_bundle, reuse=True)
+    policy.reset("go")
+    rng = np.random.default_rng(0)
+    limit = sum(policy.pyramid.counts)
+    base = rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    for t in range(1000):
+        policy.step(np.roll(base, t, axis=0))
+        assert len(policy.memory) <= limit
+        cached = sum(len(policy.memory[i].embeds) for i in policy.memory.kept)
+        assert cached <= 3 * limit
+    kv_len = policy._kv[0][0].shape[2]
+    assert kv_len == len(policy._prev)  # the KV holds one sequence, not the episode
+
+
+class NanDecoder:
+    def __init__(self, session):
+        self.session = session
+
+    def run(self, names, feeds):
+        out = self.session.run(names, feeds)
+        out[0] = np.full_like(out[0], np.nan)
+        return out
+
+    def __getattr__(self, name):
+        return getattr(self.session, name)
+
+
+def test_nan_logits_are_a_policy_fault(fp32_bundle):
+    policy = OnnxPolicy(fp32_bundle)
+    policy.decoder = NanDecoder(policy.decoder)
+    policy.reset("go")
+    with pytest.raises(PolicyFault, match="non-finite"):
+        policy.step(episode_frames(1)[0])
+
+
+def test_nan_and_slow_sessions_emit_stop_first_in_the_loop(fp32_bundle):
+    import io
+
+    from memvln_edge.runtime.loop import ControlLoop, LoopConfig
+    from memvln_edge.sources import ScriptedSource
+
+    class Clock:
+        t = 0.0
+
+        def __call__(self):
+            return self.t
+
+    clock = Clock()
+
+    class SlowDecoder(NanDecoder):
+        def run(self, names, feeds):
+            clock.t += 0.5  # half a second per decoder call, on the loop's clock
+            return self.session.run(names, feeds)
+
+    for wrapper, reason in ((NanDecoder, "non-finite"), (SlowDecoder, "deadline")):
+        policy = OnnxPolicy(fp32_bundle)
+        policy.decoder = wrapper(policy.decoder)
+        records, log = [], io.StringIO()
+
+        class Sink:
+            def write(self, r):
+                records.append((r, log.getvalue()))  # what stderr held when this was written
+
+            def close(self):
+                pass
+
+        source = ScriptedSource(episode_frames(4))
+        with source:
+            ControlLoop(policy, source, Sink(), LoopConfig("go", deadline_ms=100), log=log, timer=clock).run()
+        stop, log_then = next((r, text) for r, text in records if "reason" in r)
+        assert stop["action_id"] == 0 and reason in stop["reason"]
+        assert "fault" not in log_then and "fault" in log.getvalue()  # STOP first, then the report
+
+
+def test_generate_tokens_runs_the_autoregressive_baseline(fp32_bundle):
+    policy = OnnxPolicy(fp32_bundle)
+    policy.reset("go")
+    assert policy.generate_tokens(episode_frames(1)[0], 1) > 0
+    assert policy.generate_tokens(episode_frames(2)[1], 5) > 0
+
+
+def test_run_on_a_bundle_imports_neither_torch_nor_transformers(fp32_bundle, tmp_path):
+    from PIL import Image
+
+    for i, f in enumerate(episode_frames(3)):
+        Image.fromarray(f).save(tmp_path / f"{i:02d}.png")
+    code = (
+        "import sys, json\n"
+        "from memvln_edge.cli import main\n"
+        f"rc = main(['run', '--bundle', {str(fp32_bundle)!r}, '--images', {str(tmp_path)!r}, '--ignore-stop'])\n"
+        "print(json.dumps({'rc': rc, 'torch': 'torch' in sys.modules, 'tf': 'transformers' in sys.modules}), file=sys.stderr)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    status = json.loads(proc.stderr.strip().splitlines()[-1])
+    assert status == {"rc": 0, "torch": False, "tf": False}, proc.stderr
+    lines = proc.stdout.strip().splitlines()
+    assert len(lines) == 3 and all(json.loads(x)["action"] for x in lines)
+
+
+def test_video_source_through_the_cli(fp32_bundle, tmp_path):
+    import cv2
+
+    path = tmp_path / "clip.mp4"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 10, (96, 72))
+    for f in episode_frames(5):
+        writer.write(f[:, :, ::-1])
+    writer.release()
+    proc = subprocess.run(
+        ["memvln-edge", "run", "--bundle", str(fp32_bundle), "--video", str(path), "--ignore-stop",
+         "--instruction", "go to the red box"], capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    recs = [json.loads(x) for x in proc.stdout.splitlines()]
+    assert [r["step"] for r in recs] == list(range(5))
+    assert "summary:" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--bundle", "/nonexistent/bundle", "--images", "."], "bundle"),
+        (["--bundle", "BUNDLE", "--camera", "/dev/video99"], "/dev/video99"),
+        (["--bundle", "BUNDLE", "--video", "/nonexistent.mp4"], "nonexistent.mp4"),
+        (["--bundle", "BUNDLE", "--images", "IMAGES", "--profile", "mars-rover"], "mars-rover"),
+        (["--bundle", "BUNDLE", "--images", "IMAGES", "--sink", "udp:localhost:notaport"], "port"),
+        (["--bundle", "BUNDLE", "--images", "IMAGES", "--text-action"], "--text-action"),
+        (["--bundle", "BUNDLE", "--images", "IMAGES", "--max-steps", "0"], "max-steps"),
+    ],
+)
+def test_bad_arguments_are_one_line_and_exit_2(fp32_bundle, tmp_path, args, needle):
+    from PIL import Image
+
+    Image.fromarray(episode_frames(1)[0]).save(tmp_path / "0.png")
+    args = [str(fp32_bundle) if a == "BUNDLE" else str(tmp_path) if a == "IMAGES" else a for a in args]
+    proc = subprocess.run(["memvln-edge", "run", *args], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    err = proc.stderr.strip().splitlines()
+    assert err[-1].startswith("error: ") and needle in err[-1] and "Traceback" not in proc.stderr
+    assert proc.stdout == ""
+
+
+def test_tampered_bundle_is_refused(fp32_bundle, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(fp32_bundle, bad)
+    emb = bad / "embed_tokens.npy"
+    data = bytearray(emb.read_bytes())
+    data[-1] ^= 0xFF
+    emb.write_bytes(bytes(data))
+    proc = subprocess.run(["memvln-edge", "info", "--bundle", str(bad)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "sha256" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_info_reports_what_runs_where(fp32_bundle):
+    proc = subprocess.run(["memvln-edge", "info", "--bundle", str(fp32_bundle), "--profile", "jetson-orin-nano-8gb"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    info = json.loads(proc.stdout)
+    assert info["providers"]["available"] and info["providers"]["chosen"][-1] == "CPUExecutionProvider"
+    assert info["precision"] == "fp32" and info["visual_tokens"] > 0 and info["memory_estimate_mb"]["total"] > 0
+    assert {"decoder", "lm_head"} <= set(info["graphs"])
