@@ -72,6 +72,11 @@ class Threshold:
 _FP32 = Threshold(
     "max_rel", "<=", 1e-4, "same math in fp32; only summation order differs (measured ~1e-6)"
 )
+LM_HEAD_WHY = (
+    "reported only: lm_head.onnx serves the autoregressive text-action baseline, never the "
+    "fast action, whose 10-row head stays fp32"
+)
+
 THRESHOLDS: dict[str, dict[str, Threshold]] = {
     "fp32": {
         "values": _FP32,
@@ -86,9 +91,11 @@ THRESHOLDS: dict[str, dict[str, Threshold]] = {
     "int8": {
         "values": Threshold("sqnr_db", ">=", 20.0, "torchao's int8 bar (compute_error > 20 dB)"),
         "agreement": Threshold("rate", ">=", 0.5, "near-tied random-model logits may flip"),
+        "lm_head": Threshold("sqnr_db", "report", 20.0, LM_HEAD_WHY),
     },
     "int4": {
         "values": Threshold("sqnr_db", ">=", 10.0, "4-bit weights: reported, loose bar"),
+        "lm_head": Threshold("sqnr_db", "report", 10.0, LM_HEAD_WHY),
         "agreement": Threshold(
             "rate",
             "report",
@@ -462,7 +469,8 @@ def validate_bundle(
     report.metrics = {k: s.as_dict() for k, s in sorted(stats.items())}
     values = limits["values"]
     for name, s in report.metrics.items():
-        report.add_check(name, values, s[values.metric])
+        limit = limits.get("lm_head", values) if name.startswith("lm_head.") else values
+        report.add_check(name, limit, s[limit.metric])
     for case in ("prefill", "suffix", "one_token"):
         if not report.cases.get(case):
             report.checks.append(

@@ -35,9 +35,15 @@ def default_checkpoint() -> Path:
     return path
 
 
-def default_bundle(precision: str = DEFAULT_PRECISION) -> Path:
-    """The default bundle directory, exported on first use."""
-    ckpt_name = "miniworld-policy" if (SHIPPED_CHECKPOINT / "memvln.json").is_file() else "tiny"
+def default_bundle() -> Path:
+    """The default bundle directory, exported on first use.
+
+    int8 (the CPU speed format) for the shipped trained policy; fp32 for the random fallback,
+    whose near-tied random logits need not survive int8's parity gate.
+    """
+    shipped = (SHIPPED_CHECKPOINT / "memvln.json").is_file()
+    ckpt_name = "miniworld-policy" if shipped else "tiny"
+    precision = DEFAULT_PRECISION if shipped else "fp32"
     path = cache_dir() / f"{ckpt_name}-{precision}"
     if (path / "manifest.json").is_file():
         return path

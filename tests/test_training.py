@@ -1,0 +1,103 @@
+"""The MiniWorld trainer end to end (--quick) and the shipped trained policy.
+
+The shipped checkpoint's digest must equal the one docs/training.md reports, and on fixed
+held-out hallway episodes the policy must beat a seeded random policy.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("transformers")
+if importlib.util.find_spec("miniworld") is None:  # not imported: pyglet must go headless first
+    pytest.skip("MiniWorld is not installed (the `sim` extra)", allow_module_level=True)
+
+from memvln_edge.checkpoint import load_checkpoint  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "memvln_edge" / "data" / "miniworld-policy"
+DOC = ROOT / "docs" / "training.md"
+MAX_BYTES = 20 * 1024 * 1024
+HELD_OUT_HALLWAY = list(range(10))
+
+
+def _load_tool(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "tools" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses resolve their module while the class is built
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_quick_training_runs_end_to_end(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "tools" / "train_miniworld.py"),
+            "--out",
+            str(out),
+            "--quick",
+            "--threads",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["steps"] == 2
+    assert math.isfinite(summary["final_loss"]) and summary["final_loss"] > 0
+    events = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    kinds = {e["event"] for e in events}
+    assert {"config", "collect", "round", "val", "done"} <= kinds
+    assert all(math.isfinite(e["loss"]) for e in events if e["event"] == "round")
+    ckpt = load_checkpoint(out / "checkpoint")
+    assert ckpt.digest() == summary["digest"]
+    assert len(ckpt.action_token_ids) == 10
+    # Only what the trainer wrote: no temp dirs left behind by the atomic write.
+    assert sorted(p.name for p in out.iterdir()) == [
+        "checkpoint",
+        "summary.json",
+        "train_log.jsonl",
+    ]
+
+
+def test_training_plan_keeps_held_out_seeds_out():
+    trainer = _load_tool("train_miniworld")
+    plan = trainer.episode_plan(trainer.TrainConfig())
+    for ranges in plan.values():
+        for rg in ranges.values():
+            assert not set(rg) & set(range(100))
+
+
+def test_shipped_checkpoint_loads_and_matches_documented_digest():
+    ckpt = load_checkpoint(SHIPPED)
+    size = sum(f.stat().st_size for f in SHIPPED.rglob("*") if f.is_file())
+    assert size <= MAX_BYTES, f"shipped checkpoint is {size} bytes"
+    assert ckpt.config["model_type"] == "qwen3_vl"
+    assert len(ckpt.action_token_ids) == 10
+    match = re.search(r"digest[^\n]*?`([0-9a-f]{64})`", DOC.read_text(encoding="utf-8"))
+    assert match, "docs/training.md does not state the checkpoint digest"
+    assert ckpt.digest() == match.group(1)
+
+
+def test_shipped_policy_beats_random_on_held_out_hallway():
+    import torch
+
+    torch.set_num_threads(1)
+    evaluator = _load_tool("eval_policy")
+    trained = evaluator.evaluate(SHIPPED, "hallway", HELD_OUT_HALLWAY, "trained", max_steps=100)
+    random_ = evaluator.evaluate(None, "hallway", HELD_OUT_HALLWAY, "random", max_steps=100, seed=0)
+    assert trained["sr"] > random_["sr"], (trained, random_)

@@ -1,0 +1,627 @@
+"""Train a small MemVLN policy on MiniWorld (behaviour cloning of the oracle expert, then DAgger).
+
+    python tools/train_miniworld.py --out DIR [--seed 0] [--episodes N] [--dagger-rounds K]
+                                    [--epochs E] [--threads T] [--quick]
+
+Every decision is built by ReferencePolicy.build_inputs (episodic memory + SequenceAssembler +
+preprocessing), so training sees exactly the sequence inference builds. At collection time the
+token ids, M-RoPE positions and the (frame, tier resolution) of every visual span are cached with
+the episode's frames (uint8); pixel patches are rebuilt from them per batch with the same
+preprocess_frame. Objective (paper): cross-entropy over the ten action-token logits of the last
+position, the softmax restricted to those ten tokens. Seeds: training episodes come from
+TRAIN_SEED_START upwards, validation (model selection) from VAL_SEED_START; the held-out
+evaluation seeds 0-99 are never touched here.
+
+Writes into --out: checkpoint/ (atomically: temp dir, then rename), train_log.jsonl (one JSON
+object per event) and summary.json. The last line of stdout is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import random
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from memvln_export import tiny
+from tqdm import tqdm
+
+from memvln_edge.actions import to_low_level
+from memvln_edge.errors import MemVLNError
+from memvln_edge.metrics import aggregate, run_episode
+from memvln_edge.preprocess import preprocess_frame
+from memvln_edge.reference import ReferencePolicy
+from memvln_edge.sim import expert_mid_level_action, make_env, make_episodes
+from memvln_edge.spec import MemVLNSpec, PyramidConfig
+
+FAMILIES = ("hallway", "rooms")
+TRAIN_SEED_START = 1000
+VAL_SEED_START = 5000
+HELD_OUT = range(0, 100)  # evaluation seeds: asserted disjoint from everything used here
+TOKENIZER_FILES = (
+    "tokenizer.json",
+    "tokenizer_config.json",
+    "preprocessor_config.json",
+    "memvln.json",
+)
+
+# The shipped size. Pyramid 2/2/4 frames at 96/64/32 px: 2*9 + 2*4 + 4*1 = 30 visual tokens, so a
+# decision is about 90 tokens and a CPU step stays in milliseconds; 96 px is enough to tell the
+# five object colours apart a room away, and 8 frames cover the last 8 decisions (up to 6 m or
+# 360 deg of motion), enough to remember a target seen while turning.
+MINIWORLD_SIZE = tiny.CheckpointSize(
+    vision=dict(
+        depth=3,
+        hidden_size=96,
+        intermediate_size=192,
+        num_heads=3,
+        patch_size=16,
+        spatial_merge_size=2,
+        temporal_patch_size=2,
+        out_hidden_size=128,
+        num_position_embeddings=64,
+        deepstack_visual_indexes=[1, 2],
+    ),
+    text=dict(
+        hidden_size=128,
+        intermediate_size=384,
+        num_hidden_layers=4,
+        num_attention_heads=4,
+        num_key_value_heads=2,
+        head_dim=32,
+        max_position_embeddings=2048,
+        rope_parameters={
+            "rope_type": "default",
+            "rope_theta": 10000.0,
+            "mrope_section": [8, 4, 4],
+            "mrope_interleaved": True,
+        },
+    ),
+    pyramid=PyramidConfig(counts=(2, 2, 4), resolutions=(96, 64, 32)),
+    bpe_vocab=600,
+)
+SIZE_NAME = "miniworld"
+# A short prompt (the template is a checkpoint field, memvln.json "prompt"): the default chat
+# template is ~80 tokens of boilerplate that a from-scratch model gains nothing from, and on two
+# shared CPU cores the sequence length is the training time.
+MINIWORLD_PROMPT = "Instruction: {instruction}\nObservations: {frames}\nAction:"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    seed: int = 0
+    episodes: int = 250  # expert episodes per family
+    dagger_rounds: int = 2
+    dagger_episodes: int = 100  # learner episodes per family per DAgger round
+    epochs: int = 3  # passes over each round's new samples (drawn from the aggregate)
+    batch_size: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    warmup_steps: int = 50
+    max_decisions: int = 40  # per collected episode
+    val_episodes: int = 20  # per family
+    val_max_steps: int = 200  # low-level steps
+    val_every: int = 300  # optimisation steps between validations (0: once per round)
+    threads: int = 1  # 2 only on an otherwise idle machine: OpenMP stalls when cores are shared
+    quick: bool = False
+
+    @property
+    def frame_resolution(self) -> int:
+        return max(MINIWORLD_SIZE.pyramid.resolutions)
+
+
+@dataclass
+class Sample:
+    """One decision: cached sequence, the store indices of its frames at their tiers, the label."""
+
+    input_ids: np.ndarray  # int32 [L]
+    position_ids: np.ndarray  # int32 [3, L]
+    frames: tuple[tuple[int, int], ...]  # (index into the frame store, tier resolution)
+    label: int
+
+
+class FrameStore:
+    """All collected frames (uint8 HxWx3), addressed by a global index."""
+
+    def __init__(self) -> None:
+        self.frames: list[np.ndarray] = []
+
+    def add(self, frame: np.ndarray) -> int:
+        self.frames.append(np.ascontiguousarray(frame, dtype=np.uint8).copy())
+        return len(self.frames) - 1
+
+
+# --------------------------------------------------------------------------------------------
+# Collection
+# --------------------------------------------------------------------------------------------
+
+
+def collect_episode(
+    env, policy: ReferencePolicy, episode, store: FrameStore, choose, max_decisions: int
+) -> list[Sample]:
+    """Roll out one episode; every visited decision state is labelled by the expert.
+
+    ``choose(inputs, label) -> action id`` picks the executed action (expert, learner or a
+    mixture). A STOP the expert disagrees with is replaced by the expert's action so the
+    rollout keeps visiting (and labelling) states; the episode ends on an executed STOP.
+    """
+    policy.reset(episode.instruction)
+    frame = env.reset(episode)
+    keys: list[int] = []  # episode frame index -> store index
+    samples: list[Sample] = []
+    for _ in range(max_decisions):
+        keys.append(store.add(frame))
+        inputs, seq = policy.build_inputs(frame)
+        label = expert_mid_level_action(env, episode)
+        samples.append(
+            Sample(
+                seq.input_ids.astype(np.int32),
+                seq.position_ids.astype(np.int32),
+                tuple((keys[s.frame], s.resolution) for s in seq.frames),
+                label,
+            )
+        )
+        action = choose(inputs, label)
+        if action == 0 and label != 0:
+            action = label
+        if action == 0:
+            break
+        for low in to_low_level(action):
+            result = env.step(low)
+        frame = result.frame
+    return samples
+
+
+def learner_action(model, action_ids: torch.Tensor, inputs: dict) -> int:
+    with torch.inference_mode():
+        out = model(**inputs, logits_to_keep=1)
+    return int(torch.argmax(out.logits[0, -1, action_ids]))
+
+
+def collect(
+    env,
+    policy,
+    episodes,
+    store,
+    model,
+    action_ids,
+    beta: float,
+    rng: random.Random,
+    max_decisions: int,
+    desc: str,
+) -> list[Sample]:
+    """Roll out episodes with the mixture policy: expert with probability beta, else learner."""
+
+    def choose(inputs, label):
+        if beta >= 1.0 or rng.random() < beta:
+            return label
+        return learner_action(model, action_ids, inputs)
+
+    samples: list[Sample] = []
+    model.eval()
+    for ep in tqdm(episodes, desc=desc, leave=False, dynamic_ncols=True):
+        samples.extend(collect_episode(env, policy, ep, store, choose, max_decisions))
+    return samples
+
+
+# --------------------------------------------------------------------------------------------
+# Batches and the objective
+# --------------------------------------------------------------------------------------------
+
+
+def collate(batch: list[Sample], store: FrameStore, vision, pad_id: int) -> dict[str, torch.Tensor]:
+    """Left-pad to the longest sequence so the last position is every sample's last token."""
+    length = max(len(s.input_ids) for s in batch)
+    ids = np.full((len(batch), length), pad_id, dtype=np.int64)
+    pos = np.zeros((3, len(batch), length), dtype=np.int64)
+    mask = np.zeros((len(batch), length), dtype=np.int64)
+    patches, grids = [], []
+    for b, s in enumerate(batch):
+        n = len(s.input_ids)
+        ids[b, length - n :] = s.input_ids
+        pos[:, b, length - n :] = s.position_ids
+        mask[b, length - n :] = 1
+        for key, res in s.frames:
+            p, grid = preprocess_frame(store.frames[key], res, vision)
+            patches.append(p)
+            grids.append(grid)
+    return {
+        "input_ids": torch.from_numpy(ids),
+        "position_ids": torch.from_numpy(pos),
+        "attention_mask": torch.from_numpy(mask),
+        "pixel_values": torch.from_numpy(np.concatenate(patches)),
+        "image_grid_thw": torch.tensor(grids),
+        "labels": torch.tensor([s.label for s in batch]),
+    }
+
+
+def action_loss(model, batch: dict[str, torch.Tensor], action_ids: torch.Tensor):
+    """Cross-entropy over the ten action-token logits of the last position; returns (loss, acc)."""
+    labels = batch["labels"]
+    inputs = {k: v for k, v in batch.items() if k != "labels"}
+    logits = model(**inputs, logits_to_keep=1).logits[:, -1][:, action_ids]
+    loss = F.cross_entropy(logits, labels)
+    acc = (logits.argmax(-1) == labels).float().mean()
+    return loss, acc
+
+
+def lr_at(step: int, total: int, cfg: TrainConfig) -> float:
+    """Linear warmup, then cosine decay to 10% of the peak."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    t = (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps)
+    return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
+
+
+# --------------------------------------------------------------------------------------------
+# Validation
+# --------------------------------------------------------------------------------------------
+
+
+def validate(envs, policy: ReferencePolicy, val_eps: dict, max_steps: int) -> dict[str, float]:
+    """SR / SPL per family on the validation seeds (greedy learner)."""
+    policy.model.eval()
+    out = {}
+
+    def act(frame):
+        return to_low_level(policy.step(frame).action_id)
+
+    for fam, eps in val_eps.items():
+        runs = []
+        for ep in eps:
+            policy.reset(ep.instruction)
+            runs.append(run_episode(envs[fam], ep, act, max_steps).metrics)
+        agg = aggregate(runs)
+        out[f"{fam}_sr"], out[f"{fam}_spl"] = agg["sr"], agg["spl"]
+    out["mean_sr"] = float(np.mean([out[f"{f}_sr"] for f in val_eps]))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Checkpoint writing
+# --------------------------------------------------------------------------------------------
+
+
+def write_checkpoint(model, init_dir: Path, out: Path) -> Path:
+    """Save weights (fp32 safetensors) and the init checkpoint's tokenizer/spec files atomically."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    tmp.chmod(0o755)
+    try:
+        model.save_pretrained(tmp)
+        for name in TOKENIZER_FILES:
+            shutil.copyfile(init_dir / name, tmp / name)
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Main loop
+# --------------------------------------------------------------------------------------------
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+class Logger:
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        path.write_text("", encoding="utf-8")
+
+    def __call__(self, event: str, **fields) -> None:
+        with open(self.path, "a", encoding="utf-8") as fh:
+            fh.write(json.dumps({"event": event, **fields}) + "\n")
+
+
+def episode_plan(cfg: TrainConfig) -> dict[str, dict[str, range]]:
+    """Seed ranges per family: expert, each DAgger round, validation. Disjoint from HELD_OUT."""
+    plan = {}
+    for fam in FAMILIES:
+        start = TRAIN_SEED_START
+        ranges = {"expert": range(start, start + cfg.episodes)}
+        start += cfg.episodes
+        for r in range(cfg.dagger_rounds):
+            ranges[f"dagger{r + 1}"] = range(start, start + cfg.dagger_episodes)
+            start += cfg.dagger_episodes
+        if start > VAL_SEED_START:
+            raise MemVLNError(
+                f"training seeds reach {start}; expected them below the validation seeds "
+                f"{VAL_SEED_START} (use fewer --episodes or --dagger-rounds)"
+            )
+        ranges["val"] = range(VAL_SEED_START, VAL_SEED_START + cfg.val_episodes)
+        for name, rg in ranges.items():
+            assert not set(rg) & set(HELD_OUT), f"{fam} {name} overlaps the held-out seeds"
+        plan[fam] = ranges
+    return plan
+
+
+def train(cfg: TrainConfig, out: Path) -> dict:
+    torch.set_num_threads(cfg.threads)
+    seed_everything(cfg.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    log = Logger(out / "train_log.jsonl")
+    log("config", **asdict(cfg), size=SIZE_NAME, pyramid=MINIWORLD_SIZE.pyramid.as_dict())
+    t_start = time.perf_counter()
+
+    tiny.SIZES.setdefault(SIZE_NAME, MINIWORLD_SIZE)
+    work = Path(tempfile.mkdtemp(prefix=".init.", dir=out))
+    try:
+        init_dir = tiny.make_checkpoint(work / "init", SIZE_NAME, seed=cfg.seed)
+        spec = MemVLNSpec(pyramid=MINIWORLD_SIZE.pyramid, prompt=MINIWORLD_PROMPT)
+        tiny.write_json(init_dir / "memvln.json", spec.as_dict())
+        policy = ReferencePolicy(init_dir, dtype="fp32", device="cpu")
+        model = policy.model
+        n_params = sum(p.numel() for p in model.parameters())
+        log("model", parameters=n_params)
+        action_ids = policy.action_ids
+        pad_id = policy.ckpt.tokenizer.token_to_id("<|endoftext|>")
+        vision = policy.ckpt.vision
+
+        res = cfg.frame_resolution
+        envs = {fam: make_env(f"miniworld:{fam}", res)[0] for fam in FAMILIES}
+        plan = episode_plan(cfg)
+        val_eps = {fam: make_episodes(fam, plan[fam]["val"]) for fam in FAMILIES}
+        store = FrameStore()
+        rng = random.Random(cfg.seed)
+        opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+        data: list[Sample] = []
+        best = {"mean_sr": -1.0}
+        best_state = None
+        step = 0
+        history = []
+        rounds = ["expert"] + [f"dagger{r + 1}" for r in range(cfg.dagger_rounds)]
+        for r, name in enumerate(rounds):
+            beta = 1.0 if r == 0 else 0.5**r  # DAgger mixture: 1, 0.5, 0.25, ...
+            t0 = time.perf_counter()
+            new = []
+            for fam in FAMILIES:
+                eps = make_episodes(fam, plan[fam][name])
+                new.extend(
+                    collect(
+                        envs[fam],
+                        policy,
+                        eps,
+                        store,
+                        model,
+                        action_ids,
+                        beta,
+                        rng,
+                        cfg.max_decisions,
+                        f"{name} {fam} beta={beta:.2f}",
+                    )
+                )
+            data.extend(new)
+            log(
+                "collect",
+                round=name,
+                beta=beta,
+                new_samples=len(new),
+                total_samples=len(data),
+                frames=len(store.frames),
+                seconds=round(time.perf_counter() - t0, 1),
+                label_hist=np.bincount([s.label for s in new], minlength=10).tolist(),
+            )
+
+            # A round takes `epochs` passes' worth of the NEW samples, drawn from the whole
+            # aggregate (DAgger's dataset union), so later rounds cost what the first one did.
+            total = 1 if cfg.quick else cfg.epochs * math.ceil(len(new) / cfg.batch_size)
+            round_step = 0
+            model.train()
+            bar = tqdm(total=total, desc=f"train {name}", dynamic_ncols=True)
+            losses, accs = [], []
+            while round_step < total:
+                order = list(range(len(data)))
+                rng.shuffle(order)
+                for i in range(0, len(order), cfg.batch_size):
+                    if round_step >= total:
+                        break
+                    batch = collate(
+                        [data[j] for j in order[i : i + cfg.batch_size]], store, vision, pad_id
+                    )
+                    for g in opt.param_groups:
+                        g["lr"] = lr_at(round_step, total, cfg)
+                    loss, acc = action_loss(model, batch, action_ids)
+                    if not torch.isfinite(loss):
+                        raise RuntimeError(f"loss is {loss.item()} at step {step}")
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+                    opt.step()
+                    losses.append(loss.item())
+                    accs.append(acc.item())
+                    step += 1
+                    round_step += 1
+                    bar.update(1)
+                    bar.set_postfix(
+                        loss=f"{np.mean(losses[-50:]):.3f}",
+                        acc=f"{np.mean(accs[-50:]):.2f}",
+                        val=f"{best['mean_sr']:.2f}",
+                    )
+                    if step % 50 == 0:
+                        log(
+                            "train",
+                            step=step,
+                            round=name,
+                            loss=float(np.mean(losses[-50:])),
+                            acc=float(np.mean(accs[-50:])),
+                            lr=opt.param_groups[0]["lr"],
+                            seconds=round(time.perf_counter() - t_start, 1),
+                        )
+                    if cfg.val_every and step % cfg.val_every == 0 and round_step < total:
+                        best, best_state = _validate_and_keep(
+                            envs,
+                            policy,
+                            val_eps,
+                            cfg,
+                            step,
+                            name,
+                            log,
+                            best,
+                            best_state,
+                            history,
+                            t_start,
+                        )
+                        model.train()
+            bar.close()
+            log(
+                "round",
+                round=name,
+                steps=round_step,
+                loss=float(np.mean(losses)),
+                final_loss=float(np.mean(losses[-50:])),
+                acc=float(np.mean(accs[-50:])),
+            )
+            best, best_state = _validate_and_keep(
+                envs, policy, val_eps, cfg, step, name, log, best, best_state, history, t_start
+            )
+            model.train()
+
+        model.load_state_dict(best_state)
+        model.eval()
+        ckpt_dir = write_checkpoint(model, init_dir, out / "checkpoint")
+        for env in envs.values():
+            env.close()
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+    from memvln_edge.checkpoint import load_checkpoint
+
+    summary = {
+        "checkpoint": str(ckpt_dir),
+        "digest": load_checkpoint(ckpt_dir).digest(),
+        "parameters": n_params,
+        "samples": len(data),
+        "steps": step,
+        "best_val": best,
+        "val_curve": history,
+        "seconds": round(time.perf_counter() - t_start, 1),
+        "final_loss": float(np.mean(losses[-50:])),
+    }
+    log("done", **summary)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    return summary
+
+
+def _validate_and_keep(
+    envs, policy, val_eps, cfg, step, name, log, best, best_state, history, t_start
+):
+    t0 = time.perf_counter()
+    val = validate(envs, policy, val_eps, cfg.val_max_steps)
+    val.update(step=step, round=name, seconds=round(time.perf_counter() - t0, 1))
+    history.append(val)
+    log("val", **val, elapsed=round(time.perf_counter() - t_start, 1))
+    tqdm.write(
+        f"val step {step} ({name}): "
+        + ", ".join(f"{k}={v:.2f}" for k, v in val.items() if k.endswith("_sr"))
+    )
+    # >= keeps the later (more trained, more DAgger data) model on ties.
+    if best_state is None or val["mean_sr"] >= best["mean_sr"]:
+        best = dict(val)
+        best_state = copy.deepcopy(policy.model.state_dict())
+    return best, best_state
+
+
+QUICK = dict(
+    episodes=2,
+    dagger_rounds=1,
+    dagger_episodes=1,
+    epochs=1,
+    batch_size=2,
+    warmup_steps=1,
+    max_decisions=4,
+    val_episodes=1,
+    val_max_steps=6,
+)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    d = TrainConfig()
+    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument(
+        "--episodes", type=int, default=d.episodes, help="expert episodes per family"
+    )
+    parser.add_argument("--dagger-rounds", type=int, default=d.dagger_rounds)
+    parser.add_argument(
+        "--dagger-episodes",
+        type=int,
+        default=d.dagger_episodes,
+        help="learner episodes per family per DAgger round",
+    )
+    parser.add_argument(
+        "--epochs",
+        type=int,
+        default=d.epochs,
+        help="passes over each round's new samples per round",
+    )
+    parser.add_argument("--batch-size", type=int, default=d.batch_size)
+    parser.add_argument("--lr", type=float, default=d.lr)
+    parser.add_argument("--val-episodes", type=int, default=d.val_episodes)
+    parser.add_argument("--val-every", type=int, default=d.val_every)
+    parser.add_argument("--threads", type=int, default=d.threads)
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="two optimisation steps (expert round + one DAgger round) on a handful of short episodes",
+    )
+    args = parser.parse_args(argv)
+    fields = {
+        k: getattr(args, k)
+        for k in (
+            "seed",
+            "episodes",
+            "dagger_rounds",
+            "dagger_episodes",
+            "epochs",
+            "batch_size",
+            "lr",
+            "val_episodes",
+            "val_every",
+            "threads",
+            "quick",
+        )
+    }
+    if args.quick:
+        fields.update(QUICK)
+    for k in ("episodes", "epochs", "batch_size", "threads", "val_episodes"):
+        if fields[k] < 1:
+            print(f"error: --{k.replace('_', '-')} = {fields[k]}; expected >= 1", file=sys.stderr)
+            return 2
+    try:
+        summary = train(TrainConfig(**fields), Path(args.out))
+    except MemVLNError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(
+        json.dumps(
+            {
+                k: summary[k]
+                for k in ("digest", "samples", "steps", "seconds", "final_loss", "best_val")
+            }
+        )
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
