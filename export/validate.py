@@ -271,8 +271,19 @@ class _Episode:
         self.num_layers = ckpt.text_config["num_hidden_layers"]
 
     def frame(self) -> np.ndarray:
+        """A smooth random scene: a low-frequency colour field plus mild pixel noise.
+
+        Not white noise: white noise drives a trained vision tower far outside its input
+        distribution and understates quantised parity (shipped MiniWorld policy, int8 vision_96:
+        15.2 dB on white noise vs 49.5 dB on MiniWorld frames; docs/export.md).
+        """
+        from PIL import Image
+
         h, w = (int(x) for x in self.rng.integers(48, 160, size=2))
-        return self.rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
+        coarse = self.rng.integers(0, 256, size=(4, 5, 3), dtype=np.uint8)
+        field = np.asarray(Image.fromarray(coarse).resize((w, h), Image.Resampling.BICUBIC), dtype=np.float32)
+        noisy = field + self.rng.normal(0.0, 6.0, size=field.shape)
+        return np.clip(noisy, 0, 255).astype(np.uint8)
 
     def reference(
         self, inputs: dict, vision, input_ids, position_ids

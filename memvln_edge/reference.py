@@ -65,9 +65,13 @@ def _bnb_config(quantisation: str, compute_dtype: torch.dtype):
         raise MemVLNError(
             f"quantisation {quantisation!r} needs bitsandbytes; install the `bnb` extra"
         ) from None
+    # The vision tower stays in full precision: it is small, and bitsandbytes' CPU 4-bit kernels
+    # need input widths that are multiples of the 64-wide block, which small towers are not.
+    skip = ["model.visual", "lm_head"]
     if quantisation == "bnb8":
-        return BitsAndBytesConfig(load_in_8bit=True)
-    return BitsAndBytesConfig(load_in_4bit=True, bnb_4bit_quant_type="nf4", bnb_4bit_compute_dtype=compute_dtype)
+        return BitsAndBytesConfig(load_in_8bit=True, llm_int8_skip_modules=skip)
+    return BitsAndBytesConfig(load_in_4bit=True, bnb_4bit_quant_type="nf4", bnb_4bit_compute_dtype=compute_dtype,
+                              llm_int8_skip_modules=skip)
 
 
 class ReferencePolicy:

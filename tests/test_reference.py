@@ -96,3 +96,17 @@ def test_parse_text_action(text, expected):
 @pytest.mark.parametrize("action_id", range(10))
 def test_action_text_round_trips(action_id):
     assert parse_text_action(action_text(action_id)) == (action_id, True)
+
+
+@pytest.mark.parametrize("quantisation, layer, max_rel", [("bnb8", "Linear8bitLt", 0.05), ("bnb4", "Linear4bit", 0.3)])
+def test_bitsandbytes_reference(tiny_ckpt, frames, policy, quantisation, layer, max_rel):
+    """bitsandbytes really quantises the text layers (vision stays fp) and stays close to fp32."""
+    pytest.importorskip("bitsandbytes", reason="requires bitsandbytes (the bnb extra)")
+    q = ReferencePolicy(tiny_ckpt, device="cpu", quantisation=quantisation)
+    assert type(q.model.model.language_model.layers[0].mlp.up_proj).__name__ == layer
+    assert type(q.model.model.visual.blocks[0].mlp.linear_fc1).__name__ == "Linear"
+    a = run(q, frames[:3])
+    b = run(policy, frames[:3])
+    for x, y in zip(a, b):
+        err = float(np.abs(x.logits - y.logits).max()) / float(np.abs(y.logits).max())
+        assert 0 < err < max_rel  # > 0: the weights really changed
