@@ -277,3 +277,29 @@ def test_info_reports_what_runs_where(fp32_bundle):
     assert info["providers"]["available"] and info["providers"]["chosen"][-1] == "CPUExecutionProvider"
     assert info["precision"] == "fp32" and info["visual_tokens"] > 0 and info["memory_estimate_mb"]["total"] > 0
     assert {"decoder", "lm_head"} <= set(info["graphs"])
+
+
+def test_sigterm_emits_stop_and_exits_cleanly(fp32_bundle, tmp_path):
+    import signal
+    import time
+
+    import cv2
+
+    path = tmp_path / "long.mp4"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 5, (96, 72))
+    for f in episode_frames(60):  # 12 s at 5 fps, replayed in real time
+        writer.write(f[:, :, ::-1])
+    writer.release()
+    proc = subprocess.Popen(
+        ["memvln-edge", "run", "--bundle", str(fp32_bundle), "--video", str(path), "--realtime",
+         "--ignore-stop", "--instruction", "go"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    first = proc.stdout.readline()  # blocks until the loop runs
+    assert json.loads(first)["step"] == 0
+    proc.send_signal(signal.SIGTERM)
+    t0 = time.monotonic()
+    out, err = proc.communicate(timeout=30)
+    assert time.monotonic() - t0 < 10
+    last = json.loads(out.strip().splitlines()[-1])
+    assert last["action_id"] == 0 and "interrupted" in last["reason"]
+    assert proc.returncode == 130 and "summary:" in err and "Traceback" not in err
