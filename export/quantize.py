@@ -127,7 +127,9 @@ def _quiet_onnxruntime():
     ]
     levels = [lg.level for lg in loggers]
     for lg in loggers:
-        lg.setLevel(logging.WARNING)
+        # ERROR, not WARNING: quantize_dynamic warns once per graph to "consider pre-processing",
+        # advice for static calibration that does not apply to these graphs.
+        lg.setLevel(logging.ERROR)
     try:
         yield
     finally:
