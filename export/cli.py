@@ -15,9 +15,8 @@ import signal
 import sys
 from pathlib import Path
 
-from memvln_export.quantize import BLOCK_SIZES, INT4_ALGORITHMS, QuantConfig
-
 from memvln_edge.errors import MemVLNError
+from memvln_export.quantize import BLOCK_SIZES, INT4_ALGORITHMS, QuantConfig
 
 
 class _Parser(argparse.ArgumentParser):

@@ -24,10 +24,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import onnx
-from memvln_export.trace import TracedGraph
 
 from memvln_edge.bundle import Quantisation
 from memvln_edge.errors import MemVLNError
+from memvln_export.trace import TracedGraph
 
 KEEP_FP_CHOICES = ("first", "last", "vision")
 INT4_ALGORITHMS = ("rtn", "hqq")

@@ -40,24 +40,64 @@ class CheckpointSize:
 
 SIZES: dict[str, CheckpointSize] = {
     "tiny": CheckpointSize(
-        vision=dict(depth=3, hidden_size=32, intermediate_size=64, num_heads=2, patch_size=16,
-                    spatial_merge_size=2, temporal_patch_size=2, out_hidden_size=64,
-                    num_position_embeddings=64, deepstack_visual_indexes=[0, 1]),
-        text=dict(hidden_size=64, intermediate_size=128, num_hidden_layers=3, num_attention_heads=4,
-                  num_key_value_heads=2, head_dim=16, max_position_embeddings=4096,
-                  rope_parameters={"rope_type": "default", "rope_theta": 500000.0,
-                                   "mrope_section": [4, 2, 2], "mrope_interleaved": True}),
+        vision=dict(
+            depth=3,
+            hidden_size=32,
+            intermediate_size=64,
+            num_heads=2,
+            patch_size=16,
+            spatial_merge_size=2,
+            temporal_patch_size=2,
+            out_hidden_size=64,
+            num_position_embeddings=64,
+            deepstack_visual_indexes=[0, 1],
+        ),
+        text=dict(
+            hidden_size=64,
+            intermediate_size=128,
+            num_hidden_layers=3,
+            num_attention_heads=4,
+            num_key_value_heads=2,
+            head_dim=16,
+            max_position_embeddings=4096,
+            rope_parameters={
+                "rope_type": "default",
+                "rope_theta": 500000.0,
+                "mrope_section": [4, 2, 2],
+                "mrope_interleaved": True,
+            },
+        ),
         pyramid=PyramidConfig(counts=(2, 2, 4), resolutions=(96, 64, 32)),
         bpe_vocab=600,
     ),
     "bench": CheckpointSize(
-        vision=dict(depth=4, hidden_size=256, intermediate_size=1024, num_heads=4, patch_size=16,
-                    spatial_merge_size=2, temporal_patch_size=2, out_hidden_size=512,
-                    num_position_embeddings=1024, deepstack_visual_indexes=[1, 2, 3]),
-        text=dict(hidden_size=512, intermediate_size=1536, num_hidden_layers=6, num_attention_heads=8,
-                  num_key_value_heads=4, head_dim=64, max_position_embeddings=32768,
-                  rope_parameters={"rope_type": "default", "rope_theta": 500000.0,
-                                   "mrope_section": [12, 10, 10], "mrope_interleaved": True}),
+        vision=dict(
+            depth=4,
+            hidden_size=256,
+            intermediate_size=1024,
+            num_heads=4,
+            patch_size=16,
+            spatial_merge_size=2,
+            temporal_patch_size=2,
+            out_hidden_size=512,
+            num_position_embeddings=1024,
+            deepstack_visual_indexes=[1, 2, 3],
+        ),
+        text=dict(
+            hidden_size=512,
+            intermediate_size=1536,
+            num_hidden_layers=6,
+            num_attention_heads=8,
+            num_key_value_heads=4,
+            head_dim=64,
+            max_position_embeddings=32768,
+            rope_parameters={
+                "rope_type": "default",
+                "rope_theta": 500000.0,
+                "mrope_section": [12, 10, 10],
+                "mrope_interleaved": True,
+            },
+        ),
         pyramid=PyramidConfig(counts=(4, 8, 32), resolutions=(512, 256, 128)),
         bpe_vocab=4000,
     ),
@@ -75,17 +115,25 @@ def instruction_corpus(seed: int, n: int = 3000) -> list[str]:
     lines = []
     for _ in range(n):
         c, o, p, v = rng.choice(COLOURS), rng.choice(OBJECTS), rng.choice(PLACES), rng.choice(VERBS)
-        lines.append(rng.choice([
-            f"{v} down the {p} and stop at the {c} {o}.",
-            f"{v} to the {c} {o} and stop.",
-            f"turn {rng.choice(['left', 'right'])} at the {p}, then {v} to the {c} {o}.",
-            f"{v} past the {c} {o} into the {p} and wait there.",
-        ]))
-        lines.append(rng.choice([
-            "The next action is stop.",
-            f"The next action is move forward {rng.choice([25, 50, 75])} cm.",
-            f"The next action is turn {rng.choice(['left', 'right'])} {rng.choice([15, 30, 45])} degrees.",
-        ]))
+        lines.append(
+            rng.choice(
+                [
+                    f"{v} down the {p} and stop at the {c} {o}.",
+                    f"{v} to the {c} {o} and stop.",
+                    f"turn {rng.choice(['left', 'right'])} at the {p}, then {v} to the {c} {o}.",
+                    f"{v} past the {c} {o} into the {p} and wait there.",
+                ]
+            )
+        )
+        lines.append(
+            rng.choice(
+                [
+                    "The next action is stop.",
+                    f"The next action is move forward {rng.choice([25, 50, 75])} cm.",
+                    f"The next action is turn {rng.choice(['left', 'right'])} {rng.choice([15, 30, 45])} degrees.",
+                ]
+            )
+        )
     return lines
 
 
@@ -106,14 +154,21 @@ def train_tokenizer(seed: int, vocab_size: int, action_tokens: tuple[str, ...]) 
     return tok
 
 
-def make_checkpoint(out: str | Path, size: str = "tiny", seed: int = 0, shard_size: str | None = None,
-                    overwrite: bool = False) -> Path:
+def make_checkpoint(
+    out: str | Path,
+    size: str = "tiny",
+    seed: int = 0,
+    shard_size: str | None = None,
+    overwrite: bool = False,
+) -> Path:
     """Write a random MemVLN checkpoint to `out` (atomically: temp dir, then rename)."""
     import torch
     from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
     if size not in SIZES:
-        raise MemVLNError(f"checkpoint size {size!r} is unknown; expected one of {', '.join(SIZES)}")
+        raise MemVLNError(
+            f"checkpoint size {size!r} is unknown; expected one of {', '.join(SIZES)}"
+        )
     out = Path(out)
     if out.exists() and not overwrite:
         raise MemVLNError(f"{out}: already exists; expected a new path (or pass --overwrite)")
@@ -143,22 +198,28 @@ def make_checkpoint(out: str | Path, size: str = "tiny", seed: int = 0, shard_si
         hf_logging.disable_progress_bar()
         model.save_pretrained(tmp, **kwargs)
         tokenizer.save(str(tmp / "tokenizer.json"))
-        write_json(tmp / "tokenizer_config.json", {
-            "tokenizer_class": "PreTrainedTokenizerFast",
-            "model_max_length": spec_size.text["max_position_embeddings"],
-            "eos_token": "<|im_end|>",
-            "pad_token": "<|endoftext|>",
-        })
+        write_json(
+            tmp / "tokenizer_config.json",
+            {
+                "tokenizer_class": "PreTrainedTokenizerFast",
+                "model_max_length": spec_size.text["max_position_embeddings"],
+                "eos_token": "<|im_end|>",
+                "pad_token": "<|endoftext|>",
+            },
+        )
         factor = spec_size.vision["patch_size"] * spec_size.vision["spatial_merge_size"]
-        write_json(tmp / "preprocessor_config.json", {
-            "image_processor_type": "Qwen2VLImageProcessor",
-            "patch_size": spec_size.vision["patch_size"],
-            "merge_size": spec_size.vision["spatial_merge_size"],
-            "temporal_patch_size": spec_size.vision["temporal_patch_size"],
-            "image_mean": [0.5, 0.5, 0.5],
-            "image_std": [0.5, 0.5, 0.5],
-            "size": {"shortest_edge": factor * factor, "longest_edge": 1024 * 1024},
-        })
+        write_json(
+            tmp / "preprocessor_config.json",
+            {
+                "image_processor_type": "Qwen2VLImageProcessor",
+                "patch_size": spec_size.vision["patch_size"],
+                "merge_size": spec_size.vision["spatial_merge_size"],
+                "temporal_patch_size": spec_size.vision["temporal_patch_size"],
+                "image_mean": [0.5, 0.5, 0.5],
+                "image_std": [0.5, 0.5, 0.5],
+                "size": {"shortest_edge": factor * factor, "longest_edge": 1024 * 1024},
+            },
+        )
         write_json(tmp / "memvln.json", MemVLNSpec(pyramid=spec_size.pyramid).as_dict())
         if out.exists():
             shutil.rmtree(out)

@@ -18,9 +18,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from memvln_export.modules import DecoderStep, LMHead, TextDims, VisionDims, VisionTower
 
 from memvln_edge import bundle as B
+from memvln_export.modules import DecoderStep, LMHead, TextDims, VisionDims, VisionTower
 
 OPSET = 18
 # Beyond this many parameter bytes a graph is written with external data (the protobuf limit is 2 GiB).

@@ -27,10 +27,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from memvln_export.trace import TracedGraph
 
 from memvln_edge import bundle as B
 from memvln_edge.checkpoint import Checkpoint
+from memvln_export.trace import TracedGraph
 
 INSTRUCTION_WORDS = (
     "walk",
@@ -281,7 +281,9 @@ class _Episode:
 
         h, w = (int(x) for x in self.rng.integers(48, 160, size=2))
         coarse = self.rng.integers(0, 256, size=(4, 5, 3), dtype=np.uint8)
-        field = np.asarray(Image.fromarray(coarse).resize((w, h), Image.Resampling.BICUBIC), dtype=np.float32)
+        field = np.asarray(
+            Image.fromarray(coarse).resize((w, h), Image.Resampling.BICUBIC), dtype=np.float32
+        )
         noisy = field + self.rng.normal(0.0, 6.0, size=field.shape)
         return np.clip(noisy, 0, 255).astype(np.uint8)
 

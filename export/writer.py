@@ -21,12 +21,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from memvln_export.quantize import QuantConfig
-
 from memvln_edge import bundle as B
 from memvln_edge.actions import ACTIONS
 from memvln_edge.checkpoint import TOKENIZER_FILES, Checkpoint, load_checkpoint
 from memvln_edge.errors import MemVLNError
+from memvln_export.quantize import QuantConfig
 
 PARTIAL = ".partial-"
 PID_FILE = ".memvln-export.pid"
@@ -178,6 +177,7 @@ def export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
 def build_graphs(ckpt: Checkpoint, tmp: Path, quant: QuantConfig, stage) -> tuple[list, dict, dict]:
     """Trace fp32 graphs into tmp/.fp32, apply the precision pass into tmp, write the rest."""
     import numpy as np
+
     from memvln_export import modules as M
     from memvln_export import trace
     from memvln_export.quantize import quantize_graph

@@ -64,7 +64,7 @@ class Sequence:
         if other is None:
             return 0
         n = 0
-        for a, b in zip(self.spans, other.spans):
+        for a, b in zip(self.spans, other.spans, strict=False):
             if a != b:
                 break
             n = a.end
@@ -83,7 +83,9 @@ class EpisodePrompt:
 class SequenceAssembler:
     """Builds the step sequence; the tokenizer is used once per episode, never per step."""
 
-    def __init__(self, tokenizer: Any, spec: MemVLNSpec, geometry: VisionGeometry, special: SpecialTokens) -> None:
+    def __init__(
+        self, tokenizer: Any, spec: MemVLNSpec, geometry: VisionGeometry, special: SpecialTokens
+    ) -> None:
         self.tokenizer = tokenizer
         self.spec = spec
         self.geometry = geometry
@@ -122,7 +124,11 @@ class SequenceAssembler:
         merge = self.geometry.merge_size
         for sel in selection:
             start = len(ids)
-            grid = (1, sel.resolution // self.geometry.patch_size, sel.resolution // self.geometry.patch_size)
+            grid = (
+                1,
+                sel.resolution // self.geometry.patch_size,
+                sel.resolution // self.geometry.patch_size,
+            )
             gh, gw = grid[1] // merge, grid[2] // merge
             ids.append(self.special.vision_start)
             pos.append(np.full((3, 1), cursor))
@@ -130,7 +136,9 @@ class SequenceAssembler:
             rows, cols = np.meshgrid(np.arange(gh), np.arange(gw), indexing="ij")
             pad_start = len(ids)
             ids.extend([self.special.image] * (gh * gw))
-            pos.append(np.stack([np.full(gh * gw, cursor), cursor + rows.ravel(), cursor + cols.ravel()]))
+            pos.append(
+                np.stack([np.full(gh * gw, cursor), cursor + rows.ravel(), cursor + cols.ravel()])
+            )
             cursor += max(gh, gw)
             frames.append(FrameSlot(sel.frame, sel.resolution, grid, pad_start, len(ids)))
             ids.append(self.special.vision_end)

@@ -111,7 +111,9 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     config = _read_json(root / "config.json", required=True)
     _check_config(root / "config.json", config)
     vision = _vision_geometry(root, config)
-    spec = parse_spec(_read_json(root / "memvln.json", required=True), root / "memvln.json", vision.factor)
+    spec = parse_spec(
+        _read_json(root / "memvln.json", required=True), root / "memvln.json", vision.factor
+    )
     tokenizer = _load_tokenizer(root)
     special = _special_tokens(root, config, tokenizer)
     action_ids = _action_token_ids(root, spec, tokenizer, special)
@@ -129,7 +131,9 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
 def _read_json(path: Path, required: bool) -> Any:
     if not path.is_file():
         if required:
-            raise CheckpointError(f"{path}: file is missing; expected it in the checkpoint directory")
+            raise CheckpointError(
+                f"{path}: file is missing; expected it in the checkpoint directory"
+            )
         return None
     try:
         return json.loads(path.read_text(encoding="utf-8"))
@@ -158,7 +162,9 @@ def _check_config(path: Path, config: Any) -> None:
                 )
     for key in ("image_token_id", "video_token_id", "vision_start_token_id", "vision_end_token_id"):
         if not isinstance(config.get(key), int):
-            raise CheckpointError(f"{path}: {key} = {config.get(key)!r}; expected an integer token id")
+            raise CheckpointError(
+                f"{path}: {key} = {config.get(key)!r}; expected an integer token id"
+            )
 
 
 def _vision_geometry(root: Path, config: dict[str, Any]) -> VisionGeometry:
@@ -196,12 +202,16 @@ def _load_tokenizer(root: Path) -> Any:
 
     for name in TOKENIZER_FILES:
         if not (root / name).is_file():
-            raise CheckpointError(f"{root / name}: file is missing; expected the tokenizer files {list(TOKENIZER_FILES)}")
+            raise CheckpointError(
+                f"{root / name}: file is missing; expected the tokenizer files {list(TOKENIZER_FILES)}"
+            )
     _read_json(root / "tokenizer_config.json", required=True)
     try:
         return Tokenizer.from_file(str(root / "tokenizer.json"))
     except Exception as exc:  # tokenizers raises a bare Exception on malformed files
-        raise CheckpointError(f"{root / 'tokenizer.json'}: cannot be loaded ({exc}); expected a tokenizers JSON file") from None
+        raise CheckpointError(
+            f"{root / 'tokenizer.json'}: cannot be loaded ({exc}); expected a tokenizers JSON file"
+        ) from None
 
 
 def _special_tokens(root: Path, config: dict[str, Any], tokenizer: Any) -> SpecialTokens:
@@ -220,7 +230,9 @@ def _special_tokens(root: Path, config: dict[str, Any], tokenizer: Any) -> Speci
     return special
 
 
-def _action_token_ids(root: Path, spec: MemVLNSpec, tokenizer: Any, special: SpecialTokens) -> tuple[int, ...]:
+def _action_token_ids(
+    root: Path, spec: MemVLNSpec, tokenizer: Any, special: SpecialTokens
+) -> tuple[int, ...]:
     ids = []
     reserved = set(vars(special).values())
     for i, token in enumerate(spec.action_tokens):
@@ -249,18 +261,24 @@ def _weight_files(root: Path) -> tuple[Path, ...]:
         data = _read_json(index, required=True)
         weight_map = data.get("weight_map") if isinstance(data, dict) else None
         if not isinstance(weight_map, dict) or not weight_map:
-            raise CheckpointError(f"{index}: weight_map is missing; expected an object tensor -> shard file")
+            raise CheckpointError(
+                f"{index}: weight_map is missing; expected an object tensor -> shard file"
+            )
         names = sorted(set(weight_map.values()))
         files = []
         for name in names:
             shard = (root / name).resolve()
             if root.resolve() not in shard.parents:
-                raise CheckpointError(f"{index}: shard {name!r} is outside the checkpoint; expected a file name in {root}")
+                raise CheckpointError(
+                    f"{index}: shard {name!r} is outside the checkpoint; expected a file name in {root}"
+                )
             files.append(root / name)
     elif (root / "model.safetensors").is_file():
         files = [root / "model.safetensors"]
     else:
-        bins = sorted(p.name for p in root.glob("*.bin")) + sorted(p.name for p in root.glob("*.pt"))
+        bins = sorted(p.name for p in root.glob("*.bin")) + sorted(
+            p.name for p in root.glob("*.pt")
+        )
         hint = f" (found {bins}: pickle formats are refused)" if bins else ""
         raise CheckpointError(
             f"{root}: no model.safetensors or model.safetensors.index.json{hint}; expected safetensors weights"
@@ -281,11 +299,15 @@ def read_safetensors_header(path: Path) -> dict[str, Any]:
             raise CheckpointError(f"{path}: truncated; expected a safetensors file")
         (n,) = struct.unpack("<Q", raw)
         if n > min(size - 8, MAX_SAFETENSORS_HEADER):
-            raise CheckpointError(f"{path}: header length {n} is invalid; expected a safetensors file")
+            raise CheckpointError(
+                f"{path}: header length {n} is invalid; expected a safetensors file"
+            )
         try:
             header = json.loads(fh.read(n))
         except (json.JSONDecodeError, UnicodeDecodeError):
-            raise CheckpointError(f"{path}: header is not JSON; expected a safetensors file") from None
+            raise CheckpointError(
+                f"{path}: header is not JSON; expected a safetensors file"
+            ) from None
     if not isinstance(header, dict):
         raise CheckpointError(f"{path}: header is not an object; expected a safetensors file")
     return header

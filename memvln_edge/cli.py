@@ -29,26 +29,53 @@ def _add_run(sub: Any) -> None:
     p = sub.add_parser("run", help="drive a policy from a frame source, one JSON record per step")
     model = p.add_mutually_exclusive_group()
     model.add_argument("--bundle", help="exported bundle directory (onnxruntime; no torch)")
-    model.add_argument("--reference", metavar="CKPT", help="MemVLN checkpoint run with transformers")
+    model.add_argument(
+        "--reference", metavar="CKPT", help="MemVLN checkpoint run with transformers"
+    )
     src = p.add_mutually_exclusive_group()
     src.add_argument("--camera", help="V4L2 device (/dev/video0) or index")
     src.add_argument("--video", help="video file, read one frame per decision")
     src.add_argument("--images", help="folder of images, read in natural order")
     src.add_argument("--sim", metavar="ENV", help="simulator, e.g. miniworld or miniworld:hallway")
-    p.add_argument("--instruction", default=None, help=f"navigation instruction (default: {DEFAULT_INSTRUCTION!r})")
+    p.add_argument(
+        "--instruction",
+        default=None,
+        help=f"navigation instruction (default: {DEFAULT_INSTRUCTION!r})",
+    )
     p.add_argument("--max-steps", type=int, default=None)
-    p.add_argument("--ignore-stop", action="store_true", help="record STOP and keep going (benchmarks)")
-    p.add_argument("--profile", default="cpu", help="device profile name or .toml path (default: cpu)")
+    p.add_argument(
+        "--ignore-stop", action="store_true", help="record STOP and keep going (benchmarks)"
+    )
+    p.add_argument(
+        "--profile", default="cpu", help="device profile name or .toml path (default: cpu)"
+    )
     p.add_argument("--sink", default="-", help="'-' (stdout), file:PATH or udp:HOST:PORT")
     p.add_argument("--on-fault", default="stop", choices=("stop", "retry"))
-    p.add_argument("--deadline-ms", type=float, default=None, help="override the profile's deadline")
+    p.add_argument(
+        "--deadline-ms", type=float, default=None, help="override the profile's deadline"
+    )
     p.add_argument("--read-timeout", type=float, default=2.0, help="seconds to wait for a frame")
     p.add_argument("--strict-provider", action="store_true", help="refuse to fall back to CPU")
-    p.add_argument("--no-reuse", action="store_true", help="bundle: recompute everything every step")
-    p.add_argument("--text-action", action="store_true", help="reference: autoregressive text actions")
-    p.add_argument("--dtype", default="auto", choices=("auto", "fp32", "bf16", "fp16"), help="reference dtype")
-    p.add_argument("--quantisation", default="none", choices=("none", "bnb8", "bnb4"), help="reference bitsandbytes")
-    p.add_argument("--realtime", action="store_true", help="--video: replay at the file's frame rate, like a camera")
+    p.add_argument(
+        "--no-reuse", action="store_true", help="bundle: recompute everything every step"
+    )
+    p.add_argument(
+        "--text-action", action="store_true", help="reference: autoregressive text actions"
+    )
+    p.add_argument(
+        "--dtype", default="auto", choices=("auto", "fp32", "bf16", "fp16"), help="reference dtype"
+    )
+    p.add_argument(
+        "--quantisation",
+        default="none",
+        choices=("none", "bnb8", "bnb4"),
+        help="reference bitsandbytes",
+    )
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="--video: replay at the file's frame rate, like a camera",
+    )
     p.add_argument("--seed", type=int, default=0, help="--sim: episode seed")
     p.set_defaults(func=cmd_run)
 
@@ -89,10 +116,16 @@ def make_policy(args: Any, profile: Any) -> Any:
     if args.reference:
         from memvln_edge.reference import ReferencePolicy
 
-        return ReferencePolicy(args.reference, dtype=args.dtype, quantisation=args.quantisation,
-                               text_action=args.text_action)
+        return ReferencePolicy(
+            args.reference,
+            dtype=args.dtype,
+            quantisation=args.quantisation,
+            text_action=args.text_action,
+        )
     if args.text_action:
-        raise MemVLNError("--text-action is a reference-policy mode; expected it with --reference CKPT")
+        raise MemVLNError(
+            "--text-action is a reference-policy mode; expected it with --reference CKPT"
+        )
     from memvln_edge.runtime.onnx_policy import OnnxPolicy
     from memvln_edge.runtime.sessions import SessionConfig
 
@@ -108,7 +141,9 @@ def make_policy(args: Any, profile: Any) -> Any:
         graph_optimization=profile.graph_optimization,
         strict=args.strict_provider,
     )
-    policy = OnnxPolicy(bundle, session=session, reuse=not args.no_reuse, io_binding=profile.io_binding or None)
+    policy = OnnxPolicy(
+        bundle, session=session, reuse=not args.no_reuse, io_binding=profile.io_binding or None
+    )
     if pyramid is not None:
         merged = PyramidConfig(
             counts=pyramid.counts or policy.pyramid.counts,
@@ -116,8 +151,13 @@ def make_policy(args: Any, profile: Any) -> Any:
             variant=pyramid.variant or policy.pyramid.variant,
             long_term_sampling=policy.pyramid.long_term_sampling,
         )
-        policy = OnnxPolicy(policy.bundle, session=session, reuse=not args.no_reuse, pyramid=merged,
-                            io_binding=profile.io_binding or None)
+        policy = OnnxPolicy(
+            policy.bundle,
+            session=session,
+            reuse=not args.no_reuse,
+            pyramid=merged,
+            io_binding=profile.io_binding or None,
+        )
     return policy
 
 
@@ -158,7 +198,9 @@ def cmd_run(args: Any) -> int:
     )
     policy = make_policy(args, profile)
     sink = make_sink(args.sink)
-    print(f"memvln-edge: {policy.name} on {source.name}, instruction {instruction!r}", file=sys.stderr)
+    print(
+        f"memvln-edge: {policy.name} on {source.name}, instruction {instruction!r}", file=sys.stderr
+    )
     try:
         with source:
             summary = ControlLoop(policy, source, sink, config).run()

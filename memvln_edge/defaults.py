@@ -55,7 +55,9 @@ def default_bundle() -> Path:
             f"no default bundle at {path} and the export toolchain is not installed ({exc.name} "
             "missing); expected `pip install memvln-edge[export]` once, or pass --bundle DIR"
         ) from None
-    print(f"memvln-edge: exporting the default {precision} bundle to {path} (once)", file=sys.stderr)
+    print(
+        f"memvln-edge: exporting the default {precision} bundle to {path} (once)", file=sys.stderr
+    )
     quant = QuantConfig(precision=precision).validate()
     export_bundle(ExportOptions(ckpt=default_checkpoint(), out=path, quant=quant, overwrite=True))
     return path

@@ -53,7 +53,7 @@ def visual_token_budget(pyramid: PyramidConfig, patch_size: int = 16, merge_size
     """Visual tokens of a full memory (all tiers filled)."""
     return sum(
         n * tokens_per_frame(r, patch_size, merge_size)
-        for n, r in zip(pyramid.counts, pyramid.resolutions)
+        for n, r in zip(pyramid.counts, pyramid.resolutions, strict=True)
     )
 
 

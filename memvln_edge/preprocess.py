@@ -18,7 +18,11 @@ def resize_frame(image: np.ndarray, side: int) -> np.ndarray:
     """Resize an HxWx3 uint8 RGB frame to side x side (bicubic, like the HF processor)."""
     if image.shape[0] == side and image.shape[1] == side:
         return image
-    pil = Image.fromarray(image, mode="RGB") if image.dtype == np.uint8 else Image.fromarray(image.astype(np.uint8))
+    pil = (
+        Image.fromarray(image, mode="RGB")
+        if image.dtype == np.uint8
+        else Image.fromarray(image.astype(np.uint8))
+    )
     return np.asarray(pil.resize((side, side), resample=Image.Resampling.BICUBIC))
 
 
@@ -39,9 +43,13 @@ def patchify(chw: np.ndarray, patch: int, merge: int, temporal: int) -> tuple[np
     return np.ascontiguousarray(x.reshape(gh * gw, c * temporal * patch * patch)), gh, gw
 
 
-def preprocess_frame(image: np.ndarray, side: int, geometry: VisionGeometry) -> tuple[np.ndarray, tuple[int, int, int]]:
+def preprocess_frame(
+    image: np.ndarray, side: int, geometry: VisionGeometry
+) -> tuple[np.ndarray, tuple[int, int, int]]:
     """One frame at one tier: (patches float32 [N, patch_dim], grid_thw (1, gh, gw))."""
     resized = resize_frame(image, side)
     chw = normalize(resized, geometry.image_mean, geometry.image_std)
-    patches, gh, gw = patchify(chw, geometry.patch_size, geometry.merge_size, geometry.temporal_patch_size)
+    patches, gh, gw = patchify(
+        chw, geometry.patch_size, geometry.merge_size, geometry.temporal_patch_size
+    )
     return patches, (1, gh, gw)

@@ -34,7 +34,9 @@ def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1000.0
 
 
-def load_hf_model(ckpt: Checkpoint, dtype: str = "fp32", device: str = "cpu", quantisation: str = "none"):
+def load_hf_model(
+    ckpt: Checkpoint, dtype: str = "fp32", device: str = "cpu", quantisation: str = "none"
+):
     """Load the checkpoint into transformers (safetensors only), eval mode, on `device`."""
     from transformers import Qwen3VLForConditionalGeneration
     from transformers.utils import logging as hf_logging
@@ -42,11 +44,17 @@ def load_hf_model(ckpt: Checkpoint, dtype: str = "fp32", device: str = "cpu", qu
     hf_logging.disable_progress_bar()  # stderr is for our logs; stdout only for step records
 
     if dtype not in DTYPES:
-        raise MemVLNError(f"reference dtype {dtype!r} is unknown; expected one of {', '.join(DTYPES)}")
+        raise MemVLNError(
+            f"reference dtype {dtype!r} is unknown; expected one of {', '.join(DTYPES)}"
+        )
     if quantisation not in QUANTISATIONS:
-        raise MemVLNError(f"quantisation {quantisation!r} is unknown; expected one of {', '.join(QUANTISATIONS)}")
+        raise MemVLNError(
+            f"quantisation {quantisation!r} is unknown; expected one of {', '.join(QUANTISATIONS)}"
+        )
     if dtype == "fp16" and device == "cpu":
-        raise MemVLNError("reference dtype fp16 needs a CUDA device; expected fp32 or bf16 on the CPU")
+        raise MemVLNError(
+            "reference dtype fp16 needs a CUDA device; expected fp32 or bf16 on the CPU"
+        )
     kwargs = {"dtype": DTYPES[dtype], "use_safetensors": True}
     if quantisation != "none":
         kwargs["quantization_config"] = _bnb_config(quantisation, DTYPES[dtype])
@@ -70,8 +78,12 @@ def _bnb_config(quantisation: str, compute_dtype: torch.dtype):
     skip = ["model.visual", "lm_head"]
     if quantisation == "bnb8":
         return BitsAndBytesConfig(load_in_8bit=True, llm_int8_skip_modules=skip)
-    return BitsAndBytesConfig(load_in_4bit=True, bnb_4bit_quant_type="nf4", bnb_4bit_compute_dtype=compute_dtype,
-                              llm_int8_skip_modules=skip)
+    return BitsAndBytesConfig(
+        load_in_4bit=True,
+        bnb_4bit_quant_type="nf4",
+        bnb_4bit_compute_dtype=compute_dtype,
+        llm_int8_skip_modules=skip,
+    )
 
 
 class ReferencePolicy:
@@ -87,22 +99,36 @@ class ReferencePolicy:
         pyramid: PyramidConfig | None = None,
         model=None,
     ) -> None:
-        self.ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
+        self.ckpt = (
+            checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
+        )
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         if dtype == "auto":
             dtype = "fp16" if self.device.startswith("cuda") else "fp32"
         self.dtype = dtype
-        self.model = model if model is not None else load_hf_model(self.ckpt, dtype, self.device, quantisation)
+        self.model = (
+            model
+            if model is not None
+            else load_hf_model(self.ckpt, dtype, self.device, quantisation)
+        )
         self.text_action = text_action
-        self.pyramid = (pyramid or self.ckpt.spec.pyramid).validate(multiple=self.ckpt.vision.factor)
-        self.assembler = SequenceAssembler(self.ckpt.tokenizer, self.ckpt.spec.with_pyramid(self.pyramid),
-                                           self.ckpt.vision, self.ckpt.special)
+        self.pyramid = (pyramid or self.ckpt.spec.pyramid).validate(
+            multiple=self.ckpt.vision.factor
+        )
+        self.assembler = SequenceAssembler(
+            self.ckpt.tokenizer,
+            self.ckpt.spec.with_pyramid(self.pyramid),
+            self.ckpt.vision,
+            self.ckpt.special,
+        )
         self.memory = EpisodicMemory(self.pyramid)
         self.action_ids = torch.tensor(self.ckpt.action_token_ids, device=self.device)
         self.name = f"reference-{dtype}" + ("-text" if text_action else "")
         self._prompt = None
         self._stop_ids = {
-            i for t in ("<|im_end|>", "<|endoftext|>") if (i := self.ckpt.tokenizer.token_to_id(t)) is not None
+            i
+            for t in ("<|im_end|>", "<|endoftext|>")
+            if (i := self.ckpt.tokenizer.token_to_id(t)) is not None
         }
 
     def reset(self, instruction: str) -> None:
@@ -162,7 +188,9 @@ class ReferencePolicy:
         result.latency_ms = timings
         return result
 
-    def _generate(self, cache, logits: torch.Tensor, position: int, max_new_tokens: int | None = None) -> str:
+    def _generate(
+        self, cache, logits: torch.Tensor, position: int, max_new_tokens: int | None = None
+    ) -> str:
         """Greedy decoding after the prefill; M-RoPE text positions continue at next_position."""
         limit = max_new_tokens or self.ckpt.spec.text_action_max_tokens
         tokens: list[int] = []
@@ -194,6 +222,8 @@ class ReferencePolicy:
         for k in range(n_tokens - 1):
             tok = torch.argmax(logits).view(1, 1)
             pos = torch.full((3, 1, 1), seq.next_position + k, device=self.device)
-            out = self.model(input_ids=tok, position_ids=pos, cache=cache, use_cache=True, logits_to_keep=1)
+            out = self.model(
+                input_ids=tok, position_ids=pos, cache=cache, use_cache=True, logits_to_keep=1
+            )
             cache, logits = out.cache, out.logits[0, -1]
         return _ms(t0)

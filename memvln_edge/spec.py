@@ -91,7 +91,9 @@ class PyramidConfig:
         base = PyramidConfig()
         cfg = PyramidConfig(
             counts=_int_triple(data.get("counts", base.counts), f"{where}.counts"),
-            resolutions=_int_triple(data.get("resolutions", base.resolutions), f"{where}.resolutions"),
+            resolutions=_int_triple(
+                data.get("resolutions", base.resolutions), f"{where}.resolutions"
+            ),
             variant=data.get("variant", base.variant),
             long_term_sampling=data.get("long_term_sampling", base.long_term_sampling),
         )
@@ -154,13 +156,19 @@ def _parse_spec(data: Any, multiple: int) -> MemVLNSpec:
     if dupes:
         raise MemVLNError(f"action_tokens has duplicates {dupes}; expected 10 distinct tokens")
     prompt = data.get("prompt", DEFAULT_PROMPT)
-    if not isinstance(prompt, str) or prompt.count("{instruction}") != 1 or prompt.count("{frames}") != 1:
+    if (
+        not isinstance(prompt, str)
+        or prompt.count("{instruction}") != 1
+        or prompt.count("{frames}") != 1
+    ):
         raise MemVLNError(
             f"prompt = {str(prompt)[:60]!r}; expected a string containing {{instruction}} once "
             "and {frames} once, with {instruction} before {frames}"
         )
     if prompt.index("{instruction}") > prompt.index("{frames}"):
-        raise MemVLNError("prompt has {frames} before {instruction}; expected the instruction first")
+        raise MemVLNError(
+            "prompt has {frames} before {instruction}; expected the instruction first"
+        )
     max_tokens = data.get("text_action_max_tokens", 12)
     if not _is_int(max_tokens) or not 1 <= max_tokens <= 64:
         raise MemVLNError(f"text_action_max_tokens = {max_tokens!r}; expected an integer 1..64")
@@ -173,7 +181,11 @@ def _is_int(x: Any) -> bool:
 
 
 def _int_triple(value: Any, where: str) -> tuple[int, int, int]:
-    if not isinstance(value, (list, tuple)) or len(value) != 3 or not all(_is_int(v) for v in value):
+    if (
+        not isinstance(value, (list, tuple))
+        or len(value) != 3
+        or not all(_is_int(v) for v in value)
+    ):
         raise MemVLNError(f"{where} = {value!r}; expected a list of three integers")
     return (value[0], value[1], value[2])
 
@@ -181,6 +193,4 @@ def _int_triple(value: Any, where: str) -> tuple[int, int, int]:
 def _reject_unknown(data: dict, allowed: set[str], where: str) -> None:
     unknown = sorted(set(data) - allowed)
     if unknown:
-        raise MemVLNError(
-            f"{where} has unknown key(s) {unknown}; expected only {sorted(allowed)}"
-        )
+        raise MemVLNError(f"{where} has unknown key(s) {unknown}; expected only {sorted(allowed)}")

@@ -14,7 +14,8 @@ from memvln_edge.actions import ACTIONS
 
 _NUMBER = r"(\d+(?:\.\d+)?)"
 _FORWARD = re.compile(
-    rf"\b(?:move|go|walk|step)\s+forward\s+{_NUMBER}\s*(cm|centimet(?:er|re)s?|m|met(?:er|re)s?)\b", re.I
+    rf"\b(?:move|go|walk|step)\s+forward\s+{_NUMBER}\s*(cm|centimet(?:er|re)s?|m|met(?:er|re)s?)\b",
+    re.I,
 )
 _TURN = re.compile(rf"\bturn\s+(left|right)\s+{_NUMBER}\s*(?:deg(?:ree)?s?|°)", re.I)
 _STOP = re.compile(r"\bstop\b", re.I)

@@ -35,13 +35,17 @@ def test_position_ids_equal_get_rope_index(ckpt, hf_model, seed):
 
     rng = np.random.default_rng(seed)
     pyramid = random_pyramid(rng)
-    asm = SequenceAssembler(ckpt.tokenizer, ckpt.spec.with_pyramid(pyramid), ckpt.vision, ckpt.special)
+    asm = SequenceAssembler(
+        ckpt.tokenizer, ckpt.spec.with_pyramid(pyramid), ckpt.vision, ckpt.special
+    )
     prompt = asm.begin(f"walk to the {rng.choice(['red', 'blue'])} box and stop {seed}")
     seq = asm.assemble(prompt, select_frames(int(rng.integers(1, 30)), pyramid))
     grids = torch.tensor([f.grid_thw for f in seq.frames])
     ids = torch.from_numpy(seq.input_ids)[None]
     mm_types = (ids == ckpt.special.image).int()
-    ref, delta = hf_model.model.get_rope_index(ids, mm_token_type_ids=mm_types, image_grid_thw=grids)
+    ref, delta = hf_model.model.get_rope_index(
+        ids, mm_token_type_ids=mm_types, image_grid_thw=grids
+    )
     np.testing.assert_array_equal(seq.position_ids, ref[:, 0].numpy())
     assert seq.next_position == int(ref.max()) + 1
     assert seq.num_visual == sum(f.end - f.start for f in seq.frames)
@@ -58,7 +62,11 @@ def test_preprocessing_equals_hf_image_processor(ckpt, side):
     from memvln_edge.preprocess import resize_frame
 
     proc = Qwen2VLImageProcessorPil(
-        patch_size=16, merge_size=2, temporal_patch_size=2, image_mean=[0.5] * 3, image_std=[0.5] * 3,
+        patch_size=16,
+        merge_size=2,
+        temporal_patch_size=2,
+        image_mean=[0.5] * 3,
+        image_std=[0.5] * 3,
         size={"shortest_edge": 32 * 32, "longest_edge": 1024 * 1024},
     )
     theirs = proc(images=[resize_frame(image, side)], return_tensors="np")
@@ -68,7 +76,9 @@ def test_preprocessing_equals_hf_image_processor(ckpt, side):
 
 def test_common_prefix_finds_unchanged_frames(ckpt):
     pyramid = PyramidConfig((2, 2, 4), (96, 64, 32))
-    asm = SequenceAssembler(ckpt.tokenizer, ckpt.spec.with_pyramid(pyramid), ckpt.vision, ckpt.special)
+    asm = SequenceAssembler(
+        ckpt.tokenizer, ckpt.spec.with_pyramid(pyramid), ckpt.vision, ckpt.special
+    )
     prompt = asm.begin("go to the red box")
     a = asm.assemble(prompt, select_frames(9, pyramid))
     b = asm.assemble(prompt, select_frames(10, pyramid))

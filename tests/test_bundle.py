@@ -12,14 +12,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from memvln_export.quantize import QuantConfig
-from memvln_export.tiny import make_checkpoint
-from memvln_export.writer import ExportOptions, export_bundle
 
 from memvln_edge import bundle as B
 from memvln_edge.checkpoint import load_checkpoint
 from memvln_edge.errors import BundleError
 from memvln_edge.memory import select_frames
+from memvln_export.quantize import QuantConfig
+from memvln_export.tiny import make_checkpoint
+from memvln_export.writer import ExportOptions, export_bundle
 
 
 @pytest.fixture(scope="session")

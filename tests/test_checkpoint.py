@@ -73,7 +73,10 @@ def test_bad_fields(ckpt_copy, name, edit, needle):
     assert needle in msg and name in msg and "\n" not in msg and "expected" in msg
 
 
-@pytest.mark.parametrize("missing", ["config.json", "memvln.json", "tokenizer.json", "tokenizer_config.json", "model.safetensors"])
+@pytest.mark.parametrize(
+    "missing",
+    ["config.json", "memvln.json", "tokenizer.json", "tokenizer_config.json", "model.safetensors"],
+)
 def test_missing_files(ckpt_copy, missing):
     (ckpt_copy / missing).unlink()
     with pytest.raises(CheckpointError, match="missing|no model.safetensors"):

@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import onnx
 import pytest
-from memvln_export import cli, writer
-from memvln_export.tiny import make_checkpoint
 
 from memvln_edge import bundle as B
+from memvln_export import cli, writer
+from memvln_export.tiny import make_checkpoint
 
 
 @pytest.fixture(scope="session")

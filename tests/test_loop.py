@@ -11,7 +11,15 @@ from memvln_edge.runtime.loop import EXIT_FAULT, EXIT_INTERRUPTED, ControlLoop, 
 from memvln_edge.sinks import JsonlSink
 from memvln_edge.sources import ScriptedSource, SourceDisconnected, SourceTimeout
 
-REQUIRED = {"step", "time", "action_id", "action", "latency_ms", "tokens_recomputed", "tokens_reused"}
+REQUIRED = {
+    "step",
+    "time",
+    "action_id",
+    "action",
+    "latency_ms",
+    "tokens_recomputed",
+    "tokens_reused",
+}
 
 
 def frame(v=0):
@@ -47,7 +55,9 @@ class FakePolicy:
             logits[:] = np.nan
             item = 1
         logits[item] = 1.0
-        return StepOutput(item, logits, {"decoder": 1.0, "total": 1.0}, tokens_recomputed=5, tokens_reused=7)
+        return StepOutput(
+            item, logits, {"decoder": 1.0, "total": 1.0}, tokens_recomputed=5, tokens_reused=7
+        )
 
 
 class Clock:
@@ -93,7 +103,9 @@ def run(policy, items, events=None, **cfg):
     source = ScriptedSource(items)
     config = LoopConfig(instruction="go to the red box", **cfg)
     clock = getattr(policy, "clock", None)
-    loop = ControlLoop(policy, source, events.sink(), config, log=events.log(), timer=clock or Clock())
+    loop = ControlLoop(
+        policy, source, events.sink(), config, log=events.log(), timer=clock or Clock()
+    )
     with source:
         summary = loop.run()
     return summary, events
@@ -107,7 +119,7 @@ def test_records_have_the_contract_keys_and_stop_ends_the_run():
     summary, ev = run(FakePolicy([1, 4, 0, 2]), [frame(i) for i in range(10)])
     recs = records(ev)
     assert [r["action_id"] for r in recs] == [1, 4, 0]
-    assert all(REQUIRED <= set(r) for r in recs)
+    assert all(set(r) >= REQUIRED for r in recs)
     assert recs[0]["low_level"] == ["FORWARD"] and recs[1]["action"] == "left_15deg"
     assert summary.ended == "stop" and summary.exit_code == 0 and summary.steps == 3
     assert recs[0]["tokens_reused"] == 7 and "reason" not in recs[0]
@@ -162,7 +174,14 @@ def test_frozen_live_source_is_a_fault():
     same = frame(3)
     source = ScriptedSource([same] * 10, live=True)
     ev = Events()
-    loop = ControlLoop(FakePolicy([1]), source, ev.sink(), LoopConfig("go", frozen_limit=3), log=ev.log(), timer=Clock())
+    loop = ControlLoop(
+        FakePolicy([1]),
+        source,
+        ev.sink(),
+        LoopConfig("go", frozen_limit=3),
+        log=ev.log(),
+        timer=Clock(),
+    )
     with source:
         summary = loop.run()
     assert_stop_first(ev, "frozen_frame")
@@ -179,8 +198,14 @@ def test_retry_continues_after_faults():
 def test_retry_reconnects_a_live_source():
     source = ScriptedSource([frame(1), SourceDisconnected("gone"), frame(2)], live=True)
     ev = Events()
-    loop = ControlLoop(FakePolicy([1]), source, ev.sink(), LoopConfig("go", on_fault="retry", max_steps=3),
-                       log=ev.log(), timer=Clock())
+    loop = ControlLoop(
+        FakePolicy([1]),
+        source,
+        ev.sink(),
+        LoopConfig("go", on_fault="retry", max_steps=3),
+        log=ev.log(),
+        timer=Clock(),
+    )
     with source:
         loop.run()
     assert source.opened == 2
@@ -203,12 +228,18 @@ def test_summary_numbers():
 def test_jsonl_sink_output_is_one_object_per_line():
     buf = io.StringIO()
     source = ScriptedSource([frame(i) for i in range(3)])
-    loop = ControlLoop(FakePolicy([2]), source, JsonlSink(buf), LoopConfig("go", ignore_stop=True),
-                       log=io.StringIO(), timer=Clock())
+    loop = ControlLoop(
+        FakePolicy([2]),
+        source,
+        JsonlSink(buf),
+        LoopConfig("go", ignore_stop=True),
+        log=io.StringIO(),
+        timer=Clock(),
+    )
     with source:
         loop.run()
     lines = buf.getvalue().splitlines()
-    assert len(lines) == 3 and all(REQUIRED <= set(json.loads(x)) for x in lines)
+    assert len(lines) == 3 and all(set(json.loads(x)) >= REQUIRED for x in lines)
     assert json.loads(lines[0])["low_level"] == ["FORWARD", "FORWARD"]
 
 

@@ -21,7 +21,7 @@ def run(policy, frames, instruction="walk to the red box and stop"):
 def test_deterministic(policy, frames):
     a = run(policy, frames[:6])
     b = run(policy, frames[:6])
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
         assert x.action_id == y.action_id
         np.testing.assert_array_equal(x.logits, y.logits)
 
@@ -98,7 +98,9 @@ def test_action_text_round_trips(action_id):
     assert parse_text_action(action_text(action_id)) == (action_id, True)
 
 
-@pytest.mark.parametrize("quantisation, layer, max_rel", [("bnb8", "Linear8bitLt", 0.05), ("bnb4", "Linear4bit", 0.3)])
+@pytest.mark.parametrize(
+    "quantisation, layer, max_rel", [("bnb8", "Linear8bitLt", 0.05), ("bnb4", "Linear4bit", 0.3)]
+)
 def test_bitsandbytes_reference(tiny_ckpt, frames, policy, quantisation, layer, max_rel):
     """bitsandbytes really quantises the text layers (vision stays fp) and stays close to fp32."""
     pytest.importorskip("bitsandbytes", reason="requires bitsandbytes (the bnb extra)")
@@ -107,6 +109,6 @@ def test_bitsandbytes_reference(tiny_ckpt, frames, policy, quantisation, layer, 
     assert type(q.model.model.visual.blocks[0].mlp.linear_fc1).__name__ == "Linear"
     a = run(q, frames[:3])
     b = run(policy, frames[:3])
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
         err = float(np.abs(x.logits - y.logits).max()) / float(np.abs(y.logits).max())
         assert 0 < err < max_rel  # > 0: the weights really changed

@@ -50,7 +50,7 @@ def test_parity_with_reference_and_with_itself_without_reuse(fp32_bundle, refere
     ref = run(reference, frames)
     fast = run(OnnxPolicy(fp32_bundle, reuse=True), frames)
     slow = run(OnnxPolicy(fp32_bundle, reuse=False), frames)
-    for r, f, s in zip(ref, fast, slow):
+    for r, f, s in zip(ref, fast, slow, strict=True):
         assert f.action_id == r.action_id == s.action_id
         assert_close_logits(f.logits, r.logits)
         assert_close_logits(s.logits, r.logits)
@@ -61,21 +61,23 @@ def test_io_binding_path_gives_the_same_logits(fp32_bundle):
     frames = episode_frames(5)
     plain = run(OnnxPolicy(fp32_bundle, io_binding=False), frames)
     bound = run(OnnxPolicy(fp32_bundle, io_binding=True), frames)
-    for a, b in zip(plain, bound):
+    for a, b in zip(plain, bound, strict=True):
         np.testing.assert_allclose(a.logits, b.logits, rtol=1e-6, atol=1e-7)
 
 
 def test_vision_runs_once_per_frame_and_resolution(fp32_bundle):
     policy = OnnxPolicy(fp32_bundle, reuse=True)
     n = 20
-    outs = run(policy, episode_frames(n))
+    run(policy, episode_frames(n))
     pyramid = policy.pyramid
     distinct = {(s.frame, s.resolution) for t in range(1, n + 1) for s in select_frames(t, pyramid)}
     assert policy.counters.vision_frames == len(distinct)
     assert policy.counters.vision_calls <= 3 * n  # at most one batched run per tier per step
     noreuse = OnnxPolicy(fp32_bundle, reuse=False)
     run(noreuse, episode_frames(n))
-    assert noreuse.counters.vision_frames == sum(len(select_frames(t, pyramid)) for t in range(1, n + 1))
+    assert noreuse.counters.vision_frames == sum(
+        len(select_frames(t, pyramid)) for t in range(1, n + 1)
+    )
     assert policy.counters.vision_frames < noreuse.counters.vision_frames / 2
 
 
@@ -175,7 +177,7 @@ def test_nan_and_slow_sessions_emit_stop_first_in_the_loop(fp32_bundle):
         records, log = [], io.StringIO()
 
         class Sink:
-            def write(self, r):
+            def write(self, r, records=records, log=log):
                 records.append((r, log.getvalue()))  # what stderr held when this was written
 
             def close(self):
@@ -183,7 +185,9 @@ def test_nan_and_slow_sessions_emit_stop_first_in_the_loop(fp32_bundle):
 
         source = ScriptedSource(episode_frames(4))
         with source:
-            ControlLoop(policy, source, Sink(), LoopConfig("go", deadline_ms=100), log=log, timer=clock).run()
+            ControlLoop(
+                policy, source, Sink(), LoopConfig("go", deadline_ms=100), log=log, timer=clock
+            ).run()
         stop, log_then = next((r, text) for r, text in records if "reason" in r)
         assert stop["action_id"] == 0 and reason in stop["reason"]
         assert "fault" not in log_then and "fault" in log.getvalue()  # STOP first, then the report
@@ -223,8 +227,20 @@ def test_video_source_through_the_cli(fp32_bundle, tmp_path):
         writer.write(f[:, :, ::-1])
     writer.release()
     proc = subprocess.run(
-        ["memvln-edge", "run", "--bundle", str(fp32_bundle), "--video", str(path), "--ignore-stop",
-         "--instruction", "go to the red box"], capture_output=True, text=True, timeout=120,
+        [
+            "memvln-edge",
+            "run",
+            "--bundle",
+            str(fp32_bundle),
+            "--video",
+            str(path),
+            "--ignore-stop",
+            "--instruction",
+            "go to the red box",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert proc.returncode == 0, proc.stderr
     recs = [json.loads(x) for x in proc.stdout.splitlines()]
@@ -248,8 +264,12 @@ def test_bad_arguments_are_one_line_and_exit_2(fp32_bundle, tmp_path, args, need
     from PIL import Image
 
     Image.fromarray(episode_frames(1)[0]).save(tmp_path / "0.png")
-    args = [str(fp32_bundle) if a == "BUNDLE" else str(tmp_path) if a == "IMAGES" else a for a in args]
-    proc = subprocess.run(["memvln-edge", "run", *args], capture_output=True, text=True, timeout=120)
+    args = [
+        str(fp32_bundle) if a == "BUNDLE" else str(tmp_path) if a == "IMAGES" else a for a in args
+    ]
+    proc = subprocess.run(
+        ["memvln-edge", "run", *args], capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 2, proc.stderr
     err = proc.stderr.strip().splitlines()
     assert err[-1].startswith("error: ") and needle in err[-1] and "Traceback" not in proc.stderr
@@ -265,17 +285,29 @@ def test_tampered_bundle_is_refused(fp32_bundle, tmp_path):
     data = bytearray(emb.read_bytes())
     data[-1] ^= 0xFF
     emb.write_bytes(bytes(data))
-    proc = subprocess.run(["memvln-edge", "info", "--bundle", str(bad)], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        ["memvln-edge", "info", "--bundle", str(bad)], capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 2 and "sha256" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_info_reports_what_runs_where(fp32_bundle):
-    proc = subprocess.run(["memvln-edge", "info", "--bundle", str(fp32_bundle), "--profile", "jetson-orin-nano-8gb"],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        ["memvln-edge", "info", "--bundle", str(fp32_bundle), "--profile", "jetson-orin-nano-8gb"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 0, proc.stderr
     info = json.loads(proc.stdout)
-    assert info["providers"]["available"] and info["providers"]["chosen"][-1] == "CPUExecutionProvider"
-    assert info["precision"] == "fp32" and info["visual_tokens"] > 0 and info["memory_estimate_mb"]["total"] > 0
+    assert (
+        info["providers"]["available"] and info["providers"]["chosen"][-1] == "CPUExecutionProvider"
+    )
+    assert (
+        info["precision"] == "fp32"
+        and info["visual_tokens"] > 0
+        and info["memory_estimate_mb"]["total"] > 0
+    )
     assert {"decoder", "lm_head"} <= set(info["graphs"])
 
 
@@ -291,8 +323,21 @@ def test_sigterm_emits_stop_and_exits_cleanly(fp32_bundle, tmp_path):
         writer.write(f[:, :, ::-1])
     writer.release()
     proc = subprocess.Popen(
-        ["memvln-edge", "run", "--bundle", str(fp32_bundle), "--video", str(path), "--realtime",
-         "--ignore-stop", "--instruction", "go"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        [
+            "memvln-edge",
+            "run",
+            "--bundle",
+            str(fp32_bundle),
+            "--video",
+            str(path),
+            "--realtime",
+            "--ignore-stop",
+            "--instruction",
+            "go",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     first = proc.stdout.readline()  # blocks until the loop runs
     assert json.loads(first)["step"] == 0

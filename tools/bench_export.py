@@ -117,9 +117,10 @@ def bench(ckpt: Path, work: Path, precisions: list[str]) -> dict:
 def make_big_checkpoint(out: Path) -> int:
     """A random >2 GB Qwen3-VL checkpoint (tiny vision, big text); returns fp32 weight bytes."""
     import torch
-    from memvln_export.tiny import SIZES, make_checkpoint, write_json
     from safetensors.torch import save_file
     from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
+
+    from memvln_export.tiny import SIZES, make_checkpoint, write_json
 
     make_checkpoint(out, size="tiny", seed=0)  # tokenizer, memvln.json, preprocessor config
     cfg = json.loads((out / "config.json").read_text())

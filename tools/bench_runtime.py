@@ -35,8 +35,10 @@ def gemm_gflops(repeats: int = 10) -> float:
     graph = helper.make_graph(
         [helper.make_node("MatMul", ["a", "b"], ["c"])],
         "gemm",
-        [helper.make_tensor_value_info("a", TensorProto.FLOAT, [m, k]),
-         helper.make_tensor_value_info("b", TensorProto.FLOAT, [k, n])],
+        [
+            helper.make_tensor_value_info("a", TensorProto.FLOAT, [m, k]),
+            helper.make_tensor_value_info("b", TensorProto.FLOAT, [k, n]),
+        ],
         [helper.make_tensor_value_info("c", TensorProto.FLOAT, [m, n])],
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
@@ -96,7 +98,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--work", default="runs/bench_runtime")
     parser.add_argument("--precisions", default="fp32,int8,int4")
     parser.add_argument("--steps", type=int, default=8)
-    parser.add_argument("--fill", type=int, default=44, help="untimed frames first (44 fills 4/8/32)")
+    parser.add_argument(
+        "--fill", type=int, default=44, help="untimed frames first (44 fills 4/8/32)"
+    )
     args = parser.parse_args(argv)
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -110,8 +114,10 @@ def main(argv: list[str] | None = None) -> int:
         out = work / f"bundle-{p}"
         if not (out / "manifest.json").is_file():
             print(f"exporting {p} ...", file=sys.stderr)
-            subprocess.run(["memvln-export", "--ckpt", str(ckpt), "--out", str(out), f"--{p}", "--overwrite"],
-                           check=True)
+            subprocess.run(
+                ["memvln-export", "--ckpt", str(ckpt), "--out", str(out), f"--{p}", "--overwrite"],
+                check=True,
+            )
 
     from memvln_edge.reference import ReferencePolicy
     from memvln_edge.runtime.onnx_policy import OnnxPolicy
@@ -130,11 +136,16 @@ def main(argv: list[str] | None = None) -> int:
             res = measure(policy, stream, args.fill)
             rows = res["_rows"]
             total_tokens = [r.tokens_recomputed + r.tokens_reused for r in rows]
-            flops = [decoder_flops(policy.dims, r.tokens_recomputed, t, ref_intermediate) for r, t in zip(rows, total_tokens)]
+            flops = [
+                decoder_flops(policy.dims, r.tokens_recomputed, t, ref_intermediate)
+                for r, t in zip(rows, total_tokens, strict=True)
+            ]
             dec_ms = [r.latency_ms["decoder"] for r in rows]
             res["decoder_gflops_achieved"] = float(np.sum(flops) / (np.sum(dec_ms) / 1000.0) / 1e9)
             res["decoder_fraction_of_gemm_rate"] = res["decoder_gflops_achieved"] / gemm
-            res["agreement_with_reference"] = float(np.mean(np.array(res["actions"]) == np.array(results["reference-fp32"]["actions"])))
+            res["agreement_with_reference"] = float(
+                np.mean(np.array(res["actions"]) == np.array(results["reference-fp32"]["actions"]))
+            )
             results[name] = res
             del policy
     ref_sps = results["reference-fp32"]["steps_per_s"]
@@ -152,9 +163,12 @@ def main(argv: list[str] | None = None) -> int:
         res.pop("_rows")
         res["speedup_vs_reference"] = res["steps_per_s"] / ref_sps
         summary["models"][name] = res
-        print(f"{name:24s} {res['steps_per_s']:7.2f} steps/s  x{res['speedup_vs_reference']:5.2f}  "
-              f"recomputed {res['tokens_recomputed']:7.1f} reused {res['tokens_reused']:7.1f}  "
-              f"p50 {json.dumps({k: round(v, 1) for k, v in res['latency_ms_p50'].items()})}", file=sys.stderr)
+        print(
+            f"{name:24s} {res['steps_per_s']:7.2f} steps/s  x{res['speedup_vs_reference']:5.2f}  "
+            f"recomputed {res['tokens_recomputed']:7.1f} reused {res['tokens_reused']:7.1f}  "
+            f"p50 {json.dumps({k: round(v, 1) for k, v in res['latency_ms_p50'].items()})}",
+            file=sys.stderr,
+        )
     print(json.dumps(summary))
     return 0
 

@@ -16,7 +16,10 @@ import numpy as np
 
 
 def sqnr_db(ref: np.ndarray, x: np.ndarray) -> float:
-    return float(10 * np.log10((ref.astype(np.float64) ** 2).sum() / ((ref - x).astype(np.float64) ** 2).sum()))
+    return float(
+        10
+        * np.log10((ref.astype(np.float64) ** 2).sum() / ((ref - x).astype(np.float64) ** 2).sum())
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,13 +50,27 @@ def main(argv: list[str] | None = None) -> int:
     out: dict[str, dict[str, float]] = {}
     for res, path in sorted(ref.vision_graphs().items()):
         s_ref = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        s_q = ort.InferenceSession(str(quant.vision_graphs()[res]), providers=["CPUExecutionProvider"])
+        s_q = ort.InferenceSession(
+            str(quant.vision_graphs()[res]), providers=["CPUExecutionProvider"]
+        )
         for name, frames in (("sim", sim_frames), ("white_noise", noise)):
-            pv = np.stack([preprocess_frame(f, res, ref.geometry)[0] for f in frames]).astype(np.float32)
+            pv = np.stack([preprocess_frame(f, res, ref.geometry)[0] for f in frames]).astype(
+                np.float32
+            )
             a, b = s_ref.run(None, {"pixel_values": pv}), s_q.run(None, {"pixel_values": pv})
-            out[f"vision_{res}.{name}"] = {"image_embeds_db": sqnr_db(a[0], b[0]), "deepstack_embeds_db": sqnr_db(a[1], b[1])}
-            print(f"vision_{res} {name:11s} image_embeds {out[f'vision_{res}.{name}']['image_embeds_db']:5.1f} dB", flush=True)
-    print(json.dumps({"fp32": args.fp32, "quant": args.quant, "precision": quant.precision, "sqnr": out}))
+            out[f"vision_{res}.{name}"] = {
+                "image_embeds_db": sqnr_db(a[0], b[0]),
+                "deepstack_embeds_db": sqnr_db(a[1], b[1]),
+            }
+            print(
+                f"vision_{res} {name:11s} image_embeds {out[f'vision_{res}.{name}']['image_embeds_db']:5.1f} dB",
+                flush=True,
+            )
+    print(
+        json.dumps(
+            {"fp32": args.fp32, "quant": args.quant, "precision": quant.precision, "sqnr": out}
+        )
+    )
     return 0
 
 

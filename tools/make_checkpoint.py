@@ -14,7 +14,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("out", help="directory to create")
     parser.add_argument("--size", choices=sorted(SIZES), default="tiny")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--shard-size", default=None, help="e.g. 200KB to write a sharded checkpoint")
+    parser.add_argument(
+        "--shard-size", default=None, help="e.g. 200KB to write a sharded checkpoint"
+    )
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
     try:

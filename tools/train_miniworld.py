@@ -33,7 +33,6 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from memvln_export import tiny
 from tqdm import tqdm
 
 from memvln_edge.actions import to_low_level
@@ -43,6 +42,7 @@ from memvln_edge.preprocess import preprocess_frame
 from memvln_edge.reference import ReferencePolicy
 from memvln_edge.sim import expert_mid_level_action, make_env, make_episodes
 from memvln_edge.spec import MemVLNSpec, PyramidConfig
+from memvln_export import tiny
 
 FAMILIES = ("hallway", "rooms")
 TRAIN_SEED_START = 1000

@@ -29,14 +29,25 @@ def bundle_info(bundle_dir: str | Path, profile_name: str = "cpu") -> dict[str, 
     pyramid = spec.pyramid
     if profile.pyramid is not None:
         o = profile.pyramid
-        pyramid = PyramidConfig(o.counts or pyramid.counts, o.resolutions or pyramid.resolutions,
-                                o.variant or pyramid.variant, pyramid.long_term_sampling)
+        pyramid = PyramidConfig(
+            o.counts or pyramid.counts,
+            o.resolutions or pyramid.resolutions,
+            o.variant or pyramid.variant,
+            pyramid.long_term_sampling,
+        )
     d = bundle.dims
     visual = visual_token_budget(pyramid, d.patch_size, d.merge_size)
     prompt_tokens = len(bundle.assembler().begin("x" * 40).head_ids) + 64  # head + tail, roughly
     frames = sum(pyramid.counts)
     seq_tokens = visual + prompt_tokens + 2 * frames
-    kv_bytes = 2 * d.num_layers * d.num_kv_heads * d.head_dim * seq_tokens * (2 if bundle.precision == "fp16" else 4)
+    kv_bytes = (
+        2
+        * d.num_layers
+        * d.num_kv_heads
+        * d.head_dim
+        * seq_tokens
+        * (2 if bundle.precision == "fp16" else 4)
+    )
     graphs = {}
     for name, g in bundle.manifest.graphs.items():
         files = [g.file] + [f.file for f in g.external_data]
@@ -45,10 +56,15 @@ def bundle_info(bundle_dir: str | Path, profile_name: str = "cpu") -> dict[str, 
             "kind": g.kind,
             "resolution": g.resolution,
             "precision": g.precision,
-            "quantisation": g.quantisation.as_dict() if hasattr(g.quantisation, "as_dict") else g.quantisation,
+            "quantisation": g.quantisation.as_dict()
+            if hasattr(g.quantisation, "as_dict")
+            else g.quantisation,
             "size_mb": _bytes_of(bundle.root, files) / 2**20,
         }
-    weights = sum(v["size_mb"] for v in graphs.values()) + _bytes_of(bundle.root, [bundle.manifest.embeddings.file]) / 2**20
+    weights = (
+        sum(v["size_mb"] for v in graphs.values())
+        + _bytes_of(bundle.root, [bundle.manifest.embeddings.file]) / 2**20
+    )
     missing_tiers = sorted(set(pyramid.resolutions) - set(bundle.vision_graphs()))
     return {
         "bundle": str(bundle.root),
@@ -63,7 +79,9 @@ def bundle_info(bundle_dir: str | Path, profile_name: str = "cpu") -> dict[str, 
         "pyramid": pyramid.as_dict(),
         "pyramid_runnable": not missing_tiers,
         "missing_vision_resolutions": missing_tiers,
-        "tokens_per_frame": {str(r): tokens_per_frame(r, d.patch_size, d.merge_size) for r in pyramid.resolutions},
+        "tokens_per_frame": {
+            str(r): tokens_per_frame(r, d.patch_size, d.merge_size) for r in pyramid.resolutions
+        },
         "visual_tokens": visual,
         "sequence_tokens_estimate": seq_tokens,
         "deadline_ms": profile.deadline_ms,

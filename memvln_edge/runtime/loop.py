@@ -55,11 +55,17 @@ class LoopConfig:
 
     def __post_init__(self) -> None:
         if self.on_fault not in ON_FAULT:
-            raise MemVLNError(f"--on-fault {self.on_fault!r} is not valid; expected one of {', '.join(ON_FAULT)}")
+            raise MemVLNError(
+                f"--on-fault {self.on_fault!r} is not valid; expected one of {', '.join(ON_FAULT)}"
+            )
         if self.max_steps is not None and self.max_steps < 1:
-            raise MemVLNError(f"--max-steps {self.max_steps} is not valid; expected a positive integer")
+            raise MemVLNError(
+                f"--max-steps {self.max_steps} is not valid; expected a positive integer"
+            )
         if self.deadline_ms is not None and not self.deadline_ms > 0:
-            raise MemVLNError(f"deadline {self.deadline_ms} ms is not valid; expected a positive number")
+            raise MemVLNError(
+                f"deadline {self.deadline_ms} ms is not valid; expected a positive number"
+            )
 
 
 @dataclass
@@ -122,11 +128,15 @@ class ControlLoop:
         self.actuator = actuator or getattr(source, "apply", None)
         self.clock = clock  # wall time in records
         self.timer = timer  # step latency (injectable so tests need not sleep)
-        self.frozen = FrozenFrameDetector(config.frozen_limit, source=source.name) if source.is_live else None
+        self.frozen = (
+            FrozenFrameDetector(config.frozen_limit, source=source.name) if source.is_live else None
+        )
         self.step_index = 0
 
     # -- records -----------------------------------------------------------------------------
-    def _record(self, action_id: int, latency: dict[str, float], out: Any = None, reason: str | None = None) -> dict:
+    def _record(
+        self, action_id: int, latency: dict[str, float], out: Any = None, reason: str | None = None
+    ) -> dict:
         record: dict[str, Any] = {
             "step": self.step_index,
             "time": self.clock(),
@@ -152,9 +162,13 @@ class ControlLoop:
     def _stop(self, reason: str, started: float) -> None:
         """STOP first, then the report line: the order a robot needs."""
         try:
-            self._emit(self._record(STOP_ID, {"total": (self.timer() - started) * 1000.0}, reason=reason))
+            self._emit(
+                self._record(STOP_ID, {"total": (self.timer() - started) * 1000.0}, reason=reason)
+            )
         finally:
-            print(f"memvln-edge: fault at step {self.step_index}: {reason}", file=self.log, flush=True)
+            print(
+                f"memvln-edge: fault at step {self.step_index}: {reason}", file=self.log, flush=True
+            )
 
     # -- one step ----------------------------------------------------------------------------
     def _read(self) -> np.ndarray:
@@ -183,7 +197,10 @@ class ControlLoop:
         except MemVLNError as exc:
             raise Fault("bad_frame", str(exc)) from exc
         except Exception as exc:  # a provider error, NaN logits (PolicyFault), a CUDA OOM ...
-            raise Fault("policy_error", f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from exc
+            raise Fault(
+                "policy_error",
+                f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
+            ) from exc
         logits = np.asarray(out.logits, dtype=np.float64)
         if not np.all(np.isfinite(logits)):
             raise Fault("non_finite_logits", "NaN or inf in the action logits")
@@ -244,7 +261,11 @@ class ControlLoop:
     def _recover(self, fault: Fault) -> None:
         """--on-fault retry: reconnect a lost source with backoff; otherwise go on."""
         # Only a live device is reopened: reopening a file would replay it from the start.
-        if self.source.is_live and fault.kind in ("source_disconnected", "source_timeout", "frozen_frame"):
+        if self.source.is_live and fault.kind in (
+            "source_disconnected",
+            "source_timeout",
+            "frozen_frame",
+        ):
             if self.frozen is not None:
                 self.frozen.reset()
             try:

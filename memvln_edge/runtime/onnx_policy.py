@@ -100,7 +100,9 @@ class OnnxPolicy:
         self.float_type = np.float16 if "float16" in self.io_dtype["inputs_embeds"] else np.float32
         providers = self.decoder.get_providers()
         self.providers = providers
-        self.io_binding = (providers[0] != "CPUExecutionProvider") if io_binding is None else io_binding
+        self.io_binding = (
+            (providers[0] != "CPUExecutionProvider") if io_binding is None else io_binding
+        )
         self.name = f"onnx-{b.precision}" + ("" if reuse else "-noreuse")
         self.counters = Counters()
         self._prompt: EpisodePrompt | None = None
@@ -171,15 +173,20 @@ class OnnxPolicy:
         tier_of = {r: TIER_NAMES[i] for i, r in reversed(list(enumerate(self.pyramid.resolutions)))}
         for res, entries in todo.items():
             t0 = time.perf_counter()
-            patches = np.stack([preprocess_frame(e.image, res, self.bundle.geometry)[0] for e in entries])
+            patches = np.stack(
+                [preprocess_frame(e.image, res, self.bundle.geometry)[0] for e in entries]
+            )
             timings["preprocess"] += _ms(t0)
             t0 = time.perf_counter()
             try:
                 embeds, deepstack = self.vision[res].run(
-                    ["image_embeds", "deepstack_embeds"], {"pixel_values": patches.astype(self.float_type)}
+                    ["image_embeds", "deepstack_embeds"],
+                    {"pixel_values": patches.astype(self.float_type)},
                 )
             except Exception as exc:
-                raise PolicyFault(f"vision graph for {res}px failed: {str(exc).splitlines()[0]}") from exc
+                raise PolicyFault(
+                    f"vision graph for {res}px failed: {str(exc).splitlines()[0]}"
+                ) from exc
             key = f"vision_{tier_of[res]}"
             timings[key] = timings.get(key, 0.0) + _ms(t0)
             for i, e in enumerate(entries):
@@ -194,7 +201,9 @@ class OnnxPolicy:
         # At least the last token must run: its logits are the decision.
         return min(seq.common_prefix(self._prev), len(seq) - 1)
 
-    def _suffix_inputs(self, seq: Sequence, prefix: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _suffix_inputs(
+        self, seq: Sequence, prefix: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """inputs_embeds [1, L-P, H], visual_mask [1, L-P], deepstack [n_ds, V, H] after prefix."""
         pieces, ds = [], []
         frames = iter(seq.frames)
@@ -209,21 +218,26 @@ class OnnxPolicy:
                 slot = next(frames)
                 entry: FrameEntry = self.memory[slot.frame]
                 block = np.concatenate(
-                    [self._text_embeds["vision_start"], entry.embeds[slot.resolution].astype(self.float_type),
-                     self._text_embeds["vision_end"]]
+                    [
+                        self._text_embeds["vision_start"],
+                        entry.embeds[slot.resolution].astype(self.float_type),
+                        self._text_embeds["vision_end"],
+                    ]
                 )
                 ds.append(entry.deepstack[slot.resolution])
             # Spans are atomic for reuse, but a prefix capped at L-1 may cut into the last span.
-            pieces.append(block[max(0, prefix - span.start):])
+            pieces.append(block[max(0, prefix - span.start) :])
         embeds = np.concatenate(pieces)[None]
         n_ds, hidden = self.dims.num_deepstack, self.dims.hidden_size
         deepstack = (
-            np.concatenate(ds, axis=1).astype(self.float_type) if ds else np.zeros((n_ds, 0, hidden), self.float_type)
+            np.concatenate(ds, axis=1).astype(self.float_type)
+            if ds
+            else np.zeros((n_ds, 0, hidden), self.float_type)
         )
         visual = seq.visual_mask[prefix:][None]
         # A cut into a frame span keeps only that frame's visual tokens after the cut.
         if deepstack.shape[1] != int(visual.sum()):
-            deepstack = deepstack[:, deepstack.shape[1] - int(visual.sum()):]
+            deepstack = deepstack[:, deepstack.shape[1] - int(visual.sum()) :]
         return embeds, visual, deepstack
 
     def _decode(self, seq: Sequence, prefix: int) -> np.ndarray:
@@ -252,7 +266,9 @@ class OnnxPolicy:
         for i in range(d.num_layers):
             for j, kind in enumerate(("key", "value")):
                 if prefix == 0 or self._kv is None:
-                    feeds[f"past_key_values.{i}.{kind}"] = np.zeros((1, d.num_kv_heads, 0, d.head_dim), self.float_type)
+                    feeds[f"past_key_values.{i}.{kind}"] = np.zeros(
+                        (1, d.num_kv_heads, 0, d.head_dim), self.float_type
+                    )
                 else:
                     feeds[f"past_key_values.{i}.{kind}"] = self._kv[i][j][:, :, :prefix]
         return feeds
@@ -276,13 +292,19 @@ class OnnxPolicy:
         """
         import onnxruntime as ort
 
-        device = "cuda" if self.providers[0] in ("CUDAExecutionProvider", "TensorrtExecutionProvider") else "cpu"
+        device = (
+            "cuda"
+            if self.providers[0] in ("CUDAExecutionProvider", "TensorrtExecutionProvider")
+            else "cpu"
+        )
         binding = self.decoder.io_binding()
         for name, value in feeds.items():
             if isinstance(value, ort.OrtValue):
                 binding.bind_ortvalue_input(name, value)
             else:
-                binding.bind_ortvalue_input(name, ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(value), device, 0))
+                binding.bind_ortvalue_input(
+                    name, ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(value), device, 0)
+                )
         binding.bind_output("action_logits", "cpu")
         binding.bind_output("last_hidden_state", "cpu")
         for name in names[2:]:
@@ -309,11 +331,15 @@ class OnnxPolicy:
                 "position_ids": np.full((3, 1, 1), position, dtype=np.int64),
                 "attention_mask": np.ones((1, length + 1), dtype=np.int64),
                 "visual_mask": np.zeros((1, 1), dtype=bool),
-                "deepstack_embeds": np.zeros((self.dims.num_deepstack, 0, self.dims.hidden_size), self.float_type),
+                "deepstack_embeds": np.zeros(
+                    (self.dims.num_deepstack, 0, self.dims.hidden_size), self.float_type
+                ),
             }
             for i, (k, v) in enumerate(self._kv):
                 feeds[f"past_key_values.{i}.key"], feeds[f"past_key_values.{i}.value"] = k, v
-            names = ["last_hidden_state"] + [f"present.{i}.{k}" for i in range(self.dims.num_layers) for k in ("key", "value")]
+            names = ["last_hidden_state"] + [
+                f"present.{i}.{k}" for i in range(self.dims.num_layers) for k in ("key", "value")
+            ]
             out = self.decoder.run(names, feeds)
             hidden = out[0]
             self._kv = [(out[1 + 2 * i], out[2 + 2 * i]) for i in range(self.dims.num_layers)]

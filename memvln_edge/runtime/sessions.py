@@ -74,4 +74,6 @@ def make_session(path: Path, config: SessionConfig):
         return ort.InferenceSession(str(path), sess_options=opts, providers=providers)
     except Exception as exc:  # onnxruntime raises its own exception types for bad graphs
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise MemVLNError(f"{path}: cannot be loaded by onnxruntime ({first}); expected a valid ONNX graph") from None
+        raise MemVLNError(
+            f"{path}: cannot be loaded by onnxruntime ({first}); expected a valid ONNX graph"
+        ) from None

@@ -78,10 +78,15 @@ class SimSource(FrameSource):
         if not self._distances:
             return None
         e = self.episode
-        return episode_metrics(self._positions, self._distances, self._stop_called,
-                               e.geodesic_distance, e.reference_path, e.success_distance)
+        return episode_metrics(
+            self._positions,
+            self._distances,
+            self._stop_called,
+            e.geodesic_distance,
+            e.reference_path,
+            e.success_distance,
+        )
 
     def close(self) -> None:
         self.env.close()
         self._frame = None
-
