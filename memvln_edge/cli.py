@@ -161,7 +161,7 @@ def make_policy(args: Any, profile: Any) -> Any:
     return policy
 
 
-def make_source(args: Any, profile: Any) -> Any:
+def make_source(args: Any, profile: Any, resolution: int | None = None) -> Any:
     from memvln_edge.sources import make_source as make
 
     if args.camera is not None:
@@ -172,7 +172,8 @@ def make_source(args: Any, profile: Any) -> Any:
         return make("video", args.video, realtime=args.realtime)
     if args.images is not None:
         return make("images", args.images)
-    return make("sim", args.sim or "miniworld", seed=args.seed)
+    # Frames rendered at the policy's largest tier: the resolution a sim-trained policy saw.
+    return make("sim", args.sim or "miniworld", seed=args.seed, resolution=resolution)
 
 
 def cmd_run(args: Any) -> int:
@@ -183,7 +184,8 @@ def cmd_run(args: Any) -> int:
     profile = load_profile(args.profile)
     no_source = all(getattr(args, f) is None for f in SOURCE_FLAGS)
     instruction = args.instruction
-    source = make_source(args, profile)
+    policy = make_policy(args, profile)
+    source = make_source(args, profile, resolution=max(policy.pyramid.resolutions))
     if instruction is None:
         instruction = getattr(source, "instruction", None) if no_source or args.sim else None
         instruction = instruction or DEFAULT_INSTRUCTION
@@ -196,7 +198,6 @@ def cmd_run(args: Any) -> int:
         on_fault=args.on_fault,
         executor=profile.executor,
     )
-    policy = make_policy(args, profile)
     sink = make_sink(args.sink)
     print(
         f"memvln-edge: {policy.name} on {source.name}, instruction {instruction!r}", file=sys.stderr
