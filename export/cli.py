@@ -1,7 +1,8 @@
 """memvln-export: a MemVLN checkpoint -> a validated, self-describing ONNX bundle (docs/export.md).
 
     memvln-export --ckpt DIR --out DIR (--fp32|--fp16|--int8|--int4) [--block-size 32]
-                  [--int4-algorithm rtn|hqq] [--keep-fp first,last,vision] [--force] [--overwrite]
+                  [--int4-algorithm rtn|hqq] [--keep-fp first,last,vision] [--attention eager|fused]
+                  [--force] [--overwrite]
 
 Exit status: 0 written; 2 bad input or a failed parity check (one line `error: ...` on stderr,
 nothing written at --out); 130/143 interrupted (nothing written at --out).
@@ -16,6 +17,7 @@ import sys
 from pathlib import Path
 
 from memvln_edge.errors import MemVLNError
+from memvln_export.modules import ATTENTION_KINDS
 from memvln_export.quantize import BLOCK_SIZES, INT4_ALGORITHMS, QuantConfig
 
 
@@ -40,6 +42,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--int4-algorithm",
         default="rtn",
         help=f"int4 algorithm: one of {', '.join(INT4_ALGORITHMS)}",
+    )
+    p.add_argument(
+        "--attention",
+        choices=ATTENTION_KINDS,
+        default="fused",
+        help="decoder attention: one com.microsoft.GroupQueryAttention per layer (fused, the "
+        "default) or the eager MatMul/Softmax ops",
     )
     p.add_argument("--keep-fp", default="", help="comma list of first,last,vision kept in fp32")
     p.add_argument(
@@ -83,6 +92,7 @@ def _options(args: argparse.Namespace):
         steps=args.steps,
         seed=args.seed,
         threads=args.threads,
+        attention=args.attention,
     )
 
 

@@ -344,6 +344,65 @@ class VisionTower(nn.Module):
 
 # ------------------------------------------------------------------------------------ decoder
 
+ATTENTION_KINDS = ("eager", "fused")
+
+
+def causal_bias(attention_mask: torch.Tensor, n: int, p: int) -> torch.Tensor:
+    """[B, 1, L, P+L] additive mask: query i (at position P+i) sees keys <= P+i that the
+    attention_mask keeps."""
+    t = attention_mask.shape[1]
+    q_pos = torch.arange(n, device=attention_mask.device) + p
+    k_pos = torch.arange(t, device=attention_mask.device)
+    allowed = (k_pos[None, :] <= q_pos[:, None])[None, None] & attention_mask[
+        :, None, None, :
+    ].bool()
+    return torch.where(allowed, 0.0, torch.finfo(torch.float32).min)
+
+
+def gqa(
+    query: torch.Tensor,
+    key: torch.Tensor,
+    value: torch.Tensor,
+    past_key: torch.Tensor,
+    past_value: torch.Tensor,
+    attention_mask: torch.Tensor,
+    num_heads: int,
+    kv_num_heads: int,
+    scale: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Causal grouped-query attention with a KV cache in com.microsoft.GroupQueryAttention's
+    layout: query [B, L, N*D], key/value [B, L, kvN*D], past [B, kvN, P, D] -> output
+    [B, L, N*D], present [B, kvN, P+L, D].
+
+    Under torch.onnx.export this is one GroupQueryAttention node (do_rotary=0: M-RoPE is applied
+    before), with seqlens_k = ReduceSum(attention_mask, 1) - 1 and total_sequence_length =
+    attention_mask.shape[1], both int32: with an all-ones mask the new tokens sit at P..P+L-1 and
+    attend causally to the P past ones. GQA reads seqlens_k as right padding, so a B > 1 batch
+    with left padding (or holes) in attention_mask is not what the eager path computes.
+    Outside export it is the eager reference below."""
+    b, n, _ = query.shape
+    kv, p, d = past_key.shape[1], past_key.shape[2], past_key.shape[3]
+    if torch.onnx.is_in_onnx_export():
+        seqlens_k = (attention_mask.sum(1) - 1).to(torch.int32)
+        total = torch.ones_like(attention_mask[0]).sum().to(torch.int32)
+        out, present_k, present_v = torch.onnx.ops.symbolic_multi_out(
+            "com.microsoft::GroupQueryAttention",
+            (query, key, value, past_key, past_value, seqlens_k, total),
+            {"num_heads": num_heads, "kv_num_heads": kv_num_heads, "scale": scale},
+            dtypes=(query.dtype, past_key.dtype, past_value.dtype),
+            shapes=(query.shape, (b, kv, p + n, d), (b, kv, p + n, d)),
+            version=1,
+        )
+        return out, present_k, present_v
+    q = query.reshape(b, n, num_heads, d).transpose(1, 2)
+    k = torch.cat([past_key, key.reshape(b, n, kv_num_heads, d).transpose(1, 2)], dim=2)
+    v = torch.cat([past_value, value.reshape(b, n, kv_num_heads, d).transpose(1, 2)], dim=2)
+    rep = num_heads // kv_num_heads
+    kr, vr = k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
+    scores = q @ kr.transpose(-1, -2) * scale + causal_bias(attention_mask, n, p)
+    out = (torch.softmax(scores, dim=-1) @ vr).transpose(1, 2).reshape(b, n, -1)
+    return out, k, v
+
 
 class RMSNorm(nn.Module):
     def __init__(self, weight: torch.Tensor, eps: float) -> None:
@@ -375,8 +434,11 @@ class DecoderLayer(nn.Module):
         self.down_proj = _linear(state, m + "down_proj", False)
         self.heads, self.kv_heads, self.head_dim = dims.num_heads, dims.num_kv_heads, dims.head_dim
         self.scale = dims.head_dim**-0.5
+        self.fused = False
 
     def forward(self, h, cos, sin, bias, past_k, past_v):
+        if self.fused:
+            return self.forward_fused(h, cos, sin, bias, past_k, past_v)
         b, n, _ = h.shape
         x = self.input_norm(h)
         q = self.q_norm(self.q_proj(x).reshape(b, n, self.heads, self.head_dim)).transpose(1, 2)
@@ -400,10 +462,28 @@ class DecoderLayer(nn.Module):
         )
         scores = torch.matmul(q, kr.transpose(-1, -2)) * self.scale + bias
         out = torch.matmul(torch.softmax(scores, dim=-1), vr).transpose(1, 2).reshape(b, n, -1)
-        h = h + self.o_proj(out)
+        return self.mlp(h + self.o_proj(out)), k, v
+
+    def forward_fused(self, h, cos, sin, attention_mask, past_k, past_v):
+        """The same layer through one gqa() call (com.microsoft.GroupQueryAttention in
+        ONNX): q/k RMS norm and M-RoPE stay here, in BSNH layout, which is what GQA takes."""
+        b, n, _ = h.shape
+        x = self.input_norm(h)
+        q = self.q_norm(self.q_proj(x).reshape(b, n, self.heads, self.head_dim))
+        k = self.k_norm(self.k_proj(x).reshape(b, n, self.kv_heads, self.head_dim))
+        v = self.v_proj(x).reshape(b, n, -1)
+        cos, sin = cos.transpose(1, 2), sin.transpose(1, 2)  # [B, L, 1, hd]
+        q = q * cos + rotate_half(q) * sin
+        k = k * cos + rotate_half(k) * sin
+        out, k, v = gqa(
+            q.reshape(b, n, -1), k.reshape(b, n, -1), v, past_k, past_v, attention_mask,
+            self.heads, self.kv_heads, self.scale,
+        )  # fmt: skip
+        return self.mlp(h + self.o_proj(out)), k, v
+
+    def mlp(self, h: torch.Tensor) -> torch.Tensor:
         x = self.post_norm(h)
-        h = h + self.down_proj(nn.functional.silu(self.gate_proj(x)) * self.up_proj(x))
-        return h, k, v
+        return h + self.down_proj(nn.functional.silu(self.gate_proj(x)) * self.up_proj(x))
 
 
 class DecoderStep(nn.Module):
@@ -415,12 +495,18 @@ class DecoderStep(nn.Module):
         dims: TextDims,
         action_token_ids: tuple[int, ...],
         num_deepstack: int,
+        attention: str = "eager",
     ) -> None:
         super().__init__()
+        if attention not in ATTENTION_KINDS:
+            raise ValueError(f"attention {attention!r}; expected one of {ATTENTION_KINDS}")
         p = TEXT_PREFIX
         self.layers = nn.ModuleList(
             DecoderLayer(state, f"{p}layers.{i}.", dims) for i in range(dims.num_layers)
         )
+        self.attention = attention
+        for layer in self.layers:
+            layer.fused = attention == "fused"
         self.norm = RMSNorm(_take(state, p + "norm.weight"), dims.rms_norm_eps)
         head = lm_head_weight(state)
         # The pruned head: only the ten action-token rows of lm_head, in table order 0..9.
@@ -445,13 +531,9 @@ class DecoderStep(nn.Module):
     ):
         b, n, _ = inputs_embeds.shape
         p = past[0].shape[2]
-        t = attention_mask.shape[1]
-        q_pos = torch.arange(n, device=inputs_embeds.device) + p
-        k_pos = torch.arange(t, device=inputs_embeds.device)
-        allowed = (k_pos[None, :] <= q_pos[:, None])[None, None] & attention_mask[
-            :, None, None, :
-        ].bool()
-        bias = torch.where(allowed, 0.0, torch.finfo(torch.float32).min)
+        # fused: GroupQueryAttention derives the causal window from the mask itself
+        fused = self.attention == "fused"
+        bias = attention_mask if fused else causal_bias(attention_mask, n, p)
         cos, sin = self.rotary(position_ids)
         # DeepStack: visual token r of the flattened (B, L) order takes row r of each feature map;
         # every other position gathers the appended zero row (works for V = 0 too).

@@ -117,6 +117,7 @@ class ExportOptions:
     seed: int = 0
     threads: int = 2
     validate: bool = True
+    attention: str = "fused"  # decoder attention: "fused" GroupQueryAttention or "eager" ops
 
 
 @dataclass
@@ -153,7 +154,7 @@ def export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
         )
     stage = on_stage or (lambda _msg: None)
     with atomic_dir(opts.out, opts.overwrite) as tmp:
-        graphs, records, meta = build_graphs(ckpt, tmp, opts.quant, stage)
+        graphs, records, meta = build_graphs(ckpt, tmp, opts.quant, stage, attention=opts.attention)
         parity: dict[str, Any] = {"skipped": True, "passed": None}
         if opts.validate:
             from memvln_export.validate import validate_bundle
@@ -174,7 +175,9 @@ def export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
     return ExportResult(opts.out, manifest, parity, time.perf_counter() - t0)
 
 
-def build_graphs(ckpt: Checkpoint, tmp: Path, quant: QuantConfig, stage) -> tuple[list, dict, dict]:
+def build_graphs(
+    ckpt: Checkpoint, tmp: Path, quant: QuantConfig, stage, attention: str = "fused"
+) -> tuple[list, dict, dict]:
     """Trace fp32 graphs into tmp/.fp32, apply the precision pass into tmp, write the rest."""
     import numpy as np
 
@@ -198,7 +201,10 @@ def build_graphs(ckpt: Checkpoint, tmp: Path, quant: QuantConfig, stage) -> tupl
     stage("tracing decoder")
     graphs.append(
         trace.trace_decoder(
-            M.DecoderStep(state, text, ckpt.action_token_ids, n_ds).eval(), text, n_ds, staging
+            M.DecoderStep(state, text, ckpt.action_token_ids, n_ds, attention).eval(),
+            text,
+            n_ds,
+            staging,
         )
     )
     stage("tracing lm_head")
@@ -322,5 +328,6 @@ def make_manifest(
         optimizer={
             "onnxruntime.transformers.optimizer": "not run",
             "session": "onnxruntime ORT_ENABLE_ALL graph optimisations at load time",
+            "attention": opts.attention,
         },
     )

@@ -122,6 +122,25 @@ def test_fp32_bundle_matches_reference_policy_on_a_fresh_episode(exports, ckpt):
         assert int(np.argmax(logits)) == want.action_id
 
 
+def test_fused_attention_keeps_the_decoder_contract_and_parity(exports):
+    """--attention fused (the default) emits one com.microsoft.GroupQueryAttention per layer with
+    the eager graph's exact I/O, passes the same fp32 gates and records the kind."""
+    fused, eager = exports("fp32"), exports("fp32", "--attention", "eager")
+    mf, me = B.load_manifest(fused), B.load_manifest(eager)
+    assert mf.optimizer["attention"] == "fused" and me.optimizer["attention"] == "eager"
+    assert mf.graphs["decoder"].inputs == me.graphs["decoder"].inputs
+    assert mf.graphs["decoder"].outputs == me.graphs["decoder"].outputs
+    gf, ge = (onnx.load(str(d / B.DECODER_FILE)).graph for d in (fused, eager))
+    for a, b in ((gf.input, ge.input), (gf.output, ge.output)):
+        assert [(v.name, str(v.type)) for v in a] == [(v.name, str(v.type)) for v in b]
+    ops = [n.op_type for n in gf.node]
+    assert ops.count("GroupQueryAttention") == mf.dims.num_layers and "Softmax" not in ops
+    assert "Softmax" in _op_types(eager / B.DECODER_FILE)
+    assert mf.parity["passed"] is True and mf.parity["agreement"]["rate"] == 1.0
+    for case in ("prefill", "suffix", "one_token"):
+        assert _metric(mf, f"{case}.action_logits", "max_rel") <= 1e-4
+
+
 def test_int8_quantises_matmuls_with_sqnr_above_20db(exports):
     out = exports("int8")
     m = B.load_manifest(out)
@@ -235,7 +254,7 @@ def _reuse_graphs(bundle_dir: Path):
 
     m = B.load_manifest(bundle_dir)
 
-    def build(ckpt, tmp, quant, stage):
+    def build(ckpt, tmp, quant, stage, attention="eager"):
         for ref in m.files():
             shutil.copyfile(bundle_dir / ref.file, tmp / ref.file)
         graphs = [
@@ -286,7 +305,7 @@ def test_real_thresholds_pass_on_reused_graphs(exports, ckpt, tmp_path, monkeypa
 
 
 def _failing_build(exc: BaseException):
-    def build(ckpt, tmp, quant, stage):
+    def build(ckpt, tmp, quant, stage, attention="eager"):
         (tmp / "vision_32.onnx").write_bytes(b"half a graph")
         raise exc
 
