@@ -27,7 +27,7 @@ import onnx
 
 from memvln_edge.bundle import Quantisation
 from memvln_edge.errors import MemVLNError
-from memvln_export.trace import TracedGraph
+from memvln_export.trace import TracedGraph, quiet_loggers
 
 KEEP_FP_CHOICES = ("first", "last", "vision")
 INT4_ALGORITHMS = ("rtn", "hqq")
@@ -116,25 +116,14 @@ def quantize_graph(
 
 @contextlib.contextmanager
 def _quiet_onnxruntime():
-    """onnxruntime's quantisers log one INFO line per node; keep stderr for our progress lines."""
+    """onnxruntime's quantisers log one INFO line per node, and quantize_dynamic warns once per
+    graph to "consider pre-processing" (advice for static calibration that does not apply)."""
     root_level = logging.getLogger().level
     import onnxruntime.quantization.matmul_nbits_quantizer  # noqa: F401  (its import calls basicConfig(INFO))
 
     logging.getLogger().setLevel(root_level)
-    loggers = [
-        logging.getLogger(n)
-        for n in ("onnxruntime.quantization.matmul_nbits_quantizer", "onnxruntime", "")
-    ]
-    levels = [lg.level for lg in loggers]
-    for lg in loggers:
-        # ERROR, not WARNING: quantize_dynamic warns once per graph to "consider pre-processing",
-        # advice for static calibration that does not apply to these graphs.
-        lg.setLevel(logging.ERROR)
-    try:
+    with quiet_loggers(("onnxruntime.quantization.matmul_nbits_quantizer", "onnxruntime", "")):
         yield
-    finally:
-        for lg, level in zip(loggers, levels, strict=True):
-            lg.setLevel(level)
 
 
 def _quantize_graph(

@@ -90,7 +90,7 @@ def _export(
     module: torch.nn.Module, args: tuple, dynamic_shapes: tuple, inputs, outputs, path: Path
 ) -> bool:
     external = _param_bytes(module) > EXTERNAL_DATA_BYTES
-    with warnings.catch_warnings(), torch.no_grad(), _quiet_loggers():
+    with warnings.catch_warnings(), torch.no_grad(), quiet_loggers():
         warnings.simplefilter("ignore")
         program = torch.onnx.export(
             module,
@@ -111,9 +111,9 @@ def _export(
 
 
 @contextlib.contextmanager
-def _quiet_loggers():
-    """The exporter logs per-pass INFO lines and torchvision notices; keep stderr readable."""
-    names = ("torch.onnx", "onnxscript", "onnx_ir")
+def quiet_loggers(names: tuple[str, ...] = ("torch.onnx", "onnxscript", "onnx_ir")):
+    """Raise these loggers to ERROR for the block: the exporter and onnxruntime's quantisers log
+    per-pass / per-node INFO lines (and advice) that would bury our progress lines on stderr."""
     loggers = [logging.getLogger(n) for n in names]
     levels = [lg.level for lg in loggers]
     for lg in loggers:
