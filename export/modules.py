@@ -481,6 +481,41 @@ class DecoderLayer(nn.Module):
         )  # fmt: skip
         return self.mlp(h + self.o_proj(out)), k, v
 
+    def forward_last(self, h, cos, sin, attention_mask, past_k, past_v):
+        """The last layer: K/V (the present) for every new token, but attention, o_proj and the
+        MLP for the last position only, the one the action head reads. Exact: the last token's
+        causal window is every token, so only the attention mask's padding applies."""
+        b, n, _ = h.shape
+        # cos, sin: [B, 1, L, hd] (DecoderStep.rotary)
+        x = self.input_norm(h)
+        k = self.k_norm(self.k_proj(x).reshape(b, n, self.kv_heads, self.head_dim)).transpose(1, 2)
+        v = self.v_proj(x).reshape(b, n, self.kv_heads, self.head_dim).transpose(1, 2)
+        k = torch.cat([past_k, k * cos + rotate_half(k) * sin], dim=2)
+        v = torch.cat([past_v, v], dim=2)
+        x_last = x[:, -1:]
+        q = self.q_norm(self.q_proj(x_last).reshape(b, 1, self.heads, self.head_dim)).transpose(
+            1, 2
+        )
+        q = q * cos[:, :, -1:] + rotate_half(q) * sin[:, :, -1:]
+        t = k.shape[2]
+        rep = self.heads // self.kv_heads
+        kr = (
+            k[:, :, None]
+            .expand(b, self.kv_heads, rep, t, self.head_dim)
+            .reshape(b, self.heads, t, self.head_dim)
+        )
+        vr = (
+            v[:, :, None]
+            .expand(b, self.kv_heads, rep, t, self.head_dim)
+            .reshape(b, self.heads, t, self.head_dim)
+        )
+        pad = torch.where(attention_mask[:, None, None, :] > 0, 0.0, torch.finfo(h.dtype).min).to(
+            h.dtype
+        )
+        scores = torch.matmul(q, kr.transpose(-1, -2)) * self.scale + pad
+        out = torch.matmul(torch.softmax(scores, dim=-1), vr).transpose(1, 2).reshape(b, 1, -1)
+        return self.mlp(h[:, -1:] + self.o_proj(out)), k, v
+
     def mlp(self, h: torch.Tensor) -> torch.Tensor:
         x = self.post_norm(h)
         return h + self.down_proj(nn.functional.silu(self.gate_proj(x)) * self.up_proj(x))
@@ -543,8 +578,14 @@ class DecoderStep(nn.Module):
         zero = torch.zeros(1, self.hidden, dtype=inputs_embeds.dtype, device=inputs_embeds.device)
         h = inputs_embeds
         presents: list[torch.Tensor] = []
+        last_layer = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
-            h, k, v = layer(h, cos, sin, bias, past[2 * i], past[2 * i + 1])
+            if i == last_layer and i >= self.num_deepstack:
+                h, k, v = layer.forward_last(
+                    h, cos, sin, attention_mask, past[2 * i], past[2 * i + 1]
+                )
+            else:
+                h, k, v = layer(h, cos, sin, bias, past[2 * i], past[2 * i + 1])
             presents += [k, v]
             if i < self.num_deepstack:
                 table = torch.cat([deepstack_embeds[i], zero], dim=0)
