@@ -56,11 +56,20 @@ def gemm_gflops(repeats: int = 10) -> float:
 
 
 def decoder_flops(dims, new_tokens: int, total_tokens: int, intermediate: int) -> float:
-    """Dense FLOPs of one decoder call: projections + MLP per new token, attention over total."""
+    """Dense FLOPs of one decoder call: projections + MLP per new token, attention over total.
+
+    The last layer (export/modules.py, DecoderLayer.forward_last) computes K/V for every new
+    token but its q/o projections, attention and MLP for the last position only.
+    """
     h, nh, kvh, hd = dims.hidden_size, dims.num_heads, dims.num_kv_heads, dims.head_dim
-    per_token_layer = 2 * (h * nh * hd + 2 * h * kvh * hd + nh * hd * h + 3 * h * intermediate)
-    attention_layer = 2 * 2 * new_tokens * total_tokens * nh * hd
-    return dims.num_layers * (new_tokens * per_token_layer + attention_layer)
+    kv = 2 * (2 * h * kvh * hd)
+    rest = 2 * (h * nh * hd + nh * hd * h + 3 * h * intermediate)
+
+    def layer(queries: int) -> float:
+        return new_tokens * kv + queries * rest + 2 * 2 * queries * total_tokens * nh * hd
+
+    last = layer(1) if dims.num_deepstack < dims.num_layers else layer(new_tokens)
+    return (dims.num_layers - 1) * layer(new_tokens) + last
 
 
 def frames(n: int, seed: int = 0) -> list[np.ndarray]:
@@ -116,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"exporting {p} ...", file=sys.stderr)
             subprocess.run(
                 ["memvln-export", "--ckpt", str(ckpt), "--out", str(out), f"--{p}", "--overwrite"],
+                stdout=subprocess.DEVNULL,  # keep stdout for this script's one JSON line
                 check=True,
             )
 
