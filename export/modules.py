@@ -448,8 +448,12 @@ class DecoderLayer(nn.Module):
         k = k * cos + rotate_half(k) * sin
         k = torch.cat([past_k, k], dim=2)
         v = torch.cat([past_v, v], dim=2)
-        rep = self.heads // self.kv_heads
-        t = k.shape[2]
+        return self.mlp(h + self.o_proj(self.attend(q, k, v, bias))), k, v
+
+    def attend(self, q, k, v, bias):
+        """Eager GQA: q [B, heads, Lq, D] over k, v [B, kv_heads, T, D] -> [B, Lq, heads * D]."""
+        b, _, lq, _ = q.shape
+        t, rep = k.shape[2], self.heads // self.kv_heads
         kr = (
             k[:, :, None]
             .expand(b, self.kv_heads, rep, t, self.head_dim)
@@ -461,8 +465,7 @@ class DecoderLayer(nn.Module):
             .reshape(b, self.heads, t, self.head_dim)
         )
         scores = torch.matmul(q, kr.transpose(-1, -2)) * self.scale + bias
-        out = torch.matmul(torch.softmax(scores, dim=-1), vr).transpose(1, 2).reshape(b, n, -1)
-        return self.mlp(h + self.o_proj(out)), k, v
+        return torch.matmul(torch.softmax(scores, dim=-1), vr).transpose(1, 2).reshape(b, lq, -1)
 
     def forward_fused(self, h, cos, sin, attention_mask, past_k, past_v):
         """The same layer through one gqa() call (com.microsoft.GroupQueryAttention in
@@ -497,23 +500,10 @@ class DecoderLayer(nn.Module):
             1, 2
         )
         q = q * cos[:, :, -1:] + rotate_half(q) * sin[:, :, -1:]
-        t = k.shape[2]
-        rep = self.heads // self.kv_heads
-        kr = (
-            k[:, :, None]
-            .expand(b, self.kv_heads, rep, t, self.head_dim)
-            .reshape(b, self.heads, t, self.head_dim)
-        )
-        vr = (
-            v[:, :, None]
-            .expand(b, self.kv_heads, rep, t, self.head_dim)
-            .reshape(b, self.heads, t, self.head_dim)
-        )
         pad = torch.where(attention_mask[:, None, None, :] > 0, 0.0, torch.finfo(h.dtype).min).to(
             h.dtype
         )
-        scores = torch.matmul(q, kr.transpose(-1, -2)) * self.scale + pad
-        out = torch.matmul(torch.softmax(scores, dim=-1), vr).transpose(1, 2).reshape(b, 1, -1)
+        out = self.attend(q, k, v, pad)
         return self.mlp(h[:, -1:] + self.o_proj(out)), k, v
 
     def mlp(self, h: torch.Tensor) -> torch.Tensor:
