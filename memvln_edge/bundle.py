@@ -12,7 +12,6 @@ Every violation raises BundleError with one line naming the file, the field and 
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path, PurePosixPath
@@ -20,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from memvln_edge.checkpoint import SpecialTokens, VisionGeometry
+from memvln_edge.checkpoint import SpecialTokens, VisionGeometry, sha256_file
 from memvln_edge.errors import BundleError, MemVLNError
 from memvln_edge.spec import MemVLNSpec, parse_spec
 
@@ -544,14 +543,6 @@ def _check_graph_set(graphs: dict[str, GraphEntry], spec: MemVLNSpec) -> None:
 
 
 # ------------------------------------------------------------------------------ file checks
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def resolve_inside(root: Path, rel: str) -> Path:
