@@ -86,6 +86,33 @@ def test_rooms_instruction_names_the_target():
         assert math.dist((target.x, target.z), e.goal) > target.radius + 0.4
 
 
+def test_rooms_twins_change_only_the_target(env):
+    """retarget: the same scene and start with another object as the goal, valid by the rooms
+    family's own layout rules, deterministic, and solvable by the expert."""
+    from memvln_edge.sim.episodes import retarget
+
+    twins = []
+    for e in make_episodes("rooms", range(1000, 1030)):
+        assert retarget(e, e.scene.target) is e
+        for t in range(len(e.scene.objects)):
+            if t == e.scene.target or (twin := retarget(e, t)) is None:
+                continue
+            assert twin == retarget(e, t)  # deterministic
+            assert twin.start == e.start and twin.scene.objects == e.scene.objects
+            assert twin.scene.target == t and twin.goal != e.goal
+            obj = twin.scene.objects[t]
+            assert f"{obj.color} {obj.kind}" in twin.instruction
+            others = [o for i, o in enumerate(twin.scene.objects) if i != t]
+            assert all(math.dist((o.x, o.z), twin.goal) >= 2.0 for o in others)
+            assert math.isclose(geodesic_distance(twin, twin.start.x, twin.start.z), 0.0) is False
+            twins.append(twin)
+    assert len(twins) >= 5
+    results = [run_episode(env, tw, expert_act_fn(env)).metrics for tw in twins[:5]]
+    assert aggregate(results)["sr"] == 1.0
+    with pytest.raises(MemVLNError, match="expected a rooms episode"):
+        retarget(make_episodes("hallway", [0])[0], 0)
+
+
 def test_env_specs_and_unknown_family():
     assert parse_env_spec("miniworld").family == DEFAULT_FAMILY == "rooms"
     assert parse_env_spec("miniworld:maze").family == "maze"

@@ -49,6 +49,7 @@ def test_quick_training_runs_end_to_end(tmp_path):
             "--quick",
             "--threads",
             "1",
+            "--rooms-twins",
         ],
         capture_output=True,
         text=True,
@@ -72,6 +73,19 @@ def test_quick_training_runs_end_to_end(tmp_path):
         "summary.json",
         "train_log.jsonl",
     ]
+
+
+def test_rooms_twins_are_added_after_each_scene():
+    trainer = _load_tool("train_miniworld")
+    from memvln_edge.sim import make_episodes
+
+    eps = make_episodes("rooms", range(1000, 1020))
+    out = trainer.with_twins(eps)
+    assert [e for e in out if e in eps] == eps and len(out) > len(eps)
+    for e in out:
+        if e not in eps:
+            origin = next(o for o in eps if o.seed == e.seed)
+            assert e.start == origin.start and e.scene.target != origin.scene.target
 
 
 def test_training_plan_keeps_held_out_seeds_out():

@@ -1,7 +1,7 @@
 """Train a small MemVLN policy on MiniWorld (behaviour cloning of the oracle expert, then DAgger).
 
     python tools/train_miniworld.py --out DIR [--seed 0] [--episodes N] [--dagger-rounds K]
-                                    [--epochs E] [--threads T] [--quick]
+                                    [--epochs E] [--threads T] [--rooms-twins] [--quick]
 
 Every decision is built by ReferencePolicy.build_inputs (episodic memory + SequenceAssembler +
 preprocessing), so training sees exactly the sequence inference builds. At collection time the
@@ -41,6 +41,7 @@ from memvln_edge.metrics import aggregate, run_episode
 from memvln_edge.preprocess import preprocess_frame
 from memvln_edge.reference import ReferencePolicy
 from memvln_edge.sim import expert_mid_level_action, make_env, make_episodes
+from memvln_edge.sim.episodes import retarget
 from memvln_edge.spec import MemVLNSpec, PyramidConfig
 from memvln_export import tiny
 
@@ -113,6 +114,7 @@ class TrainConfig:
     val_max_steps: int = 200  # low-level steps
     val_every: int = 300  # optimisation steps between validations (0: once per round)
     threads: int = 1  # 2 only on an otherwise idle machine: OpenMP stalls when cores are shared
+    rooms_twins: bool = False  # add each rooms scene's counterfactual twins (other targets)
     quick: bool = False
 
     @property
@@ -353,6 +355,21 @@ def episode_plan(cfg: TrainConfig) -> dict[str, dict[str, range]]:
     return plan
 
 
+def with_twins(episodes: list) -> list:
+    """Each rooms episode followed by its valid counterfactual twins (same scene and start, each
+    other object as the target, `retarget`): identical first frames under different instructions,
+    so the action loss can only be fitted by reading the instruction."""
+    out = []
+    for ep in episodes:
+        out.append(ep)
+        for t in range(len(ep.scene.objects)):
+            if t != ep.scene.target:
+                twin = retarget(ep, t)
+                if twin is not None:
+                    out.append(twin)
+    return out
+
+
 def train(cfg: TrainConfig, out: Path) -> dict:
     torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed)
@@ -395,6 +412,8 @@ def train(cfg: TrainConfig, out: Path) -> dict:
             new = []
             for fam in FAMILIES:
                 eps = make_episodes(fam, plan[fam][name])
+                if cfg.rooms_twins and fam == "rooms":
+                    eps = with_twins(eps)
                 new.extend(
                     collect(
                         envs[fam],
@@ -580,6 +599,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--val-every", type=int, default=d.val_every)
     parser.add_argument("--threads", type=int, default=d.threads)
     parser.add_argument(
+        "--rooms-twins",
+        action="store_true",
+        help="also train on each rooms scene with its other objects as the target (same start, "
+        "another instruction): penalises ignoring the instruction",
+    )
+    parser.add_argument(
         "--quick",
         action="store_true",
         help="two optimisation steps (expert round + one DAgger round) on a handful of short episodes",
@@ -598,6 +623,7 @@ def main(argv: list[str] | None = None) -> int:
             "val_episodes",
             "val_every",
             "threads",
+            "rooms_twins",
             "quick",
         )
     }

@@ -299,6 +299,39 @@ def _seg_point_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> float:
     return float(np.linalg.norm(a + t * ab - p))
 
 
+def _rooms_goal(
+    room: Rect, start: np.ndarray, pos: np.ndarray, kinds: Sequence[str], target: int
+) -> np.ndarray | None:
+    """The goal for reaching object ``target`` from ``start``, or None if the layout is invalid.
+
+    Valid: the goal is on the planner's free space, 2.5 m from the start, the start is 1.5 m from
+    every object, and the distractors stay off the straight path and 2 m from the goal (so
+    reaching one of them is a failure). Uses no randomness.
+    """
+    away = start - pos[target]
+    if np.linalg.norm(away) < 1e-6:
+        return None
+    goal = pos[target] + away / np.linalg.norm(away) * (
+        OBJECT_RADIUS[str(kinds[target])] + GOAL_CLEARANCE
+    )
+    if not (
+        room.min_x + PLAN_RADIUS <= goal[0] <= room.max_x - PLAN_RADIUS
+        and room.min_z + PLAN_RADIUS <= goal[1] <= room.max_z - PLAN_RADIUS
+    ):
+        return None
+    if np.linalg.norm(goal - start) < 2.5 or np.linalg.norm(pos - start, axis=1).min() < 1.5:
+        return None
+    others = [i for i in range(len(pos)) if i != target]
+    if any(
+        _seg_point_distance(start, goal, pos[i]) < OBJECT_RADIUS[str(kinds[i])] + PLAN_RADIUS
+        for i in others
+    ):
+        return None
+    if any(np.linalg.norm(pos[i] - goal) < 2.0 for i in others):
+        return None
+    return goal
+
+
 def _rooms(rng: np.random.Generator) -> _Draft:
     width, depth = float(rng.uniform(6.0, 9.0)), float(rng.uniform(6.0, 9.0))
     room = Rect(0.0, width, 0.0, depth)
@@ -311,27 +344,8 @@ def _rooms(rng: np.random.Generator) -> _Draft:
             continue
         start = rng.uniform([0.8, 0.8], [width - 0.8, depth - 0.8])
         target = int(rng.integers(n))
-        away = start - pos[target]
-        if np.linalg.norm(away) < 1e-6:
-            continue
-        goal = pos[target] + away / np.linalg.norm(away) * (
-            OBJECT_RADIUS[str(kinds[target])] + GOAL_CLEARANCE
-        )
-        if not (
-            PLAN_RADIUS <= goal[0] <= width - PLAN_RADIUS
-            and PLAN_RADIUS <= goal[1] <= depth - PLAN_RADIUS
-        ):
-            continue
-        if np.linalg.norm(goal - start) < 2.5 or np.linalg.norm(pos - start, axis=1).min() < 1.5:
-            continue
-        # Distractors stay off the straight path and 2 m from the goal, so reaching them is a fail.
-        others = [i for i in range(n) if i != target]
-        if any(
-            _seg_point_distance(start, goal, pos[i]) < OBJECT_RADIUS[str(kinds[i])] + PLAN_RADIUS
-            for i in others
-        ):
-            continue
-        if any(np.linalg.norm(pos[i] - goal) < 2.0 for i in others):
+        goal = _rooms_goal(room, start, pos, [str(k) for k in kinds], target)
+        if goal is None:
             continue
         objects = tuple(
             _object(
@@ -495,6 +509,60 @@ def make_episodes(family: str, seeds: range | Sequence[int]) -> list[Episode]:
     """One episode per seed; raises MemVLNError for an unknown family."""
     _family(family)
     return [make_episode(family, s) for s in seeds]
+
+
+def retarget(episode: Episode, target: int) -> Episode | None:
+    """The same rooms scene and start pose with object ``target`` as the goal, or None.
+
+    A counterfactual twin for training: same pixels at the start, another instruction, another
+    goal, so a policy that ignores the instruction cannot fit both. None when that object's goal
+    breaks the rooms family's layout rules (``_rooms_goal``). The instruction template is drawn
+    from a generator seeded by (seed, target), so twins are deterministic too.
+    """
+    scene = episode.scene
+    if episode.family != "rooms" or scene is None or not 0 <= target < len(scene.objects):
+        raise MemVLNError(
+            f"retarget: {episode.episode_id} target {target}; expected a rooms episode and an "
+            f"object index below {0 if scene is None else len(scene.objects)}"
+        )
+    if target == scene.target:
+        return episode
+    pos = np.array([[o.x, o.z] for o in scene.objects])
+    kinds = [o.kind for o in scene.objects]
+    start = np.array([episode.start.x, episode.start.z])
+    goal = _rooms_goal(scene.rooms[0], start, pos, kinds, target)
+    if goal is None:
+        return None
+    rng = np.random.default_rng([zlib.crc32(b"rooms-retarget"), int(episode.seed), int(target)])
+    obj = scene.objects[target]
+    text = str(rng.choice(_ROOM_TEMPLATES)).format(color=obj.color, kind=obj.kind)
+    twin = Scene(
+        rooms=scene.rooms,
+        portals=scene.portals,
+        objects=scene.objects,
+        target=target,
+        wall_tex=scene.wall_tex,
+        floor_tex=scene.floor_tex,
+    )
+    goal_pt = (round(float(goal[0]), 6), round(float(goal[1]), 6))
+    probe = Episode(
+        episode.episode_id, "rooms", episode.seed, text, episode.start, goal_pt, (), 0.0, 0.0, twin
+    )
+    path, length = planner_for(probe).path(episode.start.x, episode.start.z)
+    if not math.isfinite(length):
+        return None
+    return Episode(
+        episode_id=f"{episode.episode_id}-t{target}",
+        family="rooms",
+        seed=episode.seed,
+        instruction=text,
+        start=episode.start,
+        goal=goal_pt,
+        reference_path=densify(path),
+        success_distance=episode.success_distance,
+        geodesic_distance=round(length, 6),
+        scene=twin,
+    )
 
 
 # --------------------------------------------------------------------------------------------
