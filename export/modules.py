@@ -409,8 +409,20 @@ class RMSNorm(nn.Module):
         super().__init__()
         self.weight = nn.Parameter(weight, requires_grad=False)
         self.eps = eps
+        self.fused = False
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.fused and torch.onnx.is_in_onnx_export():
+            # One onnxruntime SimplifiedLayerNormalization node (RMSNorm over the last axis,
+            # statistics in fp32; onnxruntime registers it in the ONNX domain) instead of the
+            # six elementwise ops below.
+            return torch.onnx.ops.symbolic(
+                "SimplifiedLayerNormalization",
+                (x, self.weight),
+                {"axis": -1, "epsilon": float(self.eps), "stash_type": 1},
+                dtype=x.dtype,
+                shape=x.shape,
+            )
         variance = x.pow(2).mean(-1, keepdim=True)
         return self.weight * (x * torch.rsqrt(variance + self.eps))
 
@@ -530,9 +542,12 @@ class DecoderStep(nn.Module):
             DecoderLayer(state, f"{p}layers.{i}.", dims) for i in range(dims.num_layers)
         )
         self.attention = attention
+        self.norm = RMSNorm(_take(state, p + "norm.weight"), dims.rms_norm_eps)
         for layer in self.layers:
             layer.fused = attention == "fused"
-        self.norm = RMSNorm(_take(state, p + "norm.weight"), dims.rms_norm_eps)
+        for norm in self.modules():
+            if isinstance(norm, RMSNorm):
+                norm.fused = attention == "fused"
         head = lm_head_weight(state)
         # The pruned head: only the ten action-token rows of lm_head, in table order 0..9.
         self.action_head = _shared_linear(head[list(action_token_ids)].contiguous(), None)
