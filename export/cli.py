@@ -2,6 +2,7 @@
 
     memvln-export --ckpt DIR --out DIR (--fp32|--fp16|--int8|--int4) [--block-size 32]
                   [--int4-algorithm rtn|hqq] [--keep-fp first,last,vision] [--attention eager|fused]
+                  [--resolutions 384,192,96] [--profile NAME]
                   [--force] [--overwrite]
 
 Exit status: 0 written; 2 bad input or a failed parity check (one line `error: ...` on stderr,
@@ -50,6 +51,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="decoder attention: one com.microsoft.GroupQueryAttention per layer (fused, the "
         "default) or the eager MatMul/Softmax ops",
     )
+    p.add_argument(
+        "--resolutions",
+        default="",
+        help="comma list of extra square resolutions to write vision graphs for, besides the "
+        "checkpoint's tiers (e.g. 384,192,96 for a profile that overrides the pyramid)",
+    )
+    p.add_argument(
+        "--profile",
+        default=None,
+        help="also write vision graphs for this device profile's pyramid resolutions "
+        "(a shipped profile name or a .toml path)",
+    )
     p.add_argument("--keep-fp", default="", help="comma list of first,last,vision kept in fp32")
     p.add_argument(
         "--force", action="store_true", help="write the bundle even if a parity check fails"
@@ -83,6 +96,7 @@ def _options(args: argparse.Namespace):
         raise MemVLNError(
             f"--ckpt {args.ckpt}: not a directory; expected a MemVLN checkpoint directory"
         )
+    extra = _extra_resolutions(args)
     return ExportOptions(
         args.ckpt,
         args.out,
@@ -93,7 +107,33 @@ def _options(args: argparse.Namespace):
         seed=args.seed,
         threads=args.threads,
         attention=args.attention,
+        extra_resolutions=extra,
     )
+
+
+def _extra_resolutions(args: argparse.Namespace) -> tuple[int, ...]:
+    """--resolutions plus the --profile's pyramid resolutions, each checked as one line."""
+    extra: set[int] = set()
+    for item in (x.strip() for x in args.resolutions.split(",")):
+        if not item:
+            continue
+        if not item.isdigit() or int(item) <= 0 or int(item) % 32:
+            raise MemVLNError(
+                f"--resolutions: {item!r} is not valid; expected positive multiples of 32 "
+                "(patch 16, 2x2 merge), e.g. 384,192,96"
+            )
+        extra.add(int(item))
+    if args.profile is not None:
+        from memvln_edge.profiles import load_profile
+
+        profile = load_profile(args.profile)
+        if profile.pyramid is None or profile.pyramid.resolutions is None:
+            raise MemVLNError(
+                f"--profile {args.profile}: sets no pyramid resolutions; expected a profile with "
+                "a [pyramid] resolutions override (the checkpoint's tiers are always exported)"
+            )
+        extra.update(profile.pyramid.resolutions)
+    return tuple(sorted(extra))
 
 
 def _terminate(signum, _frame):

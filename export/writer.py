@@ -118,6 +118,7 @@ class ExportOptions:
     threads: int = 2
     validate: bool = True
     attention: str = "fused"  # decoder attention: "fused" GroupQueryAttention or "eager" ops
+    extra_resolutions: tuple[int, ...] = ()  # vision graphs beyond the checkpoint's tiers
 
 
 @dataclass
@@ -154,7 +155,9 @@ def export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
         )
     stage = on_stage or (lambda _msg: None)
     with atomic_dir(opts.out, opts.overwrite) as tmp:
-        graphs, records, meta = build_graphs(ckpt, tmp, opts.quant, stage, attention=opts.attention)
+        graphs, records, meta = build_graphs(
+            ckpt, tmp, opts.quant, stage, attention=opts.attention, extra=opts.extra_resolutions
+        )
         parity: dict[str, Any] = {"skipped": True, "passed": None}
         if opts.validate:
             from memvln_export.validate import validate_bundle
@@ -176,7 +179,12 @@ def export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
 
 
 def build_graphs(
-    ckpt: Checkpoint, tmp: Path, quant: QuantConfig, stage, attention: str = "fused"
+    ckpt: Checkpoint,
+    tmp: Path,
+    quant: QuantConfig,
+    stage,
+    attention: str = "fused",
+    extra: tuple[int, ...] = (),
 ) -> tuple[list, dict, dict]:
     """Trace fp32 graphs into tmp/.fp32, apply the precision pass into tmp, write the rest."""
     import numpy as np
@@ -191,7 +199,7 @@ def build_graphs(
     staging.mkdir()
     graphs = []
     n_ds = len(vision.deepstack_indexes)
-    for res in sorted(set(ckpt.spec.pyramid.resolutions)):
+    for res in sorted(set(ckpt.spec.pyramid.resolutions) | set(extra)):
         stage(f"tracing vision_{res}")
         graphs.append(
             trace.trace_vision(

@@ -138,6 +138,10 @@ def test_fused_attention_keeps_the_decoder_contract_and_parity(exports):
     # (DecoderLayer.forward_last), one small Softmax over [B, heads, 1, P+L].
     assert ops.count("GroupQueryAttention") == mf.dims.num_layers - 1 and ops.count("Softmax") == 1
     assert "Softmax" in _op_types(eager / B.DECODER_FILE)
+    # RMSNorm: one onnxruntime SimplifiedLayerNormalization node per norm when fused (input,
+    # post-attention, q and k norms per layer, plus the final norm), the elementwise ops otherwise.
+    assert ops.count("SimplifiedLayerNormalization") == 4 * mf.dims.num_layers + 1
+    assert "Pow" not in ops and "Pow" in _op_types(eager / B.DECODER_FILE)
     assert mf.parity["passed"] is True and mf.parity["agreement"]["rate"] == 1.0
     for case in ("prefill", "suffix", "one_token"):
         assert _metric(mf, f"{case}.action_logits", "max_rel") <= 1e-4
@@ -415,6 +419,37 @@ def _bad(argv: list[str], capsys) -> str:
     return lines[0]
 
 
+def test_profile_tier_graphs_are_exported_validated_and_run(exports, ckpt):
+    """--profile adds a vision graph per resolution of the profile's pyramid override, each
+    compared with transformers like the checkpoint's own tiers; the runtime then runs it."""
+    import numpy as np
+
+    from memvln_edge.profiles import load_profile
+    from memvln_edge.runtime.onnx_policy import OnnxPolicy
+    from memvln_edge.spec import PyramidConfig
+
+    profile = load_profile("jetson-orin-nano-8gb")
+    out = exports("fp32", "--profile", "jetson-orin-nano-8gb")
+    manifest = B.load_manifest(out)
+    own = set(B.load_manifest(exports("fp32")).memvln["pyramid"]["resolutions"])
+    wanted = own | set(profile.pyramid.resolutions)
+    assert {g.resolution for g in manifest.graphs.values() if g.kind == "vision"} == wanted
+    for res in set(profile.pyramid.resolutions) - own:
+        assert _metric(manifest, f"vision_{res}.image_embeds", "max_rel") <= 1e-4
+    pyramid = PyramidConfig(counts=profile.pyramid.counts, resolutions=profile.pyramid.resolutions)
+    policy = OnnxPolicy(out, pyramid=pyramid)
+    policy.reset("go to the red box")
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        step = policy.step(rng.integers(0, 256, (64, 64, 3), dtype=np.uint8))
+        assert np.all(np.isfinite(step.logits))
+    from memvln_edge.memory import select_frames
+
+    pairs = {(s.frame, s.resolution) for t in (1, 2, 3) for s in select_frames(t, policy.pyramid)}
+    assert policy.counters.vision_frames == len(pairs)
+    assert {r for _, r in pairs} <= set(profile.pyramid.resolutions)
+
+
 def test_cli_rejects_bad_input_with_one_line(ckpt, tmp_path, capsys):
     out = tmp_path / "out"
     base = ["--ckpt", str(ckpt), "--out", str(out)]
@@ -429,6 +464,9 @@ def test_cli_rejects_bad_input_with_one_line(ckpt, tmp_path, capsys):
     assert "required" in _bad(base, capsys)
     assert "--keep-fp" in _bad([*base, "--int8", "--keep-fp", "first,middle"], capsys)
     assert "applies to --int4 only" in _bad([*base, "--int8", "--block-size", "64"], capsys)
+    assert "multiples of 32" in _bad([*base, "--int8", "--resolutions", "96,100"], capsys)
+    assert "sets no pyramid resolutions" in _bad([*base, "--int8", "--profile", "cpu"], capsys)
+    assert "nope" in _bad([*base, "--int8", "--profile", "nope"], capsys)
     assert "inside the checkpoint" in _bad(
         ["--ckpt", str(ckpt), "--out", str(ckpt / "b"), "--fp32"], capsys
     )
