@@ -142,7 +142,11 @@ def make_policy(args: Any, profile: Any) -> Any:
         strict=args.strict_provider,
     )
     policy = OnnxPolicy(
-        bundle, session=session, reuse=not args.no_reuse, io_binding=profile.io_binding or None
+        bundle,
+        session=session,
+        reuse=not args.no_reuse,
+        io_binding=profile.io_binding or None,
+        decoder_chunk=profile.decoder_chunk,
     )
     if pyramid is not None:
         merged = PyramidConfig(
@@ -157,6 +161,7 @@ def make_policy(args: Any, profile: Any) -> Any:
             reuse=not args.no_reuse,
             pyramid=merged,
             io_binding=profile.io_binding or None,
+            decoder_chunk=profile.decoder_chunk,
         )
     return policy
 

@@ -142,6 +142,7 @@ class DeviceProfile:
     threads: Threads = field(default_factory=Threads)
     graph_optimization: GraphOptimization = "all"
     io_binding: bool = False
+    decoder_chunk: int = 0
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
     camera: CameraSettings = field(default_factory=CameraSettings)
 
@@ -156,6 +157,11 @@ class DeviceProfile:
                 )
         if len(set(self.providers)) != len(self.providers):
             raise MemVLNError(f"providers {list(self.providers)} repeats a provider")
+        if self.decoder_chunk < 0:
+            raise MemVLNError(
+                f"decoder_chunk {self.decoder_chunk} is not valid; expected >= 0 "
+                "(tokens per decoder call when prefilling; 0 = one call)"
+            )
         if not (math.isfinite(self.deadline_ms) and self.deadline_ms > 0):
             raise MemVLNError(
                 f"deadline_ms {self.deadline_ms!r} is not valid; expected a positive number"

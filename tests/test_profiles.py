@@ -121,6 +121,8 @@ def test_bad_key_or_value_names_the_key(
             "positive",
         ),
         ('providers = []\nprecision = "fp32"\ndeadline_ms = 1\n', "providers", "empty"),
+        (MINIMAL + "decoder_chunk = -1\n", "decoder_chunk", ">= 0"),
+        (MINIMAL + "decoder_chunk = 1.5\n", "decoder_chunk", "integers"),
         (
             'providers = "CPUExecutionProvider"\nprecision = "fp32"\ndeadline_ms = 1\n',
             "providers",

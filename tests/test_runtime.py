@@ -57,6 +57,24 @@ def test_parity_with_reference_and_with_itself_without_reuse(fp32_bundle, refere
     assert sum(f.tokens_reused for f in fast) > 0 and all(s.tokens_reused == 0 for s in slow)
 
 
+@pytest.mark.parametrize("chunk", [1, 7, 40])
+def test_chunked_prefill_is_exact_and_runs_the_decoder_per_chunk(fp32_bundle, reference, chunk):
+    frames = episode_frames(10)
+    ref = run(reference, frames)
+    whole = OnnxPolicy(fp32_bundle, reuse=True)
+    chunked = OnnxPolicy(fp32_bundle, reuse=True, decoder_chunk=chunk)
+    a, b = run(whole, frames), run(chunked, frames)
+    for r, x, y in zip(ref, a, b, strict=True):
+        assert y.action_id == x.action_id == r.action_id
+        assert y.tokens_recomputed == x.tokens_recomputed
+        np.testing.assert_allclose(y.logits, x.logits, rtol=1e-5, atol=1e-6)
+        assert_close_logits(y.logits, r.logits)
+    # Equal chunks of at most `chunk` tokens: ceil(recomputed / chunk) runs per decision.
+    assert chunked.counters.decoder_calls == whole.counters.decoder_calls == len(frames)
+    assert chunked.counters.decoder_runs == sum(-(-x.tokens_recomputed // chunk) for x in a)
+    assert whole.counters.decoder_runs == len(frames)
+
+
 def test_io_binding_path_gives_the_same_logits(fp32_bundle):
     frames = episode_frames(5)
     plain = run(OnnxPolicy(fp32_bundle, io_binding=False), frames)

@@ -232,7 +232,12 @@ def _bundle_entry(path: str, label: str, profile: Any) -> Any:
             inter_op_threads=profile.threads.inter_op,
             graph_optimization=profile.graph_optimization,
         )
-        return OnnxPolicy(root, session=session, io_binding=profile.io_binding or None)
+        return OnnxPolicy(
+            root,
+            session=session,
+            io_binding=profile.io_binding or None,
+            decoder_chunk=profile.decoder_chunk,
+        )
 
     info = {"precision": manifest.get("precision"), "bundle_size_bytes": directory_size(root)}
     return ModelEntry(label, "bundle", {"manifest": digest}, factory, str(root), info), tokens

@@ -51,7 +51,8 @@ class Counters:
     vision_frames: int = 0  # frames encoded (summed over resolutions)
     vision_calls: int = 0  # vision session runs
     decoder_tokens: int = 0
-    decoder_calls: int = 0
+    decoder_calls: int = 0  # decisions that ran the decoder
+    decoder_runs: int = 0  # decoder session runs (more than calls when prefill is chunked)
 
 
 def _ms(t0: float) -> float:
@@ -68,8 +69,18 @@ class OnnxPolicy:
         reuse: bool = True,
         pyramid: PyramidConfig | None = None,
         io_binding: bool | None = None,
+        decoder_chunk: int = 0,
     ) -> None:
         from memvln_edge.bundle import Bundle, vision_graph_name
+
+        if decoder_chunk < 0:
+            raise ValueError(f"decoder_chunk {decoder_chunk}; expected >= 0 (0 = one call)")
+        # Prefill in calls of at most this many tokens (0: one call). Exact: each call attends
+        # to the KV of the ones before. It pays on the CPU provider, whose GroupQueryAttention
+        # computes every query's full score row over past + new keys and masks the causal upper
+        # triangle afterwards, so one call of L new tokens after P does L * (P + L) dot products
+        # where causal attention needs L * P + L^2 / 2; k calls do L * P + L^2 (k + 1) / (2k).
+        self.decoder_chunk = decoder_chunk
 
         self.bundle = Bundle.open(bundle) if isinstance(bundle, (str, Path)) else bundle
         b = self.bundle
@@ -242,16 +253,34 @@ class OnnxPolicy:
 
     def _decode(self, seq: Sequence, prefix: int) -> np.ndarray:
         embeds, visual, deepstack = self._suffix_inputs(seq, prefix)
-        feeds: dict[str, Any] = {
-            "inputs_embeds": embeds,
-            "position_ids": np.ascontiguousarray(seq.position_ids[:, None, prefix:]),
-            "attention_mask": np.ones((1, len(seq)), dtype=np.int64),
-            "visual_mask": visual,
-            "deepstack_embeds": deepstack,
-        }
-        feeds.update(self._past(prefix))
+        n = embeds.shape[1]
+        calls = 1 if self.decoder_chunk <= 0 else -(-n // self.decoder_chunk)
+        # Equal chunks (no short last call); the last one ends at the decision token.
+        bounds = [round(i * n / calls) for i in range(calls + 1)]
+        past = self._past(prefix)
+        v0 = 0
         try:
-            logits, presents = self._run_decoder(feeds)
+            for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+                vis = visual[:, a:b]
+                v1 = v0 + int(vis.sum())
+                feeds: dict[str, Any] = {
+                    "inputs_embeds": embeds[:, a:b],
+                    "position_ids": np.ascontiguousarray(
+                        seq.position_ids[:, None, prefix + a : prefix + b]
+                    ),
+                    "attention_mask": np.ones((1, prefix + b), dtype=np.int64),
+                    "visual_mask": np.ascontiguousarray(vis),
+                    "deepstack_embeds": np.ascontiguousarray(deepstack[:, v0:v1]),
+                }
+                feeds.update(past)
+                logits, presents = self._run_decoder(feeds)
+                past = {
+                    f"past_key_values.{i}.{kind}": presents[i][j]
+                    for i in range(self.dims.num_layers)
+                    for j, kind in enumerate(("key", "value"))
+                }
+                v0 = v1
+                self.counters.decoder_runs += 1
         except Exception as exc:
             self._prev, self._kv = None, None
             raise PolicyFault(f"decoder failed: {str(exc).splitlines()[0]}") from exc
