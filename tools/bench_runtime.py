@@ -1,11 +1,12 @@
 """Runtime benchmark: steady-state steps/s of the reference vs bundles, reuse on and off.
 
     python tools/bench_runtime.py [--work DIR] [--precisions fp32,int8,int4] [--steps 8]
+                                  [--decoder-chunks 0,512]
 
 On the "bench" checkpoint (29.5 M parameters, 4/8/32 frames at 512/256/128 = 2,048 visual
 tokens): exports one bundle per precision (cached in --work), then on the SAME frames measures
 the transformers reference (fp32, full recompute every step) and each bundle with reuse on and
-off. Every model first sees `--fill` frames untimed so the pyramid is full (the reference has no
+off (and, with reuse on, each --decoder-chunks prefill chunk size). Every model first sees `--fill` frames untimed so the pyramid is full (the reference has no
 state but its frame memory, so its fill only pushes frames), then `--steps` timed steps.
 Reports per-stage p50 latency, steps/s, the ratio to the reference, tokens recomputed/reused,
 the decoder's achieved GFLOP/s against onnxruntime's fp32 MatMul rate measured here
@@ -110,7 +111,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--fill", type=int, default=44, help="untimed frames first (44 fills 4/8/32)"
     )
+    parser.add_argument(
+        "--decoder-chunks",
+        default="0,512",
+        help="comma list of OnnxPolicy decoder_chunk values to run with reuse on (0 = one "
+        "decoder call per step); reuse off always runs with the first",
+    )
     args = parser.parse_args(argv)
+    try:
+        chunks = [int(c) for c in args.decoder_chunks.split(",")]
+        assert chunks and min(chunks) >= 0
+    except (ValueError, AssertionError):
+        print(
+            f"error: --decoder-chunks {args.decoder_chunks!r}; expected non-negative integers",
+            file=sys.stderr,
+        )
+        return 2
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     ckpt = work / "bench-ckpt"
@@ -139,10 +155,13 @@ def main(argv: list[str] | None = None) -> int:
     ref_intermediate = ref.ckpt.text_config["intermediate_size"]
     del ref
     gemm = gemm_gflops()
+    variants = [(True, c) for c in chunks] + [(False, chunks[0])]
     for p in precisions:
-        for reuse in (True, False):
-            policy = OnnxPolicy(work / f"bundle-{p}", reuse=reuse)
-            name = f"onnx-{p}-{'reuse' if reuse else 'noreuse'}"
+        for reuse, chunk in variants:
+            policy = OnnxPolicy(work / f"bundle-{p}", reuse=reuse, decoder_chunk=chunk)
+            name = f"onnx-{p}-{'reuse' if reuse else 'noreuse'}" + (
+                f"-chunk{chunk}" if chunk else ""
+            )
             res = measure(policy, stream, args.fill)
             rows = res["_rows"]
             total_tokens = [r.tokens_recomputed + r.tokens_reused for r in rows]
