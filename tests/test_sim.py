@@ -314,3 +314,18 @@ def test_habitat_env_constructs():
     env = HabitatNavEnv()
     with pytest.raises(MemVLNError, match="call reset"):
         env.step(LowLevel.FORWARD)
+
+
+def test_sim_source_executes_velocity_records_as_low_level_steps(env):
+    """A robot profile (executor mode velocity) driving the simulator: the sim still takes the
+    action's VLN-CE steps, and only a STOP action ends the episode."""
+    from memvln_edge.sources.sim import SimSource
+
+    episode = make_episodes("hallway", [0])[0]
+    src = SimSource(env, episode)
+    src.open()
+    src.read()
+    src.apply({"action_id": 3, "velocity": {"linear": 0.25, "angular": 0.0, "duration_s": 3.0}})
+    assert src._steps == len(to_low_level(3)) and not src._done
+    src.apply({"action_id": 0, "velocity": {"linear": 0.0, "angular": 0.0, "duration_s": 0.0}})
+    assert src._done and src._stop_called

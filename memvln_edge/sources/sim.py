@@ -12,7 +12,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from memvln_edge.actions import LowLevel
+from memvln_edge.actions import LowLevel, to_low_level
 from memvln_edge.metrics import VLNCE_MAX_STEPS, episode_metrics
 from memvln_edge.sources.base import Frame, FrameSource, SourceEnded
 
@@ -59,8 +59,15 @@ class SimSource(FrameSource):
         return frame
 
     def apply(self, record: dict[str, Any]) -> None:
-        """Execute a step record's low-level steps (a STOP record ends the episode)."""
-        for name in record.get("low_level", ["STOP"]):
+        """Execute a step record's low-level steps (a STOP record ends the episode).
+
+        A simulator takes VLN-CE steps whatever the profile's executor mode: a velocity-mode
+        record (a robot profile driving the sim) is executed as its action's low-level steps."""
+        if "low_level" in record:
+            names = record["low_level"]
+        else:
+            names = [s.name for s in to_low_level(int(record.get("action_id", 0)))]
+        for name in names:
             if self._done:
                 return
             result = self.env.step(LowLevel[name])
