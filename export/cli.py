@@ -117,7 +117,7 @@ def _extra_resolutions(args: argparse.Namespace) -> tuple[int, ...]:
     for item in (x.strip() for x in args.resolutions.split(",")):
         if not item:
             continue
-        if not item.isdigit() or int(item) <= 0 or int(item) % 32:
+        if not (item.isascii() and item.isdigit()) or int(item) <= 0 or int(item) % 32:
             raise MemVLNError(
                 f"--resolutions: {item!r} is not valid; expected positive multiples of 32 "
                 "(patch 16, 2x2 merge), e.g. 384,192,96"

@@ -44,6 +44,7 @@ FP16_KEEP_OPS = (
     "Cos",
     "Sin",
     "LayerNormalization",
+    "SimplifiedLayerNormalization",
     "CumSum",
     "Range",
     "Erf",

@@ -366,3 +366,31 @@ def test_sigterm_emits_stop_and_exits_cleanly(fp32_bundle, tmp_path):
     last = json.loads(out.strip().splitlines()[-1])
     assert last["action_id"] == 0 and "interrupted" in last["reason"]
     assert proc.returncode == 130 and "summary:" in err and "Traceback" not in err
+
+
+def test_profile_decoder_chunk_reaches_the_policy(fp32_bundle, tmp_path):
+    """decoder_chunk from a profile TOML: run's make_policy and the profiler's bundle entry both
+    build the OnnxPolicy with it, and the profiler keys its resumable results on it."""
+    from types import SimpleNamespace
+
+    from memvln_edge.cli import make_policy
+    from memvln_edge.evaluation.commands import _bundle_entry
+    from memvln_edge.profiles import load_profile
+
+    path = tmp_path / "chunked.toml"
+    path.write_text(
+        'providers = ["CPUExecutionProvider"]\nprecision = "fp32"\ndeadline_ms = 500\n'
+        "decoder_chunk = 16\n"
+    )
+    profile = load_profile(path)
+    assert profile.decoder_chunk == 16 and load_profile("cpu").decoder_chunk >= 0
+    args = SimpleNamespace(
+        reference=None, text_action=False, bundle=str(fp32_bundle), strict_provider=False,
+        no_reuse=False,
+    )  # fmt: skip
+    policy = make_policy(args, profile)
+    assert policy.decoder_chunk == 16 and policy.name.endswith("-chunk16")
+    entry, _ = _bundle_entry(str(fp32_bundle), "b", profile)
+    assert entry.factory().decoder_chunk == 16 and entry.identity["decoder_chunk"] == 16
+    with pytest.raises(ValueError, match="decoder_chunk"):
+        OnnxPolicy(fp32_bundle, decoder_chunk=1.5)

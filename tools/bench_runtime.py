@@ -120,8 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         chunks = [int(c) for c in args.decoder_chunks.split(",")]
-        assert chunks and min(chunks) >= 0
-    except (ValueError, AssertionError):
+    except ValueError:
+        chunks = []
+    if not chunks or min(chunks) < 0:
         print(
             f"error: --decoder-chunks {args.decoder_chunks!r}; expected non-negative integers",
             file=sys.stderr,

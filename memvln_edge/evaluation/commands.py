@@ -240,7 +240,10 @@ def _bundle_entry(path: str, label: str, profile: Any) -> Any:
         )
 
     info = {"precision": manifest.get("precision"), "bundle_size_bytes": directory_size(root)}
-    return ModelEntry(label, "bundle", {"manifest": digest}, factory, str(root), info), tokens
+    identity: dict[str, Any] = {"manifest": digest}
+    if profile.decoder_chunk:  # chunked int8 logits differ in the last bits: not the same run
+        identity["decoder_chunk"] = profile.decoder_chunk
+    return ModelEntry(label, "bundle", identity, factory, str(root), info), tokens
 
 
 # --------------------------------------------------------------------------------------------

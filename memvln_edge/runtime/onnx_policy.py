@@ -73,7 +73,11 @@ class OnnxPolicy:
     ) -> None:
         from memvln_edge.bundle import Bundle, vision_graph_name
 
-        if decoder_chunk < 0:
+        if (
+            not isinstance(decoder_chunk, int)
+            or isinstance(decoder_chunk, bool)
+            or decoder_chunk < 0
+        ):
             raise ValueError(f"decoder_chunk {decoder_chunk}; expected >= 0 (0 = one call)")
         # Prefill in calls of at most this many tokens (0: one call). Exact: each call attends
         # to the KV of the ones before. It pays on the CPU provider, whose GroupQueryAttention
@@ -114,7 +118,11 @@ class OnnxPolicy:
         self.io_binding = (
             (providers[0] != "CPUExecutionProvider") if io_binding is None else io_binding
         )
-        self.name = f"onnx-{b.precision}" + ("" if reuse else "-noreuse")
+        self.name = (
+            f"onnx-{b.precision}"
+            + ("" if reuse else "-noreuse")
+            + (f"-chunk{decoder_chunk}" if decoder_chunk else "")
+        )
         self.counters = Counters()
         self._prompt: EpisodePrompt | None = None
         self._text_embeds: dict[str, np.ndarray] = {}
