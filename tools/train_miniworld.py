@@ -115,6 +115,9 @@ class TrainConfig:
     val_every: int = 300  # optimisation steps between validations (0: once per round)
     threads: int = 1  # 2 only on an otherwise idle machine: OpenMP stalls when cores are shared
     rooms_twins: bool = False  # add each rooms scene's counterfactual twins (other targets)
+    init: str | None = None  # start from this checkpoint's weights instead of a random init
+    families: tuple[str, ...] = FAMILIES  # families collected for training (validation: all)
+    seed_start: int = TRAIN_SEED_START  # first training episode seed of each family
     quick: bool = False
 
     @property
@@ -337,7 +340,7 @@ def episode_plan(cfg: TrainConfig) -> dict[str, dict[str, range]]:
     """Seed ranges per family: expert, each DAgger round, validation. Disjoint from HELD_OUT."""
     plan = {}
     for fam in FAMILIES:
-        start = TRAIN_SEED_START
+        start = cfg.seed_start
         ranges = {"expert": range(start, start + cfg.episodes)}
         start += cfg.episodes
         for r in range(cfg.dagger_rounds):
@@ -370,6 +373,20 @@ def with_twins(episodes: list) -> list:
     return out
 
 
+def _copy_init(src: Path, dst: Path, spec: MemVLNSpec) -> Path:
+    """--init: a copy of a checkpoint trained by this tool (same pyramid and prompt)."""
+    from memvln_edge.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(src)  # the contract's checks: one line on a bad checkpoint
+    if ckpt.spec.pyramid != spec.pyramid or ckpt.spec.prompt != spec.prompt:
+        raise MemVLNError(
+            f"--init {src}: pyramid {ckpt.spec.pyramid.as_dict()} / prompt {ckpt.spec.prompt!r}; "
+            f"expected this trainer's {spec.pyramid.as_dict()} / {spec.prompt!r}"
+        )
+    shutil.copytree(src, dst)
+    return dst
+
+
 def train(cfg: TrainConfig, out: Path) -> dict:
     torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed)
@@ -381,9 +398,12 @@ def train(cfg: TrainConfig, out: Path) -> dict:
     tiny.SIZES.setdefault(SIZE_NAME, MINIWORLD_SIZE)
     work = Path(tempfile.mkdtemp(prefix=".init.", dir=out))
     try:
-        init_dir = tiny.make_checkpoint(work / "init", SIZE_NAME, seed=cfg.seed)
         spec = MemVLNSpec(pyramid=MINIWORLD_SIZE.pyramid, prompt=MINIWORLD_PROMPT)
-        tiny.write_json(init_dir / "memvln.json", spec.as_dict())
+        if cfg.init:
+            init_dir = _copy_init(Path(cfg.init), work / "init", spec)
+        else:
+            init_dir = tiny.make_checkpoint(work / "init", SIZE_NAME, seed=cfg.seed)
+            tiny.write_json(init_dir / "memvln.json", spec.as_dict())
         policy = ReferencePolicy(init_dir, dtype="fp32", device="cpu")
         model = policy.model
         n_params = sum(p.numel() for p in model.parameters())
@@ -406,11 +426,16 @@ def train(cfg: TrainConfig, out: Path) -> dict:
         step = 0
         history = []
         rounds = ["expert"] + [f"dagger{r + 1}" for r in range(cfg.dagger_rounds)]
+        if cfg.init:  # the starting point competes too: fine-tuning never ships a worse model
+            best, best_state = _validate_and_keep(
+                envs, policy, val_eps, cfg, 0, "init", log, best, best_state, history, t_start
+            )
+            model.train()
         for r, name in enumerate(rounds):
             beta = 1.0 if r == 0 else 0.5**r  # DAgger mixture: 1, 0.5, 0.25, ...
             t0 = time.perf_counter()
             new = []
-            for fam in FAMILIES:
+            for fam in cfg.families:
                 eps = make_episodes(fam, plan[fam][name])
                 if cfg.rooms_twins and fam == "rooms":
                     eps = with_twins(eps)
@@ -599,6 +624,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--val-every", type=int, default=d.val_every)
     parser.add_argument("--threads", type=int, default=d.threads)
     parser.add_argument(
+        "--init",
+        default=None,
+        help="fine-tune this checkpoint (made by this tool) instead of "
+        "training from a random init; it is validated first and kept if nothing beats it",
+    )
+    parser.add_argument(
+        "--seed-start",
+        type=int,
+        default=d.seed_start,
+        help=f"first training episode seed (default {TRAIN_SEED_START}; below the validation "
+        f"seeds {VAL_SEED_START}, never in the held-out 0-99)",
+    )
+    parser.add_argument(
+        "--families",
+        default=",".join(FAMILIES),
+        help="comma list of families to collect training episodes from (validation uses all)",
+    )
+    parser.add_argument(
         "--rooms-twins",
         action="store_true",
         help="also train on each rooms scene with its other objects as the target (same start, "
@@ -624,9 +667,25 @@ def main(argv: list[str] | None = None) -> int:
             "val_every",
             "threads",
             "rooms_twins",
+            "init",
+            "seed_start",
             "quick",
         )
     }
+    if args.seed_start < HELD_OUT.stop:
+        print(
+            f"error: --seed-start {args.seed_start}; expected >= {HELD_OUT.stop} (seeds "
+            f"{HELD_OUT.start}-{HELD_OUT.stop - 1} are held out for evaluation)",
+            file=sys.stderr,
+        )
+        return 2
+    fields["families"] = tuple(f.strip() for f in args.families.split(",") if f.strip())
+    if not fields["families"] or set(fields["families"]) - set(FAMILIES):
+        print(
+            f"error: --families {args.families!r}; expected a comma list of {', '.join(FAMILIES)}",
+            file=sys.stderr,
+        )
+        return 2
     if args.quick:
         fields.update(QUICK)
     for k in ("episodes", "epochs", "batch_size", "threads", "val_episodes"):
