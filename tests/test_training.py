@@ -75,6 +75,39 @@ def test_quick_training_runs_end_to_end(tmp_path):
     ]
 
 
+def test_fine_tuning_starts_from_a_checkpoint_and_validates_it_first(tmp_path):
+    out = tmp_path / "ft"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "tools" / "train_miniworld.py"),
+            "--out",
+            str(out),
+            "--quick",
+            "--threads",
+            "1",
+            "--init",
+            str(SHIPPED),
+            "--families",
+            "rooms",
+            "--seed-start",
+            "2000",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    events = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    vals = [e for e in events if e["event"] == "val"]
+    assert vals[0]["round"] == "init" and vals[0]["step"] == 0
+    collected = [e for e in events if e["event"] == "collect"]
+    assert collected and all(e["new_samples"] > 0 for e in collected)
+    config = next(e for e in events if e["event"] == "config")
+    assert config["families"] == ["rooms"] and config["seed_start"] == 2000
+
+
 def test_rooms_twins_are_added_after_each_scene():
     trainer = _load_tool("train_miniworld")
     from memvln_edge.sim import make_episodes
