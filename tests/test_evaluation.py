@@ -399,7 +399,11 @@ def test_profile_of_an_fp32_bundle(tiny_ckpt, tmp_path):
     rep = json.loads((out / "report.json").read_text())
     report.validate_report(rep)
     b = rep["models"]["tiny-fp32"]
-    assert b["kind"] == "bundle" and b["precision"] == "fp32" and b["policy"] == "onnx-fp32"
+    from memvln_edge.profiles import load_profile
+
+    chunk = load_profile("cpu").decoder_chunk  # the profile's prefill chunking names the policy
+    assert b["kind"] == "bundle" and b["precision"] == "fp32"
+    assert b["policy"] == "onnx-fp32" + (f"-chunk{chunk}" if chunk else "")
     assert b["bundle_size_bytes"] == commands.directory_size(bundle)
     assert b["action_agreement"] == 1.0 and b["logit_sqnr_db"] > 60  # fp32 export parity
     assert b["tokens_reused_mean"] > 0  # the runtime reuses the unchanged prefix
