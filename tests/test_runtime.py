@@ -327,6 +327,9 @@ def test_info_reports_what_runs_where(fp32_bundle):
         and info["memory_estimate_mb"]["total"] > 0
     )
     assert {"decoder", "lm_head"} <= set(info["graphs"])
+    # The tiny bundle has only its checkpoint's tiers, not the profile's 384/192/96.
+    assert info["missing_vision_resolutions"] and not info["pyramid_runnable"]
+    assert info["session"]["decoder_chunk"] == 0 and info["session"]["io_binding"] is True
 
 
 def test_sigterm_emits_stop_and_exits_cleanly(fp32_bundle, tmp_path):

@@ -85,6 +85,12 @@ def bundle_info(bundle_dir: str | Path, profile_name: str = "cpu") -> dict[str, 
         "visual_tokens": visual,
         "sequence_tokens_estimate": seq_tokens,
         "deadline_ms": profile.deadline_ms,
+        "session": {
+            "threads": {"intra_op": profile.threads.intra_op, "inter_op": profile.threads.inter_op},
+            "graph_optimization": profile.graph_optimization,
+            "io_binding": profile.io_binding,
+            "decoder_chunk": profile.decoder_chunk,
+        },
         "memory_estimate_mb": {
             "weights": weights,
             "kv_cache": kv_bytes / 2**20,

@@ -98,7 +98,8 @@ class OnnxPolicy:
 
             raise BundleError(
                 f"{b.root}: no vision graph for resolution(s) {missing}; expected one of "
-                f"{sorted(vision_graphs)} (re-export for this pyramid)"
+                f"{sorted(vision_graphs)} (re-export with memvln-export --profile NAME or "
+                "--resolutions to add them)"
             )
         self.assembler = b.assembler(b.spec.with_pyramid(self.pyramid))
         self.memory = EpisodicMemory(self.pyramid)
