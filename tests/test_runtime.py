@@ -330,6 +330,21 @@ def test_info_reports_what_runs_where(fp32_bundle):
     # The tiny bundle has only its checkpoint's tiers, not the profile's 384/192/96.
     assert info["missing_vision_resolutions"] and not info["pyramid_runnable"]
     assert info["session"]["decoder_chunk"] == 0 and info["session"]["io_binding"] is True
+    # A fused fp32 bundle on a CUDA profile: GroupQueryAttention has no float32 CUDA kernel.
+    (warning,) = info["placement_warnings"]
+    assert "GroupQueryAttention" in warning and "CPU provider" in warning
+
+
+def test_placement_warnings_follow_onnxruntime_cuda_kernels():
+    from memvln_edge.runtime.info import placement_warnings
+
+    cuda = ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    assert placement_warnings("int8", "fused", ["CPUExecutionProvider"]) == []
+    assert placement_warnings("fp16", "fused", cuda) == []
+    assert placement_warnings("int4", "eager", cuda) == []
+    assert len(placement_warnings("int4", "fused", cuda)) == 1
+    gqa, dyn = placement_warnings("int8", "fused", ["TensorrtExecutionProvider", *cuda])
+    assert "GroupQueryAttention" in gqa and "DynamicQuantizeMatMul" in dyn
 
 
 def test_sigterm_emits_stop_and_exits_cleanly(fp32_bundle, tmp_path):

@@ -15,6 +15,34 @@ def _bytes_of(root: Path, names: list[str]) -> int:
     return sum((root / n).stat().st_size for n in names if (root / n).is_file())
 
 
+GPU_PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider")
+
+
+def placement_warnings(precision: str, attention: str | None, providers: list[str]) -> list[str]:
+    """Nodes that a CUDA/TensorRT profile will still run on the CPU provider, from onnxruntime's
+    CUDA kernel registry (contrib_ops/cuda/cuda_contrib_kernels.cc, onnxruntime 1.2x-1.3x):
+    GroupQueryAttention is registered for float16/bfloat16 only, and dynamic int8 quantisation
+    (DynamicQuantizeLinear, DynamicQuantizeMatMul, MatMulIntegerToFloat) has no CUDA kernels;
+    MatMulNBits and SimplifiedLayerNormalization have float32 and float16 ones. TensorRT takes no
+    contrib op and hands them to CUDA. Not verifiable on this project's CPU-only machines."""
+    if not any(p in GPU_PROVIDERS for p in providers):
+        return []
+    out = []
+    if attention == "fused" and precision != "fp16":
+        out.append(
+            f"GroupQueryAttention in this {precision} bundle is float32, which onnxruntime's CUDA "
+            "provider does not implement (float16/bfloat16 only): the decoder's attention will "
+            "run on the CPU provider; for a CUDA device export --fp16, or --attention eager"
+        )
+    if precision == "int8":
+        out.append(
+            "dynamic int8 MatMuls (DynamicQuantizeMatMul, MatMulIntegerToFloat) have no CUDA "
+            "kernels: they will run on the CPU provider; for a CUDA device use --fp16 or --int4 "
+            "(MatMulNBits has CUDA kernels)"
+        )
+    return out
+
+
 def bundle_info(bundle_dir: str | Path, profile_name: str = "cpu") -> dict[str, Any]:
     """A JSON-able description: providers, graphs, precisions, token budget, memory estimate.
 
@@ -85,6 +113,11 @@ def bundle_info(bundle_dir: str | Path, profile_name: str = "cpu") -> dict[str, 
         "visual_tokens": visual,
         "sequence_tokens_estimate": seq_tokens,
         "deadline_ms": profile.deadline_ms,
+        "placement_warnings": placement_warnings(
+            bundle.precision,
+            bundle.manifest.optimizer.get("attention"),
+            list(profile.providers),
+        ),
         "session": {
             "threads": {"intra_op": profile.threads.intra_op, "inter_op": profile.threads.inter_op},
             "graph_optimization": profile.graph_optimization,
