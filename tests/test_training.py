@@ -38,25 +38,23 @@ def _load_tool(name: str):
     return module
 
 
-def test_quick_training_runs_end_to_end(tmp_path):
-    out = tmp_path / "run"
+def _quick_train(out: Path, *extra: str) -> subprocess.CompletedProcess:
+    """tools/train_miniworld.py --quick --threads 1 [extra]; asserts it exits 0."""
+    cmd = [sys.executable, str(ROOT / "tools" / "train_miniworld.py"), "--out", str(out)]
     proc = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "tools" / "train_miniworld.py"),
-            "--out",
-            str(out),
-            "--quick",
-            "--threads",
-            "1",
-            "--rooms-twins",
-        ],
+        [*cmd, "--quick", "--threads", "1", *extra],
         capture_output=True,
         text=True,
         timeout=120,
         cwd=ROOT,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
+    return proc
+
+
+def test_quick_training_runs_end_to_end(tmp_path):
+    out = tmp_path / "run"
+    proc = _quick_train(out, "--rooms-twins")
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["steps"] == 2
     assert math.isfinite(summary["final_loss"]) and summary["final_loss"] > 0
@@ -77,28 +75,7 @@ def test_quick_training_runs_end_to_end(tmp_path):
 
 def test_fine_tuning_starts_from_a_checkpoint_and_validates_it_first(tmp_path):
     out = tmp_path / "ft"
-    proc = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "tools" / "train_miniworld.py"),
-            "--out",
-            str(out),
-            "--quick",
-            "--threads",
-            "1",
-            "--init",
-            str(SHIPPED),
-            "--families",
-            "rooms",
-            "--seed-start",
-            "2000",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=ROOT,
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    _quick_train(out, "--init", str(SHIPPED), "--families", "rooms", "--seed-start", "2000")
     events = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     vals = [e for e in events if e["event"] == "val"]
     assert vals[0]["round"] == "init" and vals[0]["step"] == 0
