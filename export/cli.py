@@ -47,9 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--attention",
         choices=ATTENTION_KINDS,
-        default="fused",
+        default=None,
         help="decoder attention: one com.microsoft.GroupQueryAttention per layer (fused, the "
-        "default) or the eager MatMul/Softmax ops",
+        "default) or the eager MatMul/Softmax ops (the default for a --profile on CUDA with a "
+        "precision other than fp16: CUDA has GroupQueryAttention for float16 only)",
     )
     p.add_argument(
         "--resolutions",
@@ -96,7 +97,20 @@ def _options(args: argparse.Namespace):
         raise MemVLNError(
             f"--ckpt {args.ckpt}: not a directory; expected a MemVLN checkpoint directory"
         )
-    extra = _extra_resolutions(args)
+    profile = None
+    if args.profile is not None:
+        from memvln_edge.profiles import load_profile
+
+        profile = load_profile(args.profile)
+    extra = _extra_resolutions(args, profile)
+    attention = args.attention or default_attention(args.precision, profile)
+    if args.attention is None and attention != "fused" and not args.quiet:
+        print(
+            f"memvln-export: --profile {args.profile} runs on CUDA, whose GroupQueryAttention is "
+            f"float16-only: exporting this {args.precision} bundle with --attention eager "
+            "(pass --attention fused to override)",
+            file=sys.stderr,
+        )
     return ExportOptions(
         args.ckpt,
         args.out,
@@ -106,12 +120,22 @@ def _options(args: argparse.Namespace):
         steps=args.steps,
         seed=args.seed,
         threads=args.threads,
-        attention=args.attention,
+        attention=attention,
         extra_resolutions=extra,
     )
 
 
-def _extra_resolutions(args: argparse.Namespace) -> tuple[int, ...]:
+def default_attention(precision: str, profile) -> str:
+    """fused, except for a profile whose providers include CUDA/TensorRT and a precision whose
+    attention would be float32 there (onnxruntime's CUDA GroupQueryAttention is float16/bfloat16
+    only, so a fused fp32/int8/int4 decoder would run its attention on the CPU provider)."""
+    from memvln_edge.runtime.info import GPU_PROVIDERS
+
+    on_gpu = profile is not None and any(p in GPU_PROVIDERS for p in profile.providers)
+    return "eager" if on_gpu and precision != "fp16" else "fused"
+
+
+def _extra_resolutions(args: argparse.Namespace, profile) -> tuple[int, ...]:
     """--resolutions plus the --profile's pyramid resolutions, each checked as one line."""
     extra: set[int] = set()
     for item in (x.strip() for x in args.resolutions.split(",")):
@@ -123,10 +147,7 @@ def _extra_resolutions(args: argparse.Namespace) -> tuple[int, ...]:
                 "(patch 16, 2x2 merge), e.g. 384,192,96"
             )
         extra.add(int(item))
-    if args.profile is not None:
-        from memvln_edge.profiles import load_profile
-
-        profile = load_profile(args.profile)
+    if profile is not None:
         if profile.pyramid is None or profile.pyramid.resolutions is None:
             raise MemVLNError(
                 f"--profile {args.profile}: sets no pyramid resolutions; expected a profile with "

@@ -436,6 +436,8 @@ def test_profile_tier_graphs_are_exported_validated_and_run(exports, ckpt):
     assert {g.resolution for g in manifest.graphs.values() if g.kind == "vision"} == wanted
     for res in set(profile.pyramid.resolutions) - own:
         assert _metric(manifest, f"vision_{res}.image_embeds", "max_rel") <= 1e-4
+    # A CUDA profile and an fp32 bundle: eager attention by default (CUDA's GQA is fp16-only).
+    assert manifest.optimizer["attention"] == "eager"
     pyramid = PyramidConfig(counts=profile.pyramid.counts, resolutions=profile.pyramid.resolutions)
     policy = OnnxPolicy(out, pyramid=pyramid)
     policy.reset("go to the red box")
@@ -448,6 +450,16 @@ def test_profile_tier_graphs_are_exported_validated_and_run(exports, ckpt):
     pairs = {(s.frame, s.resolution) for t in (1, 2, 3) for s in select_frames(t, policy.pyramid)}
     assert policy.counters.vision_frames == len(pairs)
     assert {r for _, r in pairs} <= set(profile.pyramid.resolutions)
+
+
+def test_default_attention_follows_the_profile_providers():
+    from memvln_edge.profiles import load_profile
+
+    nano, cpu = load_profile("jetson-orin-nano-8gb"), load_profile("cpu")
+    assert cli.default_attention("int4", nano) == "eager"
+    assert cli.default_attention("fp16", nano) == "fused"
+    assert cli.default_attention("int8", cpu) == "fused"
+    assert cli.default_attention("int8", None) == "fused"
 
 
 def test_cli_rejects_bad_input_with_one_line(ckpt, tmp_path, capsys):
