@@ -266,6 +266,32 @@ def test_video_source_through_the_cli(fp32_bundle, tmp_path):
     assert "summary:" in proc.stderr
 
 
+def test_sim_run_writes_only_json_records_on_stdout(fp32_bundle):
+    """MiniWorld's GL notes (printed with print()) must not reach stdout, which carries records."""
+    import importlib.util
+
+    if importlib.util.find_spec("miniworld") is None:  # not imported: pyglet must go headless
+        pytest.skip("MiniWorld is not installed (the `sim` extra)")
+    proc = subprocess.run(
+        [
+            "memvln-edge",
+            "run",
+            "--bundle",
+            str(fp32_bundle),
+            "--sim",
+            "miniworld",
+            "--max-steps",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines and all(json.loads(x)["step"] == i for i, x in enumerate(lines))
+
+
 @pytest.mark.parametrize(
     "args, needle",
     [

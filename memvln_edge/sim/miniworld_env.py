@@ -9,7 +9,9 @@ Habitat would slide along the wall instead). ``distance_to_goal`` is geodesic (s
 
 from __future__ import annotations
 
+import contextlib
 import math
+import sys
 
 import numpy as np
 
@@ -119,13 +121,16 @@ class MiniWorldNavEnv(NavEnv):
             raise MemVLNError(
                 f"episode {episode.episode_id!r} has no scene; MiniWorld needs a generated episode"
             )
-        if self._world is None:
-            core, entity, default_params = _import_miniworld()
-            self._world = _world_class(core, entity)(
-                episode, self.resolution, _vlnce_params(default_params)
-            )
-        self._world.nav_episode = episode
-        obs, _ = self._world.reset(seed=episode.seed)
+        # MiniWorld prints GL notes ("Falling back to num_samples=4") with print(): they go to
+        # stderr, since stdout carries the run's JSON records.
+        with contextlib.redirect_stdout(sys.stderr):
+            if self._world is None:
+                core, entity, default_params = _import_miniworld()
+                self._world = _world_class(core, entity)(
+                    episode, self.resolution, _vlnce_params(default_params)
+                )
+            self._world.nav_episode = episode
+            obs, _ = self._world.reset(seed=episode.seed)
         self._episode, self._frame, self._done = episode, obs, False
         return obs
 
