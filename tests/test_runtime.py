@@ -40,6 +40,13 @@ def run(policy, frames, instruction="walk past the blue ball and stop at the red
     return [policy.step(f) for f in frames]
 
 
+def run_cli(*args):
+    """`memvln-edge run ARGS` in a subprocess, its output captured."""
+    return subprocess.run(
+        ["memvln-edge", "run", *args], capture_output=True, text=True, timeout=120
+    )
+
+
 def assert_close_logits(a, b):
     scale = max(float(np.abs(b).max()), 1e-6)
     assert float(np.abs(a - b).max()) / scale <= LOGIT_RTOL
@@ -244,22 +251,10 @@ def test_video_source_through_the_cli(fp32_bundle, tmp_path):
     for f in episode_frames(5):
         writer.write(f[:, :, ::-1])
     writer.release()
-    proc = subprocess.run(
-        [
-            "memvln-edge",
-            "run",
-            "--bundle",
-            str(fp32_bundle),
-            "--video",
-            str(path),
-            "--ignore-stop",
-            "--instruction",
-            "go to the red box",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    proc = run_cli(
+        "--bundle", str(fp32_bundle), "--video", str(path), "--ignore-stop",
+        "--instruction", "go to the red box",
+    )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     recs = [json.loads(x) for x in proc.stdout.splitlines()]
     assert [r["step"] for r in recs] == list(range(5))
@@ -272,21 +267,7 @@ def test_sim_run_writes_only_json_records_on_stdout(fp32_bundle):
 
     if importlib.util.find_spec("miniworld") is None:  # not imported: pyglet must go headless
         pytest.skip("MiniWorld is not installed (the `sim` extra)")
-    proc = subprocess.run(
-        [
-            "memvln-edge",
-            "run",
-            "--bundle",
-            str(fp32_bundle),
-            "--sim",
-            "miniworld",
-            "--max-steps",
-            "2",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    proc = run_cli("--bundle", str(fp32_bundle), "--sim", "miniworld", "--max-steps", "2")
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
     assert lines and all(json.loads(x)["step"] == i for i, x in enumerate(lines))
@@ -311,9 +292,7 @@ def test_bad_arguments_are_one_line_and_exit_2(fp32_bundle, tmp_path, args, need
     args = [
         str(fp32_bundle) if a == "BUNDLE" else str(tmp_path) if a == "IMAGES" else a for a in args
     ]
-    proc = subprocess.run(
-        ["memvln-edge", "run", *args], capture_output=True, text=True, timeout=120
-    )
+    proc = run_cli(*args)
     assert proc.returncode == 2, proc.stderr
     err = proc.stderr.strip().splitlines()
     assert err[-1].startswith("error: ") and needle in err[-1] and "Traceback" not in proc.stderr
@@ -438,3 +417,18 @@ def test_profile_decoder_chunk_reaches_the_policy(fp32_bundle, tmp_path):
     assert entry.factory().decoder_chunk == 16 and entry.identity["decoder_chunk"] == 16
     with pytest.raises(ValueError, match="decoder_chunk"):
         OnnxPolicy(fp32_bundle, decoder_chunk=1.5)
+
+
+def test_profile_decoder_tool_reports_per_operator_time(fp32_bundle):
+    from pathlib import Path
+
+    tool = Path(__file__).resolve().parents[1] / "tools" / "profile_decoder.py"
+    cmd = [sys.executable, str(tool), str(fp32_bundle), "--new", "20", "--past", "5"]
+    proc = subprocess.run(
+        [*cmd, "--chunks", "2", "--runs", "1"], capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["chunks"] == 2 and report["step_ms_median"] > 0
+    assert "GroupQueryAttention" in report["ops"]  # the fused decoder the fixture exports
+    assert abs(sum(op["share"] for op in report["ops"].values()) - 1.0) < 1e-6

@@ -85,6 +85,25 @@ def test_fine_tuning_starts_from_a_checkpoint_and_validates_it_first(tmp_path):
     assert config["families"] == ["rooms"] and config["seed_start"] == 2000
 
 
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--init", "/nonexistent"], "--init"),
+        (["--families", "hallway,lava"], "--families"),
+        (["--seed-start", "50"], "--seed-start"),
+        (["--dagger-rounds", "100"], "validation seeds"),
+    ],
+)
+def test_bad_trainer_input_is_one_line_and_writes_nothing(tmp_path, args, needle):
+    out = tmp_path / "run"
+    cmd = [sys.executable, str(ROOT / "tools" / "train_miniworld.py"), "--out", str(out), *args]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith("error: ") and needle in line
+    assert not out.exists()
+
+
 def test_rooms_twins_are_added_after_each_scene():
     trainer = _load_tool("train_miniworld")
     from memvln_edge.sim import make_episodes

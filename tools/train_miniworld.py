@@ -373,21 +373,28 @@ def with_twins(episodes: list) -> list:
     return out
 
 
-def _copy_init(src: Path, dst: Path, spec: MemVLNSpec) -> Path:
-    """--init: a copy of a checkpoint trained by this tool (same pyramid and prompt)."""
+def _check_init(src: Path, spec: MemVLNSpec) -> None:
+    """--init must be a checkpoint made by this tool (same pyramid and prompt)."""
     from memvln_edge.checkpoint import load_checkpoint
+    from memvln_edge.errors import CheckpointError
 
-    ckpt = load_checkpoint(src)  # the contract's checks: one line on a bad checkpoint
+    try:
+        ckpt = load_checkpoint(src)  # the contract's checks: one line on a bad checkpoint
+    except CheckpointError as exc:
+        raise MemVLNError(f"--init: {exc}") from None
     if ckpt.spec.pyramid != spec.pyramid or ckpt.spec.prompt != spec.prompt:
         raise MemVLNError(
             f"--init {src}: pyramid {ckpt.spec.pyramid.as_dict()} / prompt {ckpt.spec.prompt!r}; "
             f"expected this trainer's {spec.pyramid.as_dict()} / {spec.prompt!r}"
         )
-    shutil.copytree(src, dst)
-    return dst
 
 
 def train(cfg: TrainConfig, out: Path) -> dict:
+    # Everything that can be wrong with the input is checked before --out is touched.
+    spec = MemVLNSpec(pyramid=MINIWORLD_SIZE.pyramid, prompt=MINIWORLD_PROMPT)
+    plan = episode_plan(cfg)
+    if cfg.init:
+        _check_init(Path(cfg.init), spec)
     torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed)
     out.mkdir(parents=True, exist_ok=True)
@@ -398,9 +405,8 @@ def train(cfg: TrainConfig, out: Path) -> dict:
     tiny.SIZES.setdefault(SIZE_NAME, MINIWORLD_SIZE)
     work = Path(tempfile.mkdtemp(prefix=".init.", dir=out))
     try:
-        spec = MemVLNSpec(pyramid=MINIWORLD_SIZE.pyramid, prompt=MINIWORLD_PROMPT)
         if cfg.init:
-            init_dir = _copy_init(Path(cfg.init), work / "init", spec)
+            init_dir = Path(shutil.copytree(cfg.init, work / "init"))
         else:
             init_dir = tiny.make_checkpoint(work / "init", SIZE_NAME, seed=cfg.seed)
             tiny.write_json(init_dir / "memvln.json", spec.as_dict())
@@ -414,7 +420,6 @@ def train(cfg: TrainConfig, out: Path) -> dict:
 
         res = cfg.frame_resolution
         envs = {fam: make_env(f"miniworld:{fam}", res)[0] for fam in FAMILIES}
-        plan = episode_plan(cfg)
         val_eps = {fam: make_episodes(fam, plan[fam]["val"]) for fam in FAMILIES}
         store = FrameStore()
         rng = random.Random(cfg.seed)

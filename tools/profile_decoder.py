@@ -1,0 +1,131 @@
+"""Per-operator kernel time of one bundle's decoder step, from onnxruntime's own profiler.
+
+    python tools/profile_decoder.py BUNDLE [--new 1622] [--past 380] [--chunks 1] [--threads 2]
+                                           [--runs 5]
+
+Feeds random inputs of the bench shapes (NEW tokens after PAST cached ones, every new token
+visual, so DeepStack runs), optionally as --chunks equal calls like OnnxPolicy's decoder_chunk,
+warms up once, then times --runs full prefills and sums onnxruntime's per-node kernel times by
+operator type. Prints a table on stderr and ends with ONE JSON line on stdout. Random inputs: the
+timing does not depend on the values, but nothing here says anything about accuracy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("bundle", type=Path)
+    parser.add_argument("--new", type=int, default=1622, help="new tokens per step")
+    parser.add_argument("--past", type=int, default=380, help="reused (cached) tokens")
+    parser.add_argument("--chunks", type=int, default=1, help="equal decoder calls per step")
+    parser.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    parser.add_argument("--runs", type=int, default=5, help="timed steps after one warm-up")
+    args = parser.parse_args(argv)
+    for key in ("new", "chunks", "threads", "runs"):
+        if getattr(args, key) < 1:
+            print(f"error: --{key} {getattr(args, key)}; expected >= 1", file=sys.stderr)
+            return 2
+    if args.past < 0 or args.chunks > args.new:
+        print(f"error: --past >= 0 and --chunks <= --new expected; got {args}", file=sys.stderr)
+        return 2
+
+    import onnxruntime as ort
+
+    from memvln_edge.bundle import Bundle
+    from memvln_edge.errors import MemVLNError
+
+    try:
+        bundle = Bundle.open(args.bundle)
+    except MemVLNError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    d = bundle.dims
+    prof_dir = tempfile.mkdtemp(prefix="memvln-profile-")
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = args.threads
+    opts.enable_profiling = True
+    opts.profile_file_prefix = str(Path(prof_dir) / "decoder")
+    opts.log_severity_level = 3
+    sess = ort.InferenceSession(
+        str(bundle.graph_path("decoder")), opts, providers=["CPUExecutionProvider"]
+    )
+    kv_type = np.float16 if "float16" in sess.get_inputs()[5].type else np.float32
+    rng = np.random.default_rng(0)
+    embeds = rng.standard_normal((1, args.new, d.hidden_size), dtype=np.float32) * 0.1
+    deep = rng.standard_normal((d.num_deepstack, args.new, d.hidden_size), dtype=np.float32) * 0.1
+    past = {
+        f"past_key_values.{i}.{kind}": rng.standard_normal(
+            (1, d.num_kv_heads, args.past, d.head_dim), dtype=np.float32
+        ).astype(kv_type)
+        for i in range(d.num_layers)
+        for kind in ("key", "value")
+    }
+    names = [o.name for o in sess.get_outputs()]
+    bounds = [round(i * args.new / args.chunks) for i in range(args.chunks + 1)]
+
+    def step() -> None:
+        kv, p = dict(past), args.past
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            feeds = {
+                "inputs_embeds": embeds[:, a:b],
+                "position_ids": np.tile(np.arange(p, p + b - a)[None, None], (3, 1, 1)),
+                "attention_mask": np.ones((1, p + b - a), dtype=np.int64),
+                "visual_mask": np.ones((1, b - a), dtype=bool),
+                "deepstack_embeds": np.ascontiguousarray(deep[:, a:b]),
+                **kv,
+            }
+            out = dict(zip(names, sess.run(None, feeds), strict=True))
+            kv = {k: out[k.replace("past_key_values", "present")] for k in past}
+            p += b - a
+
+    step()
+    times = []
+    for _ in range(args.runs):
+        t0 = time.perf_counter()
+        step()
+        times.append((time.perf_counter() - t0) * 1000.0)
+    events = json.loads(Path(sess.end_profiling()).read_text())
+    per_op: collections.Counter = collections.Counter()
+    for e in events:
+        if e.get("cat") == "Node" and e["name"].endswith("_kernel_time"):
+            per_op[e["args"]["op_name"]] += e["dur"]
+    total = sum(per_op.values())
+    steps = args.runs + 1  # the profiler also saw the warm-up
+    table = {
+        op: {"ms_per_step": us / steps / 1000.0, "share": us / total}
+        for op, us in per_op.most_common()
+    }
+    for op, row in list(table.items())[:12]:
+        print(f"{op:32s} {row['ms_per_step']:8.1f} ms  {100 * row['share']:5.1f}%", file=sys.stderr)
+    print(
+        json.dumps(
+            {
+                "bench": "profile_decoder",
+                "bundle": str(args.bundle),
+                "precision": bundle.precision,
+                "new": args.new,
+                "past": args.past,
+                "chunks": args.chunks,
+                "threads": args.threads,
+                "step_ms_median": float(np.median(times)),
+                "step_ms_min": float(np.min(times)),
+                "ops": table,
+            }
+        )
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
