@@ -7,6 +7,7 @@ held-out hallway episodes the policy must beat a seeded random policy.
 from __future__ import annotations
 
 import importlib.util
+import itertools
 import json
 import math
 import re
@@ -92,6 +93,9 @@ def test_fine_tuning_starts_from_a_checkpoint_and_validates_it_first(tmp_path):
         (["--families", "hallway,lava"], "--families"),
         (["--seed-start", "50"], "--seed-start"),
         (["--dagger-rounds", "100"], "validation seeds"),
+        (["--rooms-factor", "0"], "--rooms-factor"),
+        (["--rooms-factor", "nan"], "--rooms-factor"),
+        (["--rooms-factor", "5", "--episodes", "900"], "validation seeds"),
     ],
 )
 def test_bad_trainer_input_is_one_line_and_writes_nothing(tmp_path, args, needle):
@@ -123,6 +127,17 @@ def test_training_plan_keeps_held_out_seeds_out():
     for ranges in plan.values():
         for rg in ranges.values():
             assert not set(rg) & set(range(100))
+
+
+def test_rooms_factor_scales_only_the_rooms_episodes():
+    trainer = _load_tool("train_miniworld")
+    cfg = trainer.TrainConfig(episodes=150, dagger_rounds=2, dagger_episodes=60, rooms_factor=2.5)
+    plan = trainer.episode_plan(cfg)
+    assert [len(plan["hallway"][k]) for k in ("expert", "dagger1", "dagger2")] == [150, 60, 60]
+    assert [len(plan["rooms"][k]) for k in ("expert", "dagger1", "dagger2")] == [375, 150, 150]
+    # Contiguous and disjoint within the family: round k starts where round k-1 ended.
+    rooms = [plan["rooms"][k] for k in ("expert", "dagger1", "dagger2")]
+    assert all(a.stop == b.start for a, b in itertools.pairwise(rooms))
 
 
 def test_shipped_checkpoint_loads_and_matches_documented_digest():

@@ -117,6 +117,7 @@ class TrainConfig:
     rooms_twins: bool = False  # add each rooms scene's counterfactual twins (other targets)
     init: str | None = None  # start from this checkpoint's weights instead of a random init
     families: tuple[str, ...] = FAMILIES  # families collected for training (validation: all)
+    rooms_factor: float = 1.0  # rooms episodes (expert and per DAgger round) = factor x the counts
     seed_start: int = TRAIN_SEED_START  # first training episode seed of each family
     quick: bool = False
 
@@ -340,12 +341,14 @@ def episode_plan(cfg: TrainConfig) -> dict[str, dict[str, range]]:
     """Seed ranges per family: expert, each DAgger round, validation. Disjoint from HELD_OUT."""
     plan = {}
     for fam in FAMILIES:
+        factor = cfg.rooms_factor if fam == "rooms" else 1.0
+        n_expert, n_dagger = round(cfg.episodes * factor), round(cfg.dagger_episodes * factor)
         start = cfg.seed_start
-        ranges = {"expert": range(start, start + cfg.episodes)}
-        start += cfg.episodes
+        ranges = {"expert": range(start, start + n_expert)}
+        start += n_expert
         for r in range(cfg.dagger_rounds):
-            ranges[f"dagger{r + 1}"] = range(start, start + cfg.dagger_episodes)
-            start += cfg.dagger_episodes
+            ranges[f"dagger{r + 1}"] = range(start, start + n_dagger)
+            start += n_dagger
         if start > VAL_SEED_START:
             raise MemVLNError(
                 f"training seeds reach {start}; expected them below the validation seeds "
@@ -653,6 +656,13 @@ def main(argv: list[str] | None = None) -> int:
         "another instruction): penalises ignoring the instruction",
     )
     parser.add_argument(
+        "--rooms-factor",
+        type=float,
+        default=d.rooms_factor,
+        help="rooms episodes per round = this x --episodes / --dagger-episodes (the family "
+        "where the instruction decides the goal; default 1)",
+    )
+    parser.add_argument(
         "--quick",
         action="store_true",
         help="two optimisation steps (expert round + one DAgger round) on a handful of short episodes",
@@ -672,6 +682,7 @@ def main(argv: list[str] | None = None) -> int:
             "val_every",
             "threads",
             "rooms_twins",
+            "rooms_factor",
             "init",
             "seed_start",
             "quick",
@@ -688,6 +699,12 @@ def main(argv: list[str] | None = None) -> int:
     if not fields["families"] or set(fields["families"]) - set(FAMILIES):
         print(
             f"error: --families {args.families!r}; expected a comma list of {', '.join(FAMILIES)}",
+            file=sys.stderr,
+        )
+        return 2
+    if not (math.isfinite(args.rooms_factor) and 0 < args.rooms_factor <= 20):
+        print(
+            f"error: --rooms-factor {args.rooms_factor}; expected a number in (0, 20]",
             file=sys.stderr,
         )
         return 2
