@@ -40,6 +40,25 @@ def build_parser() -> argparse.ArgumentParser:
         "--block-size", type=int, default=32, help=f"int4 block size: one of {BLOCK_SIZES}"
     )
     p.add_argument(
+        "--qdq",
+        action="store_true",
+        help="with --int8: static int8 in QDQ form, activation scales calibrated at export time "
+        "(what TensorRT and the CUDA provider run; the default --int8 is dynamic, CPU-only)",
+    )
+    p.add_argument(
+        "--calibration-steps",
+        type=int,
+        default=8,
+        help="--qdq: decisions in the calibration episode (default 8)",
+    )
+    p.add_argument(
+        "--calibration-images",
+        type=Path,
+        default=None,
+        help="--qdq: calibrate on these frames (a folder of images from the target camera or "
+        "simulator) instead of smooth random scenes",
+    )
+    p.add_argument(
         "--int4-algorithm",
         default="rtn",
         help=f"int4 algorithm: one of {', '.join(INT4_ALGORITHMS)}",
@@ -82,7 +101,21 @@ def _options(args: argparse.Namespace):
     from memvln_export.writer import ExportOptions
 
     keep = frozenset(k.strip() for k in args.keep_fp.split(",") if k.strip())
-    quant = QuantConfig(args.precision, args.block_size, args.int4_algorithm, keep).validate()
+    quant = QuantConfig(
+        args.precision, args.block_size, args.int4_algorithm, keep, static=args.qdq
+    ).validate()
+    if not args.qdq and (args.calibration_steps != 8 or args.calibration_images is not None):
+        raise MemVLNError("--calibration-steps / --calibration-images apply to --int8 --qdq only")
+    if args.calibration_steps < 2:
+        raise MemVLNError(
+            f"--calibration-steps {args.calibration_steps}; expected at least 2 (the suffix "
+            "case needs a previous step)"
+        )
+    images = None
+    if args.calibration_images is not None:
+        from memvln_export.calibrate import load_calibration_images
+
+        images = load_calibration_images(args.calibration_images)
     if args.block_size != 32 and args.precision != "int4":
         raise MemVLNError(
             f"--block-size {args.block_size} applies to --int4 only; got --{args.precision}"
@@ -122,6 +155,11 @@ def _options(args: argparse.Namespace):
         threads=args.threads,
         attention=attention,
         extra_resolutions=extra,
+        calibration_steps=args.calibration_steps,
+        calibration_images=images,
+        calibration_source=(
+            f"{len(images)} images from {args.calibration_images}" if images else "synthetic"
+        ),
     )
 
 

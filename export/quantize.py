@@ -6,6 +6,11 @@
     int8  onnxruntime.quantization.quantize_dynamic: per-channel QInt8 weights of every MatMul
           with a constant weight, activations quantised per call (MatMulConstBOnly, so the
           attention score/value products stay fp32)
+    int8 --qdq (static) onnxruntime.quantization.quantize_static, QDQ format: per-channel
+          symmetric QInt8 weights and per-tensor symmetric QInt8 activation scales fixed from a
+          calibration episode (memvln_export.calibrate, MinMax), QuantizeLinear/DequantizeLinear
+          around every weight MatMul (MatMulConstBOnly): what TensorRT builds int8 engines from
+          and the CUDA provider runs; zero points are 0 as TensorRT requires
     int4  onnxruntime's MatMulNBitsQuantizer: 4-bit symmetric block-wise weights (block 16..256,
           default 32); algorithm "rtn" (round to nearest, onnxruntime's DEFAULT quantiser) or
           "hqq" (half-quadratic, needs torch: export-time only)
@@ -59,12 +64,15 @@ class QuantConfig:
     block_size: int = 32
     algorithm: str = "rtn"
     keep_fp: frozenset[str] = field(default_factory=frozenset)
+    static: bool = False  # int8 only: static QDQ from a calibration episode
 
     def validate(self) -> QuantConfig:
         if self.precision not in QUANTISERS:
             raise MemVLNError(
                 f"precision {self.precision!r} is unknown; expected one of {', '.join(QUANTISERS)}"
             )
+        if self.static and self.precision != "int8":
+            raise MemVLNError(f"--qdq (static int8) applies to --int8 only; got --{self.precision}")
         if self.block_size not in BLOCK_SIZES:
             raise MemVLNError(
                 f"--block-size {self.block_size}; expected a power of two 16..256 ({', '.join(map(str, BLOCK_SIZES))})"
@@ -108,11 +116,17 @@ def split_nodes(model: onnx.ModelProto, prefixes: tuple[str, ...]) -> tuple[list
 
 
 def quantize_graph(
-    src: Path, dst: Path, graph: TracedGraph, config: QuantConfig, num_layers: int
+    src: Path,
+    dst: Path,
+    graph: TracedGraph,
+    config: QuantConfig,
+    num_layers: int,
+    calibration: list[dict] | None = None,
 ) -> tuple[str, Quantisation]:
-    """Write `dst` from the fp32 `src`; return (graph precision, what was done)."""
+    """Write `dst` from the fp32 `src`; return (graph precision, what was done).
+    `calibration`: the graph's recorded input feeds, required by static int8."""
     with _quiet_onnxruntime():
-        return _quantize_graph(src, dst, graph, config, num_layers)
+        return _quantize_graph(src, dst, graph, config, num_layers, calibration)
 
 
 @contextlib.contextmanager
@@ -128,13 +142,22 @@ def _quiet_onnxruntime():
 
 
 def _quantize_graph(
-    src: Path, dst: Path, graph: TracedGraph, config: QuantConfig, num_layers: int
+    src: Path,
+    dst: Path,
+    graph: TracedGraph,
+    config: QuantConfig,
+    num_layers: int,
+    calibration: list[dict] | None,
 ) -> tuple[str, Quantisation]:
     prefixes = kept_prefixes(graph, config.keep_fp, num_layers)
     if config.precision == "fp32" or prefixes == ("/",):
         _copy_graph(src, dst, graph.external_data)
         kept = ("all",) if prefixes == ("/",) else ()
         return "fp32", Quantisation(kept_fp=kept)
+    if config.static:
+        if not calibration:  # the writer calibrates every graph it traced: a bug, not input
+            raise RuntimeError(f"static int8 needs calibration feeds for {graph.name}")
+        return "int8", _int8_static(src, dst, graph, prefixes, calibration)
     return config.precision, QUANTISERS[config.precision](src, dst, graph, config, prefixes)
 
 
@@ -214,6 +237,81 @@ def _int8(
         quantised_nodes=tuple(quantised),
         kept_fp=tuple(kept),
         options=options,
+    )
+
+
+class _Feeds:
+    """onnxruntime's CalibrationDataReader protocol over recorded feeds (get_next, then None)."""
+
+    def __init__(self, feeds: list[dict]) -> None:
+        self._feeds = list(feeds)
+        self._i = 0
+
+    def get_next(self) -> dict | None:
+        if self._i >= len(self._feeds):
+            return None
+        self._i += 1
+        return self._feeds[self._i - 1]
+
+    def rewind(self) -> None:
+        self._i = 0
+
+    def __len__(self) -> int:
+        return len(self._feeds)
+
+
+def _int8_static(
+    src: Path, dst: Path, graph: TracedGraph, prefixes: tuple[str, ...], feeds: list[dict]
+) -> Quantisation:
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
+
+    class Reader(_Feeds, CalibrationDataReader):
+        pass
+
+    model = onnx.load(str(src), load_external_data=False)
+    quantised, kept = split_nodes(model, prefixes)
+    del model
+    options = {
+        "ActivationSymmetric": True,  # zero point 0: TensorRT's int8 QDQ requirement
+        "WeightSymmetric": True,
+        "MatMulConstBOnly": True,  # attention's activation x activation products stay float
+    }
+    quantize_static(
+        str(src),
+        str(dst),
+        Reader(feeds),
+        quant_format=QuantFormat.QDQ,
+        op_types_to_quantize=["MatMul"],
+        per_channel=True,
+        reduce_range=False,
+        activation_type=QuantType.QInt8,
+        weight_type=QuantType.QInt8,
+        nodes_to_exclude=kept,
+        use_external_data_format=graph.external_data,
+        # MinMax: the augmented graph returns one ReduceMin/ReduceMax pair per tensor and feed,
+        # so every feed counts at little memory (onnxruntime's CalibMaxIntermediateOutputs would
+        # discard the feeds collected before each flush: not set).
+        calibrate_method=CalibrationMethod.MinMax,
+        extra_options=options,
+    )
+    return Quantisation(
+        method="static_int8_qdq",
+        weight_type="int8",
+        per_channel=True,
+        quantised_nodes=tuple(quantised),
+        kept_fp=tuple(kept),
+        options={
+            **options,
+            "activation_type": "int8",
+            "calibrate_method": "minmax",
+            "calibration_feeds": len(feeds),
+        },
     )
 
 

@@ -302,20 +302,32 @@ class _Episode:
             logits = self.model.lm_head(last)
         return last.numpy(), logits.numpy()
 
-    def vision(self, seq, inputs) -> tuple[list[np.ndarray], list[np.ndarray], dict[int, tuple]]:
-        """ONNX image/deepstack embeddings per frame (sequence order) and the per-tier batches."""
+    def tier_batches(self, seq, inputs) -> dict[int, np.ndarray]:
+        """{resolution: the step's patches of that tier's frames, stacked [frames, N, D]}."""
         pv = inputs["pixel_values"].numpy()
         offsets, off = [], 0
         for slot in seq.frames:
             n = slot.grid_thw[1] * slot.grid_thw[2]
             offsets.append((off, n))
             off += n
+        return {
+            res: np.stack(
+                [
+                    pv[offsets[i][0] : offsets[i][0] + offsets[i][1]]
+                    for i, s in enumerate(seq.frames)
+                    if s.resolution == res
+                ]
+            )
+            for res in sorted({s.resolution for s in seq.frames})
+        }
+
+    def vision(self, seq, inputs) -> tuple[list[np.ndarray], list[np.ndarray], dict[int, tuple]]:
+        """ONNX image/deepstack embeddings per frame (sequence order) and the per-tier batches."""
         image: list[np.ndarray | None] = [None] * len(seq.frames)
         deep: list[np.ndarray | None] = [None] * len(seq.frames)
         batches = {}
-        for res in sorted({s.resolution for s in seq.frames}):
+        for res, batch in self.tier_batches(seq, inputs).items():
             idx = [i for i, s in enumerate(seq.frames) if s.resolution == res]
-            batch = np.stack([pv[offsets[i][0] : offsets[i][0] + offsets[i][1]] for i in idx])
             emb, ds = self.sessions[B.vision_graph_name(res)].run(None, {"pixel_values": batch})
             for j, i in enumerate(idx):
                 image[i], deep[i] = emb[j], ds[j]
@@ -323,6 +335,14 @@ class _Episode:
         return image, deep, batches  # type: ignore[return-value]
 
     def decoder(self, embeds, positions, visual, deepstack, past: list[np.ndarray] | None):
+        out = self.sessions["decoder"].run(
+            None, self.decoder_feeds(embeds, positions, visual, deepstack, past)
+        )
+        return out[0][0], out[1][0], out[2:]
+
+    def decoder_feeds(
+        self, embeds, positions, visual, deepstack, past: list[np.ndarray] | None
+    ) -> dict[str, np.ndarray]:
         h = self.ckpt.text_config["hidden_size"]
         n = embeds.shape[0]
         kv = (
@@ -346,8 +366,7 @@ class _Episode:
         for i in range(self.num_layers):
             k, v = B.past_names(i)
             feeds[k], feeds[v] = past[2 * i], past[2 * i + 1]
-        out = self.sessions["decoder"].run(None, feeds)
-        return out[0][0], out[1][0], out[2:]
+        return feeds
 
 
 def _check_every_vision_graph(ep: _Episode, graphs: list[TracedGraph], stat) -> None:

@@ -12,6 +12,7 @@ half-written bundle: it either does not exist, is the previous bundle, or is the
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import shutil
 import tempfile
@@ -119,6 +120,9 @@ class ExportOptions:
     validate: bool = True
     attention: str = "fused"  # decoder attention: "fused" GroupQueryAttention or "eager" ops
     extra_resolutions: tuple[int, ...] = ()  # vision graphs beyond the checkpoint's tiers
+    calibration_steps: int = 8  # static int8 (quant.static): calibration episode length
+    calibration_images: list | None = None  # uint8 RGB frames; None = smooth random scenes
+    calibration_source: str = "synthetic"  # what the manifest records about the frames
 
 
 @dataclass
@@ -156,7 +160,13 @@ def export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
     stage = on_stage or (lambda _msg: None)
     with atomic_dir(opts.out, opts.overwrite) as tmp:
         graphs, records, meta = build_graphs(
-            ckpt, tmp, opts.quant, stage, attention=opts.attention, extra=opts.extra_resolutions
+            ckpt,
+            tmp,
+            opts.quant,
+            stage,
+            attention=opts.attention,
+            extra=opts.extra_resolutions,
+            calibration=opts if opts.quant.static else None,
         )
         parity: dict[str, Any] = {"skipped": True, "passed": None}
         if opts.validate:
@@ -185,12 +195,17 @@ def build_graphs(
     stage,
     attention: str = "fused",
     extra: tuple[int, ...] = (),
+    calibration: ExportOptions | None = None,
 ) -> tuple[list, dict, dict]:
-    """Trace fp32 graphs into tmp/.fp32, apply the precision pass into tmp, write the rest."""
+    """Trace fp32 graphs into tmp/.fp32, apply the precision pass into tmp, write the rest.
+
+    With `calibration` (static int8), the fp32 graphs first run a calibration episode
+    (memvln_export.calibrate) whose recorded inputs set every activation scale."""
     import numpy as np
 
     from memvln_export import modules as M
     from memvln_export import trace
+    from memvln_export.calibrate import CALIBRATION_SEED_OFFSET
     from memvln_export.quantize import quantize_graph
 
     text, vision = M.checkpoint_dims(ckpt)
@@ -223,10 +238,35 @@ def build_graphs(
         allow_pickle=False,
     )
     del state
+    feeds: dict[str, list] = {}
+    if calibration is not None:
+        from memvln_export.calibrate import calibration_feeds
+
+        stage(f"calibrating on a {calibration.calibration_steps}-step episode")
+        feeds = calibration_feeds(
+            ckpt,
+            staging,
+            tmp / B.EMBEDDINGS_FILE,
+            graphs,
+            calibration.calibration_steps,
+            calibration.seed,
+            calibration.calibration_images,
+            calibration.threads,
+        )
     records = {}
     for g in graphs:
-        stage(f"{quant.precision} {g.name}")
-        records[g.name] = quantize_graph(staging / g.file, tmp / g.file, g, quant, text.num_layers)
+        stage(f"{quant.precision}{' static' if quant.static else ''} {g.name}")
+        records[g.name] = quantize_graph(
+            staging / g.file, tmp / g.file, g, quant, text.num_layers, feeds.get(g.name)
+        )
+        precision, q = records[g.name]
+        if calibration is not None and q.method == "static_int8_qdq":
+            episode = {
+                "calibration_steps": calibration.calibration_steps,
+                "calibration_seed": calibration.seed + CALIBRATION_SEED_OFFSET,
+                "calibration_frames": calibration.calibration_source,
+            }
+            records[g.name] = (precision, dataclasses.replace(q, options={**q.options, **episode}))
     shutil.rmtree(staging)
     for name in TOKENIZER_FILES:
         shutil.copyfile(ckpt.path / name, tmp / name)

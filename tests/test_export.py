@@ -162,6 +162,53 @@ def test_int8_quantises_matmuls_with_sqnr_above_20db(exports):
     assert not any(n.startswith("/action_head/") for n in dec.quantisation.quantised_nodes)
 
 
+def test_static_int8_qdq_is_calibrated_symmetric_and_within_parity(ckpt, tmp_path, capsys):
+    """--int8 --qdq: QuantizeLinear/DequantizeLinear around the weight MatMuls with int8 zero
+    points of 0 (what TensorRT requires), no dynamic-quantisation ops (no CUDA kernels), the
+    calibration recorded in the manifest, parity within the int8 bar, and the runtime runs it."""
+    from PIL import Image
+
+    from memvln_edge.runtime.onnx_policy import OnnxPolicy
+
+    images = tmp_path / "calib"
+    images.mkdir()
+    rng = np.random.default_rng(3)
+    for i in range(3):  # smooth scenes like the validation episode's (white noise is not)
+        coarse = Image.fromarray(rng.integers(0, 256, (4, 5, 3), dtype=np.uint8))
+        coarse.resize((88, 72), Image.Resampling.BICUBIC).save(images / f"{i}.png")
+    out = tmp_path / "qdq"
+    argv = ["--ckpt", str(ckpt), "--out", str(out), "--int8", "--qdq", "--quiet"]
+    argv += ["--calibration-steps", "3", "--calibration-images", str(images)]
+    assert cli.main(argv) == 0, capsys.readouterr().err
+    m = B.load_manifest(out)
+    assert m.parity["passed"] is True
+    assert _metric(m, "prefill.action_logits", "sqnr_db") > 20.0
+    assert _metric(m, "suffix.action_logits", "sqnr_db") > 20.0
+    for g in m.graphs.values():
+        q = g.quantisation
+        assert g.precision == "int8" and q.method == "static_int8_qdq", g.name
+        assert q.options["calibration_steps"] == 3
+        assert q.options["calibration_frames"] == f"3 images from {images}"
+        assert q.options["calibration_feeds"] >= 1
+        model = onnx.load(str(out / g.file))
+        ops = {n.op_type for n in model.graph.node}
+        assert {"QuantizeLinear", "DequantizeLinear"} <= ops, g.name
+        assert not ops & {"DynamicQuantizeLinear", "MatMulInteger", "DynamicQuantizeMatMul"}
+        inits = {i.name: onnx.numpy_helper.to_array(i) for i in model.graph.initializer}
+        for n in model.graph.node:
+            if n.op_type in ("QuantizeLinear", "DequantizeLinear") and len(n.input) > 2:
+                zp = inits[n.input[2]]
+                assert zp.dtype == np.int8 and not zp.any(), (g.name, n.name)
+    dec = m.graphs["decoder"].quantisation
+    assert "/layers.0/q_proj/MatMul" in dec.quantised_nodes
+    assert not any(n.startswith("/action_head/") for n in dec.quantised_nodes)
+    policy = OnnxPolicy(out)
+    policy.reset("go to the red box")
+    for _ in range(3):
+        step = policy.step(rng.integers(0, 256, (64, 64, 3), dtype=np.uint8))
+        assert np.all(np.isfinite(step.logits))
+
+
 def test_int4_with_kept_first_layer(exports):
     out = exports("int4", "--keep-fp", "first", "--block-size", "16")
     m = B.load_manifest(out)
@@ -479,6 +526,15 @@ def test_cli_rejects_bad_input_with_one_line(ckpt, tmp_path, capsys):
     assert "multiples of 32" in _bad([*base, "--int8", "--resolutions", "96,100"], capsys)
     assert "sets no pyramid resolutions" in _bad([*base, "--int8", "--profile", "cpu"], capsys)
     assert "nope" in _bad([*base, "--int8", "--profile", "nope"], capsys)
+    assert "applies to --int8 only" in _bad([*base, "--int4", "--qdq"], capsys)
+    assert "--int8 --qdq only" in _bad([*base, "--int8", "--calibration-steps", "4"], capsys)
+    assert "--calibration-steps 1" in _bad(
+        [*base, "--int8", "--qdq", "--calibration-steps", "1"], capsys
+    )
+    assert "not a directory" in _bad(
+        [*base, "--int8", "--qdq", "--calibration-images", str(tmp_path / "none")], capsys
+    )
+    assert "no .png" in _bad([*base, "--int8", "--qdq", "--calibration-images", str(empty)], capsys)
     assert "inside the checkpoint" in _bad(
         ["--ckpt", str(ckpt), "--out", str(ckpt / "b"), "--fp32"], capsys
     )

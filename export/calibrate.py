@@ -1,0 +1,133 @@
+"""Calibration for static int8 (`memvln-export --int8 --qdq`): what each graph sees on an episode.
+
+Static QDQ int8 fixes every activation scale at export time and stores QuantizeLinear /
+DequantizeLinear pairs around each weight MatMul: the form TensorRT builds int8 engines from and
+onnxruntime's CUDA provider has kernels for (dynamic int8 computes its scales per call, with
+DynamicQuantizeLinear / MatMulIntegerToFloat, which have no CUDA kernels).
+
+The scales come from the traced fp32 graphs run on a calibration episode built exactly as the
+export-time validation episode (`memvln_export.validate`): the shared assembler, preprocessing and
+pyramid, every decoder case (prefill, suffix after the reusable prefix with truncated past KV, one
+appended token), every vision graph. The episode's seed is the validation seed + CALIBRATION_SEED_OFFSET,
+so the frames that set the scales are not the frames that check parity. Frames are smooth random
+scenes by default, or the images of `--calibration-images DIR` in natural order (cycled), which
+should be frames from the deployment's own camera or simulator: scales fitted to the wrong input
+distribution clip the right one.
+"""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import numpy as np
+
+from memvln_edge import bundle as B
+from memvln_edge.checkpoint import Checkpoint
+from memvln_edge.errors import MemVLNError
+from memvln_export.trace import TracedGraph
+from memvln_export.validate import INSTRUCTION_WORDS, _Episode, open_session
+
+CALIBRATION_SEED_OFFSET = 1000
+
+
+def load_calibration_images(directory: str | Path) -> list[np.ndarray]:
+    """RGB uint8 frames of every image in `directory`; MemVLNError naming the problem."""
+    from PIL import Image, UnidentifiedImageError
+
+    from memvln_edge.sources.images import list_images
+
+    path = Path(directory)
+    if not path.is_dir():
+        raise MemVLNError(
+            f"--calibration-images {path}: not a directory; expected a folder of images"
+        )
+    files = list_images(path)
+    if not files:
+        raise MemVLNError(
+            f"--calibration-images {path}: no .png/.jpg/.jpeg files; expected at least one image"
+        )
+    frames = []
+    for f in files:
+        try:
+            with Image.open(f) as im:
+                frames.append(np.asarray(im.convert("RGB"), dtype=np.uint8))
+        except (UnidentifiedImageError, OSError) as exc:
+            raise MemVLNError(f"--calibration-images {f}: not a readable image ({exc})") from None
+    return frames
+
+
+def calibration_feeds(
+    ckpt: Checkpoint,
+    staging: Path,
+    embed_file: Path,
+    graphs: list[TracedGraph],
+    steps: int,
+    seed: int,
+    images: list[np.ndarray] | None = None,
+    threads: int = 2,
+) -> dict[str, list[dict[str, np.ndarray]]]:
+    """{graph name: the input feeds it received over the calibration episode}."""
+    from memvln_edge.preprocess import preprocess_frame
+    from memvln_edge.reference import load_hf_model
+
+    seed = seed + CALIBRATION_SEED_OFFSET
+    sessions = {g.name: open_session(staging / g.file, threads) for g in graphs}
+    embed = np.load(embed_file, allow_pickle=False)
+    # The model is only the reference policy's carrier: build_inputs uses its memory, assembler
+    # and tokenizer; every value below comes from the fp32 ONNX graphs.
+    ep = _Episode(ckpt, load_hf_model(ckpt, "fp32", "cpu"), sessions, embed, seed)
+    feeds: dict[str, list[dict[str, np.ndarray]]] = {g.name: [] for g in graphs}
+    frame_no = 0
+
+    def next_frame() -> np.ndarray:
+        nonlocal frame_no
+        frame_no += 1
+        return images[(frame_no - 1) % len(images)] if images else ep.frame()
+
+    ep.policy.reset(" ".join(random.Random(seed).choices(INSTRUCTION_WORDS, k=8)) + ".")
+    prev_seq, prev_present = None, None
+    for _ in range(steps):
+        inputs, seq = ep.policy.build_inputs(next_frame())
+        image, deep, batches = ep.vision(seq, inputs)
+        for res, batch in ep.tier_batches(seq, inputs).items():
+            feeds[B.vision_graph_name(res)].append({"pixel_values": batch})
+        embeds = embed[seq.input_ids].astype(np.float32)
+        embeds[seq.visual_mask] = np.concatenate(image)
+        deepstack = np.concatenate(deep, axis=1)
+        calls = [(embeds, seq.position_ids, seq.visual_mask, deepstack, None)]
+        cp = seq.common_prefix(prev_seq)
+        if prev_present is not None and 0 < cp < len(seq):
+            v0 = int(seq.visual_mask[:cp].sum())
+            past = [t[:, :, :cp] for t in prev_present]
+            calls.append(
+                (
+                    embeds[cp:],
+                    seq.position_ids[:, cp:],
+                    seq.visual_mask[cp:],
+                    deepstack[:, v0:],
+                    past,
+                )
+            )
+        present = None
+        for call in calls:
+            f = ep.decoder_feeds(*call)
+            feeds["decoder"].append(f)
+            logits, last, out = ep.decoder(*call)
+            present = present if present is not None else out  # the full-sequence KV
+            feeds["lm_head"].append({"last_hidden_state": last[None].astype(np.float32)})
+        tok = ep.action_ids[int(np.argmax(logits))]
+        one = (
+            embed[[tok]].astype(np.float32),
+            np.full((3, 1), seq.next_position, np.int64),
+            np.zeros(1, bool),
+            deepstack[:, :0],
+            present,
+        )
+        feeds["decoder"].append(ep.decoder_feeds(*one))
+        prev_seq, prev_present = seq, present
+    for g in graphs:  # tiers the short episode never reached, and profile-only resolutions
+        if g.kind == "vision":
+            pairs = [preprocess_frame(next_frame(), g.resolution, ckpt.vision) for _ in range(2)]
+            feeds[g.name].append({"pixel_values": np.stack([p for p, _ in pairs])})
+    return feeds
