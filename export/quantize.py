@@ -5,7 +5,12 @@
           angles, masks and the DeepStack gather stay fp32; graph I/O stays float32)
     int8  onnxruntime.quantization.quantize_dynamic: per-channel QInt8 weights of every MatMul
           with a constant weight, activations quantised per call (MatMulConstBOnly, so the
-          attention score/value products stay fp32)
+          attention score/value products stay fp32). Weights use 7 bits (reduce_range): the
+          activations are uint8, and an x86 CPU without VNNI multiplies u8 x s8 pairs into
+          saturating int16 sums (pmaddubsw: 2 x 255 x 127 > 32767), which 7-bit weights cannot
+          overflow. Measured on the shipped policy on a CPU without VNNI: prefill action logits
+          28.0 dB with 8-bit weights (the one-token check failed its 20 dB gate), 41.5 dB with
+          7-bit ones (docs/export.md). A bundle is exported once and runs on any CPU.
     int8 --qdq (static) onnxruntime.quantization.quantize_static, QDQ format: per-channel
           symmetric QInt8 weights and per-tensor symmetric QInt8 activation scales fixed from a
           calibration episode (memvln_export.calibrate, MinMax), QuantizeLinear/DequantizeLinear
@@ -218,17 +223,17 @@ def _int8(
     model = onnx.load(str(src), load_external_data=False)
     quantised, kept = split_nodes(model, prefixes)
     del model
-    options = {"MatMulConstBOnly": True}
+    options = {"MatMulConstBOnly": True, "reduce_range": True}
     quantize_dynamic(
         str(src),
         str(dst),
         op_types_to_quantize=["MatMul"],
         per_channel=True,
-        reduce_range=False,
+        reduce_range=True,  # 7-bit weights: no int16 saturation on CPUs without VNNI (above)
         weight_type=QuantType.QInt8,
         nodes_to_exclude=kept,
         use_external_data_format=graph.external_data,
-        extra_options=options,
+        extra_options={"MatMulConstBOnly": True},
     )
     return Quantisation(
         method="dynamic_int8",

@@ -158,6 +158,14 @@ def test_int8_quantises_matmuls_with_sqnr_above_20db(exports):
     assert dec.quantisation.method == "dynamic_int8" and dec.quantisation.per_channel
     assert "/layers.0/q_proj/MatMul" in dec.quantisation.quantised_nodes
     assert "MatMulInteger" in _op_types(out / dec.file)
+    # 7-bit weights (reduce_range): u8 x s8 pairs cannot saturate int16 on CPUs without VNNI.
+    assert dec.quantisation.options["reduce_range"] is True
+    weights = [
+        onnx.numpy_helper.to_array(i)
+        for i in onnx.load(str(out / dec.file)).graph.initializer
+        if i.data_type == onnx.TensorProto.INT8 and len(i.dims) == 2
+    ]
+    assert weights and max(int(np.abs(w.astype(np.int32)).max()) for w in weights) <= 64
     # the fp32 head is the decision: never quantised
     assert not any(n.startswith("/action_head/") for n in dec.quantisation.quantised_nodes)
 

@@ -350,6 +350,12 @@ def test_placement_warnings_follow_onnxruntime_cuda_kernels():
     assert len(placement_warnings("int4", "fused", cuda)) == 1
     gqa, dyn = placement_warnings("int8", "fused", ["TensorrtExecutionProvider", *cuda])
     assert "GroupQueryAttention" in gqa and "DynamicQuantizeMatMul" in dyn
+    assert "--qdq" in dyn
+    # Static QDQ int8 has CUDA Q/DQ kernels: no CPU fallback; without TensorRT, no int8 math.
+    qdq = {"static_int8_qdq"}
+    assert placement_warnings("int8", "eager", ["TensorrtExecutionProvider", *cuda], qdq) == []
+    (plain,) = placement_warnings("int8", "eager", cuda, qdq)
+    assert "TensorRT" in plain and "DequantizeLinear" in plain
 
 
 def test_sigterm_emits_stop_and_exits_cleanly(fp32_bundle, tmp_path):

@@ -18,13 +18,21 @@ def _bytes_of(root: Path, names: list[str]) -> int:
 GPU_PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider")
 
 
-def placement_warnings(precision: str, attention: str | None, providers: list[str]) -> list[str]:
+def placement_warnings(
+    precision: str,
+    attention: str | None,
+    providers: list[str],
+    methods: frozenset[str] | set[str] = frozenset(),
+) -> list[str]:
     """Nodes that a CUDA/TensorRT profile will still run on the CPU provider, from onnxruntime's
     CUDA kernel registry (contrib_ops/cuda/cuda_contrib_kernels.cc, onnxruntime 1.2x-1.3x):
     GroupQueryAttention is registered for float16/bfloat16 only, and dynamic int8 quantisation
     (DynamicQuantizeLinear, DynamicQuantizeMatMul, MatMulIntegerToFloat) has no CUDA kernels;
     MatMulNBits and SimplifiedLayerNormalization have float32 and float16 ones. TensorRT takes no
-    contrib op and hands them to CUDA. Not verifiable on this project's CPU-only machines."""
+    contrib op and hands them to CUDA. Static QDQ int8 (`methods` holds "static_int8_qdq") uses
+    the ONNX QuantizeLinear/DequantizeLinear ops, which CUDA implements for int8: it stays on
+    the GPU, as int8 math under TensorRT and as DequantizeLinear + float MatMul under CUDA alone.
+    Not verifiable on this project's CPU-only machines."""
     if not any(p in GPU_PROVIDERS for p in providers):
         return []
     out = []
@@ -34,11 +42,18 @@ def placement_warnings(precision: str, attention: str | None, providers: list[st
             "provider does not implement (float16/bfloat16 only): the decoder's attention will "
             "run on the CPU provider; for a CUDA device export --fp16, or --attention eager"
         )
-    if precision == "int8":
+    static = "static_int8_qdq" in methods
+    if static and "TensorrtExecutionProvider" not in providers:
+        out.append(
+            "static int8 (QDQ) without TensorRT: the CUDA provider runs DequantizeLinear and a "
+            "float MatMul per weight (int8 storage, no int8 math); list TensorRT first for int8 "
+            "kernels"
+        )
+    if precision == "int8" and not static:
         out.append(
             "dynamic int8 MatMuls (DynamicQuantizeMatMul, MatMulIntegerToFloat) have no CUDA "
-            "kernels: they will run on the CPU provider; for a CUDA device use --fp16 or --int4 "
-            "(MatMulNBits has CUDA kernels)"
+            "kernels: they will run on the CPU provider; for a CUDA device export --int8 --qdq "
+            "(static int8), --fp16 or --int4 (MatMulNBits has CUDA kernels)"
         )
     return out
 
@@ -117,6 +132,7 @@ def bundle_info(bundle_dir: str | Path, profile_name: str = "cpu") -> dict[str, 
             bundle.precision,
             bundle.manifest.optimizer.get("attention"),
             list(profile.providers),
+            {g.quantisation.method for g in bundle.manifest.graphs.values()},
         ),
         "session": {
             "threads": {"intra_op": profile.threads.intra_op, "inter_op": profile.threads.inter_op},
