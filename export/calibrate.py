@@ -10,9 +10,11 @@ export-time validation episode (`memvln_export.validate`): the shared assembler,
 pyramid, every decoder case (prefill, suffix after the reusable prefix with truncated past KV, one
 appended token), every vision graph. The episode's seed is the validation seed + CALIBRATION_SEED_OFFSET,
 so the frames that set the scales are not the frames that check parity. Frames are smooth random
-scenes by default, or the images of `--calibration-images DIR` in natural order (cycled), which
-should be frames from the deployment's own camera or simulator: scales fitted to the wrong input
-distribution clip the right one.
+scenes by default. With `--frames DIR` (images from the deployment's own camera or simulator, in
+natural order) calibration takes the even-numbered files and validation the odd-numbered ones:
+disjoint, and from the same distribution. That matters: scales fitted to one input distribution
+clip another (shipped policy, scales from MiniWorld frames judged on smooth random scenes: vision
+18 dB, below the 20 dB gate; docs/export.md).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from memvln_export.validate import INSTRUCTION_WORDS, _Episode, open_session
 CALIBRATION_SEED_OFFSET = 1000
 
 
-def load_calibration_images(directory: str | Path) -> list[np.ndarray]:
+def load_frames(directory: str | Path) -> list[np.ndarray]:
     """RGB uint8 frames of every image in `directory`; MemVLNError naming the problem."""
     from PIL import Image, UnidentifiedImageError
 
@@ -39,21 +41,17 @@ def load_calibration_images(directory: str | Path) -> list[np.ndarray]:
 
     path = Path(directory)
     if not path.is_dir():
-        raise MemVLNError(
-            f"--calibration-images {path}: not a directory; expected a folder of images"
-        )
+        raise MemVLNError(f"--frames {path}: not a directory; expected a folder of images")
     files = list_images(path)
     if not files:
-        raise MemVLNError(
-            f"--calibration-images {path}: no .png/.jpg/.jpeg files; expected at least one image"
-        )
+        raise MemVLNError(f"--frames {path}: no .png/.jpg/.jpeg files; expected at least one image")
     frames = []
     for f in files:
         try:
             with Image.open(f) as im:
                 frames.append(np.asarray(im.convert("RGB"), dtype=np.uint8))
         except (UnidentifiedImageError, OSError) as exc:
-            raise MemVLNError(f"--calibration-images {f}: not a readable image ({exc})") from None
+            raise MemVLNError(f"--frames {f}: not a readable image ({exc})") from None
     return frames
 
 
@@ -76,14 +74,9 @@ def calibration_feeds(
     embed = np.load(embed_file, allow_pickle=False)
     # The model is only the reference policy's carrier: build_inputs uses its memory, assembler
     # and tokenizer; every value below comes from the fp32 ONNX graphs.
-    ep = _Episode(ckpt, load_hf_model(ckpt, "fp32", "cpu"), sessions, embed, seed)
+    ep = _Episode(ckpt, load_hf_model(ckpt, "fp32", "cpu"), sessions, embed, seed, images)
     feeds: dict[str, list[dict[str, np.ndarray]]] = {g.name: [] for g in graphs}
-    frame_no = 0
-
-    def next_frame() -> np.ndarray:
-        nonlocal frame_no
-        frame_no += 1
-        return images[(frame_no - 1) % len(images)] if images else ep.frame()
+    next_frame = ep.frame
 
     ep.policy.reset(" ".join(random.Random(seed).choices(INSTRUCTION_WORDS, k=8)) + ".")
     prev_seq, prev_present = None, None

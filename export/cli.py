@@ -52,11 +52,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="--qdq: decisions in the calibration episode (default 8)",
     )
     p.add_argument(
-        "--calibration-images",
+        "--frames",
         type=Path,
         default=None,
-        help="--qdq: calibrate on these frames (a folder of images from the target camera or "
-        "simulator) instead of smooth random scenes",
+        help="a folder of images from the target camera or simulator: validation (and, with "
+        "--qdq, calibration: even-numbered files calibrate, odd-numbered validate) runs on them "
+        "instead of smooth random scenes (tools/sim_frames.py writes MiniWorld ones)",
     )
     p.add_argument(
         "--int4-algorithm",
@@ -104,18 +105,23 @@ def _options(args: argparse.Namespace):
     quant = QuantConfig(
         args.precision, args.block_size, args.int4_algorithm, keep, static=args.qdq
     ).validate()
-    if not args.qdq and (args.calibration_steps != 8 or args.calibration_images is not None):
-        raise MemVLNError("--calibration-steps / --calibration-images apply to --int8 --qdq only")
+    if not args.qdq and args.calibration_steps != 8:
+        raise MemVLNError("--calibration-steps applies to --int8 --qdq only")
     if args.calibration_steps < 2:
         raise MemVLNError(
             f"--calibration-steps {args.calibration_steps}; expected at least 2 (the suffix "
             "case needs a previous step)"
         )
     images = None
-    if args.calibration_images is not None:
-        from memvln_export.calibrate import load_calibration_images
+    if args.frames is not None:
+        from memvln_export.calibrate import load_frames
 
-        images = load_calibration_images(args.calibration_images)
+        images = load_frames(args.frames)
+        if args.qdq and len(images) < 2:
+            raise MemVLNError(
+                f"--frames {args.frames}: {len(images)} image; expected at least 2 with --qdq "
+                "(even-numbered files calibrate, odd-numbered ones validate)"
+            )
     if args.block_size != 32 and args.precision != "int4":
         raise MemVLNError(
             f"--block-size {args.block_size} applies to --int4 only; got --{args.precision}"
@@ -156,10 +162,8 @@ def _options(args: argparse.Namespace):
         attention=attention,
         extra_resolutions=extra,
         calibration_steps=args.calibration_steps,
-        calibration_images=images,
-        calibration_source=(
-            f"{len(images)} images from {args.calibration_images}" if images else "synthetic"
-        ),
+        frames=images,
+        frames_source=f"{len(images)} images from {args.frames}" if images else "synthetic",
     )
 
 

@@ -151,6 +151,7 @@ class ParityReport:
     steps: int
     seed: int
     instruction: str
+    frames: str = "synthetic"  # what the episode's frames were
     metrics: dict[str, dict[str, float]] = field(default_factory=dict)
     checks: list[dict[str, Any]] = field(default_factory=list)
     agreement: dict[str, Any] = field(default_factory=dict)
@@ -190,6 +191,7 @@ class ParityReport:
             "steps": self.steps,
             "seed": self.seed,
             "instruction": self.instruction,
+            "frames": self.frames,
             "definitions": {
                 "max_abs": "max over elements and steps of |onnx - reference|",
                 "max_rel": "max_abs / max |reference| over the same elements and steps",
@@ -254,7 +256,13 @@ class _Episode:
     """Reference and ONNX side by side over the same frames."""
 
     def __init__(
-        self, ckpt: Checkpoint, model, sessions: dict[str, Any], embed: np.ndarray, seed: int
+        self,
+        ckpt: Checkpoint,
+        model,
+        sessions: dict[str, Any],
+        embed: np.ndarray,
+        seed: int,
+        frames: list[np.ndarray] | None = None,
     ) -> None:
         import torch
 
@@ -269,14 +277,20 @@ class _Episode:
         self.rng = np.random.default_rng(seed)
         self.action_ids = list(ckpt.action_token_ids)
         self.num_layers = ckpt.text_config["num_hidden_layers"]
+        self.frames = list(frames or [])
+        self._next = 0
 
     def frame(self) -> np.ndarray:
-        """A smooth random scene: a low-frequency colour field plus mild pixel noise.
+        """The next of the given frames (cycled), or a smooth random scene: a low-frequency colour
+        field plus mild pixel noise.
 
         Not white noise: white noise drives a trained vision tower far outside its input
         distribution and understates quantised parity (shipped MiniWorld policy, int8 vision_96:
         15.2 dB on white noise vs 49.5 dB on MiniWorld frames; docs/export.md).
         """
+        if self.frames:
+            self._next += 1
+            return self.frames[(self._next - 1) % len(self.frames)]
         from PIL import Image
 
         h, w = (int(x) for x in self.rng.integers(48, 160, size=2))
@@ -403,12 +417,15 @@ def validate_bundle(
     seed: int = 0,
     model=None,
     threads: int = 2,
+    frames: list[np.ndarray] | None = None,
+    frames_label: str = "synthetic",
 ) -> ParityReport:
-    """Run every check; never raises for a failed check (the report says which failed)."""
+    """Run every check; never raises for a failed check (the report says which failed).
+    `frames`: the episode's frames (cycled) instead of smooth random scenes."""
     from memvln_edge.reference import load_hf_model
 
     words = random.Random(seed).choices(INSTRUCTION_WORDS, k=8)
-    report = ParityReport(precision, steps, seed, " ".join(words) + ".")
+    report = ParityReport(precision, steps, seed, " ".join(words) + ".", frames_label)
     limits = THRESHOLDS[precision]
     sessions = {}
     for g in graphs:
@@ -429,7 +446,7 @@ def validate_bundle(
         return report
     model = model if model is not None else load_hf_model(ckpt, "fp32", "cpu")
     embed = np.load(bundle_dir / B.EMBEDDINGS_FILE, allow_pickle=False)
-    ep = _Episode(ckpt, model, sessions, embed, seed)
+    ep = _Episode(ckpt, model, sessions, embed, seed, frames)
     stats: dict[str, ErrorStat] = {}
 
     def stat(name: str) -> ErrorStat:

@@ -121,8 +121,22 @@ class ExportOptions:
     attention: str = "fused"  # decoder attention: "fused" GroupQueryAttention or "eager" ops
     extra_resolutions: tuple[int, ...] = ()  # vision graphs beyond the checkpoint's tiers
     calibration_steps: int = 8  # static int8 (quant.static): calibration episode length
-    calibration_images: list | None = None  # uint8 RGB frames; None = smooth random scenes
-    calibration_source: str = "synthetic"  # what the manifest records about the frames
+    frames: list | None = None  # uint8 RGB frames (--frames); None = smooth random scenes
+    frames_source: str = "synthetic"  # what the manifest records about them
+
+    def split_frames(self) -> tuple[list | None, list | None, str, str]:
+        """(calibration frames, validation frames, their labels): with static int8 the even-
+        numbered frames calibrate and the odd-numbered ones validate (disjoint)."""
+        if not self.frames:
+            return None, None, "synthetic", "synthetic"
+        if not self.quant.static:
+            return None, self.frames, "synthetic", self.frames_source
+        return (
+            self.frames[0::2],
+            self.frames[1::2],
+            f"{self.frames_source}, even-numbered files",
+            f"{self.frames_source}, odd-numbered files",
+        )
 
 
 @dataclass
@@ -173,8 +187,17 @@ def export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
             from memvln_export.validate import validate_bundle
 
             stage("validating against transformers")
+            _, val_frames, _, val_label = opts.split_frames()
             report = validate_bundle(
-                ckpt, tmp, graphs, opts.quant.precision, opts.steps, opts.seed, threads=opts.threads
+                ckpt,
+                tmp,
+                graphs,
+                opts.quant.precision,
+                opts.steps,
+                opts.seed,
+                threads=opts.threads,
+                frames=val_frames,
+                frames_label=val_label,
             )
             parity = report.as_dict()
             parity["forced"] = bool(opts.force and not report.passed)
@@ -242,7 +265,8 @@ def build_graphs(
     if calibration is not None:
         from memvln_export.calibrate import calibration_feeds
 
-        stage(f"calibrating on a {calibration.calibration_steps}-step episode")
+        calib_frames, _, calib_label, _ = calibration.split_frames()
+        stage(f"calibrating on a {calibration.calibration_steps}-step episode ({calib_label})")
         feeds = calibration_feeds(
             ckpt,
             staging,
@@ -250,7 +274,7 @@ def build_graphs(
             graphs,
             calibration.calibration_steps,
             calibration.seed,
-            calibration.calibration_images,
+            calib_frames,
             calibration.threads,
         )
     records = {}
@@ -264,7 +288,7 @@ def build_graphs(
             episode = {
                 "calibration_steps": calibration.calibration_steps,
                 "calibration_seed": calibration.seed + CALIBRATION_SEED_OFFSET,
-                "calibration_frames": calibration.calibration_source,
+                "calibration_frames": calib_label,
             }
             records[g.name] = (precision, dataclasses.replace(q, options={**q.options, **episode}))
     shutil.rmtree(staging)
