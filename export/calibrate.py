@@ -11,8 +11,10 @@ pyramid, every decoder case (prefill, suffix after the reusable prefix with trun
 appended token), every vision graph. The episode's seed is the validation seed + CALIBRATION_SEED_OFFSET,
 so the frames that set the scales are not the frames that check parity. Frames are smooth random
 scenes by default. With `--frames DIR` (images from the deployment's own camera or simulator, in
-natural order) calibration takes the even-numbered files and validation the odd-numbered ones:
-disjoint, and from the same distribution. That matters: scales fitted to one input distribution
+natural file-name order) calibration takes the first half of the files and validation the second
+half: disjoint, and from the same distribution if the folder mixes its scenes across both halves
+(`tools/sim_frames.py` names files by episode seed first, so each half holds whole episodes of
+every family). Each episode draws its half in a seeded random order. That matters: scales fitted to one input distribution
 clip another (shipped policy, scales from MiniWorld frames judged on smooth random scenes: vision
 18 dB, below the 20 dB gate; docs/export.md).
 """
@@ -50,7 +52,7 @@ def load_frames(directory: str | Path) -> list[np.ndarray]:
         try:
             with Image.open(f) as im:
                 frames.append(np.asarray(im.convert("RGB"), dtype=np.uint8))
-        except (UnidentifiedImageError, OSError) as exc:
+        except (UnidentifiedImageError, OSError, Image.DecompressionBombError) as exc:
             raise MemVLNError(f"--frames {f}: not a readable image ({exc})") from None
     return frames
 
@@ -64,8 +66,11 @@ def calibration_feeds(
     seed: int,
     images: list[np.ndarray] | None = None,
     threads: int = 2,
-) -> dict[str, list[dict[str, np.ndarray]]]:
-    """{graph name: the input feeds it received over the calibration episode}."""
+) -> tuple[dict[str, list[dict[str, np.ndarray]]], int]:
+    """({graph name: the input feeds it received over the calibration episode}, frames drawn).
+
+    A resolution that only a profile adds (not a tier of the checkpoint's pyramid, so the
+    episode never feeds it) gets `steps` extra frames, two per feed."""
     from memvln_edge.preprocess import preprocess_frame
     from memvln_edge.reference import load_hf_model
 
@@ -119,8 +124,11 @@ def calibration_feeds(
         )
         feeds["decoder"].append(ep.decoder_feeds(*one))
         prev_seq, prev_present = seq, present
+    own = set(ckpt.spec.pyramid.resolutions)
     for g in graphs:  # tiers the short episode never reached, and profile-only resolutions
-        if g.kind == "vision":
+        if g.kind != "vision":
+            continue
+        for _ in range(1 if g.resolution in own else max(1, steps // 2)):
             pairs = [preprocess_frame(next_frame(), g.resolution, ckpt.vision) for _ in range(2)]
             feeds[g.name].append({"pixel_values": np.stack([p for p, _ in pairs])})
-    return feeds
+    return feeds, ep.frames_drawn

@@ -2,8 +2,8 @@
 
     memvln-export --ckpt DIR --out DIR (--fp32|--fp16|--int8|--int4) [--block-size 32]
                   [--int4-algorithm rtn|hqq] [--keep-fp first,last,vision] [--attention eager|fused]
-                  [--resolutions 384,192,96] [--profile NAME]
-                  [--force] [--overwrite]
+                  [--resolutions 384,192,96] [--profile NAME] [--qdq [--calibration-steps 8]]
+                  [--frames DIR] [--force] [--overwrite]
 
 Exit status: 0 written; 2 bad input or a failed parity check (one line `error: ...` on stderr,
 nothing written at --out); 130/143 interrupted (nothing written at --out).
@@ -48,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--calibration-steps",
         type=int,
-        default=8,
+        default=None,
         help="--qdq: decisions in the calibration episode (default 8)",
     )
     p.add_argument(
@@ -56,8 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         default=None,
         help="a folder of images from the target camera or simulator: validation (and, with "
-        "--qdq, calibration: even-numbered files calibrate, odd-numbered validate) runs on them "
-        "instead of smooth random scenes (tools/sim_frames.py writes MiniWorld ones)",
+        "--qdq, calibration: the first half of the files calibrates, the second half validates) "
+        "runs on them instead of smooth random scenes (tools/sim_frames.py writes MiniWorld ones)",
     )
     p.add_argument(
         "--int4-algorithm",
@@ -105,23 +105,14 @@ def _options(args: argparse.Namespace):
     quant = QuantConfig(
         args.precision, args.block_size, args.int4_algorithm, keep, static=args.qdq
     ).validate()
-    if not args.qdq and args.calibration_steps != 8:
+    if not args.qdq and args.calibration_steps is not None:
         raise MemVLNError("--calibration-steps applies to --int8 --qdq only")
-    if args.calibration_steps < 2:
+    calibration_steps = 8 if args.calibration_steps is None else args.calibration_steps
+    if calibration_steps < 2:
         raise MemVLNError(
-            f"--calibration-steps {args.calibration_steps}; expected at least 2 (the suffix "
+            f"--calibration-steps {calibration_steps}; expected at least 2 (the suffix "
             "case needs a previous step)"
         )
-    images = None
-    if args.frames is not None:
-        from memvln_export.calibrate import load_frames
-
-        images = load_frames(args.frames)
-        if args.qdq and len(images) < 2:
-            raise MemVLNError(
-                f"--frames {args.frames}: {len(images)} image; expected at least 2 with --qdq "
-                "(even-numbered files calibrate, odd-numbered ones validate)"
-            )
     if args.block_size != 32 and args.precision != "int4":
         raise MemVLNError(
             f"--block-size {args.block_size} applies to --int4 only; got --{args.precision}"
@@ -142,6 +133,16 @@ def _options(args: argparse.Namespace):
 
         profile = load_profile(args.profile)
     extra = _extra_resolutions(args, profile)
+    images = None
+    if args.frames is not None:  # last of the checks: it decodes every image
+        from memvln_export.calibrate import load_frames
+
+        images = load_frames(args.frames)
+        if args.qdq and len(images) < 2:
+            raise MemVLNError(
+                f"--frames {args.frames}: {len(images)} image; expected at least 2 with --qdq "
+                "(the first half of the files calibrates, the second half validates)"
+            )
     attention = args.attention or default_attention(args.precision, profile)
     if args.attention is None and attention != "fused" and not args.quiet:
         print(
@@ -161,7 +162,7 @@ def _options(args: argparse.Namespace):
         threads=args.threads,
         attention=attention,
         extra_resolutions=extra,
-        calibration_steps=args.calibration_steps,
+        calibration_steps=calibration_steps,
         frames=images,
         frames_source=f"{len(images)} images from {args.frames}" if images else "synthetic",
     )

@@ -14,7 +14,7 @@
     int8 --qdq (static) onnxruntime.quantization.quantize_static, QDQ format: per-channel
           symmetric QInt8 weights and per-tensor symmetric QInt8 activation scales fixed from a
           calibration episode (memvln_export.calibrate, MinMax), QuantizeLinear/DequantizeLinear
-          around every weight MatMul (MatMulConstBOnly): what TensorRT builds int8 engines from
+          around every weight MatMul and no other (nodes_to_quantize): what TensorRT builds int8 engines from
           and the CUDA provider runs; zero points are 0 as TensorRT requires
     int4  onnxruntime's MatMulNBitsQuantizer: 4-bit symmetric block-wise weights (block 16..256,
           default 32); algorithm "rtn" (round to nearest, onnxruntime's DEFAULT quantiser) or
@@ -282,10 +282,12 @@ def _int8_static(
     model = onnx.load(str(src), load_external_data=False)
     quantised, kept = split_nodes(model, prefixes)
     del model
+    if not quantised:  # nodes_to_quantize=[] would mean "every node" to onnxruntime
+        _copy_graph(src, dst, graph.external_data)
+        return Quantisation(kept_fp=tuple(kept) or ("all",))
     options = {
         "ActivationSymmetric": True,  # zero point 0: TensorRT's int8 QDQ requirement
         "WeightSymmetric": True,
-        "MatMulConstBOnly": True,  # attention's activation x activation products stay float
     }
     quantize_static(
         str(src),
@@ -297,7 +299,9 @@ def _int8_static(
         reduce_range=False,
         activation_type=QuantType.QInt8,
         weight_type=QuantType.QInt8,
-        nodes_to_exclude=kept,
+        # Exactly the weight MatMuls: onnxruntime's QDQ MatMul ignores MatMulConstBOnly, and
+        # would otherwise put int8 Q/DQ on attention's QK^T and softmax x V too.
+        nodes_to_quantize=quantised,
         use_external_data_format=graph.external_data,
         # MinMax: the augmented graph returns one ReduceMin/ReduceMax pair per tensor and feed,
         # so every feed counts at little memory (onnxruntime's CalibMaxIntermediateOutputs would
@@ -314,6 +318,8 @@ def _int8_static(
         options={
             **options,
             "activation_type": "int8",
+            "reduce_range": False,
+            "nodes": "weight MatMuls only (nodes_to_quantize)",
             "calibrate_method": "minmax",
             "calibration_feeds": len(feeds),
         },

@@ -278,19 +278,23 @@ class _Episode:
         self.action_ids = list(ckpt.action_token_ids)
         self.num_layers = ckpt.text_config["num_hidden_layers"]
         self.frames = list(frames or [])
-        self._next = 0
+        self._order: list[int] = []
+        self.frames_drawn = 0
 
     def frame(self) -> np.ndarray:
-        """The next of the given frames (cycled), or a smooth random scene: a low-frequency colour
-        field plus mild pixel noise.
+        """The next of the given frames (each pass over them in a seeded random order, so a
+        short episode still samples the whole folder), or a smooth random scene: a
+        low-frequency colour field plus mild pixel noise.
 
         Not white noise: white noise drives a trained vision tower far outside its input
         distribution and understates quantised parity (shipped MiniWorld policy, int8 vision_96:
         15.2 dB on white noise vs 49.5 dB on MiniWorld frames; docs/export.md).
         """
         if self.frames:
-            self._next += 1
-            return self.frames[(self._next - 1) % len(self.frames)]
+            if not self._order:
+                self._order = [int(i) for i in self.rng.permutation(len(self.frames))]
+            self.frames_drawn += 1
+            return self.frames[self._order.pop()]
         from PIL import Image
 
         h, w = (int(x) for x in self.rng.integers(48, 160, size=2))
@@ -515,6 +519,8 @@ def validate_bundle(
         prev_seq, prev_present = seq, present
 
     _check_every_vision_graph(ep, graphs, stat)
+    if frames:
+        report.frames = f"{frames_label}; {ep.frames_drawn} frames drawn"
     report.metrics = {k: s.as_dict() for k, s in sorted(stats.items())}
     values = limits["values"]
     for name, s in report.metrics.items():

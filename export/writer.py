@@ -125,17 +125,18 @@ class ExportOptions:
     frames_source: str = "synthetic"  # what the manifest records about them
 
     def split_frames(self) -> tuple[list | None, list | None, str, str]:
-        """(calibration frames, validation frames, their labels): with static int8 the even-
-        numbered frames calibrate and the odd-numbered ones validate (disjoint)."""
+        """(calibration frames, validation frames, their labels): with static int8 the first
+        half of the files (natural order) calibrates and the second half validates (disjoint)."""
         if not self.frames:
             return None, None, "synthetic", "synthetic"
         if not self.quant.static:
             return None, self.frames, "synthetic", self.frames_source
+        n, half = len(self.frames), len(self.frames) // 2
         return (
-            self.frames[0::2],
-            self.frames[1::2],
-            f"{self.frames_source}, even-numbered files",
-            f"{self.frames_source}, odd-numbered files",
+            self.frames[:half],
+            self.frames[half:],
+            f"{self.frames_source}: files 1-{half}",
+            f"{self.frames_source}: files {half + 1}-{n}",
         )
 
 
@@ -267,7 +268,7 @@ def build_graphs(
 
         calib_frames, _, calib_label, _ = calibration.split_frames()
         stage(f"calibrating on a {calibration.calibration_steps}-step episode ({calib_label})")
-        feeds = calibration_feeds(
+        feeds, drawn = calibration_feeds(
             ckpt,
             staging,
             tmp / B.EMBEDDINGS_FILE,
@@ -288,7 +289,8 @@ def build_graphs(
             episode = {
                 "calibration_steps": calibration.calibration_steps,
                 "calibration_seed": calibration.seed + CALIBRATION_SEED_OFFSET,
-                "calibration_frames": calib_label,
+                "calibration_frames": calib_label
+                + (f"; {drawn} frames drawn" if calib_frames else ""),
             }
             records[g.name] = (precision, dataclasses.replace(q, options={**q.options, **episode}))
     shutil.rmtree(staging)

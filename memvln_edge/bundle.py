@@ -103,7 +103,8 @@ class FileRef:
 
 @dataclass(frozen=True)
 class Quantisation:
-    """How a graph's weights were stored. method: none | fp16 | dynamic_int8 | matmul_nbits."""
+    """How a graph's weights were stored.
+    method: none | fp16 | dynamic_int8 | static_int8_qdq | matmul_nbits."""
 
     method: str = "none"
     weight_type: str = "float32"

@@ -55,6 +55,12 @@ def _op_types(path: Path) -> set[str]:
     return {n.op_type for n in onnx.load(str(path)).graph.node}
 
 
+def _float_weight_consumers(model: onnx.ModelProto) -> set[str]:
+    """Nodes that read a float32 initializer directly (weights left unquantised)."""
+    floats = {i.name for i in model.graph.initializer if i.data_type == onnx.TensorProto.FLOAT}
+    return {n.name for n in model.graph.node if any(x in floats for x in n.input)}
+
+
 # ----------------------------------------------------------------------------- precisions
 
 
@@ -166,17 +172,18 @@ def test_int8_quantises_matmuls_with_sqnr_above_20db(exports):
         if i.data_type == onnx.TensorProto.INT8 and len(i.dims) == 2
     ]
     assert weights and max(int(np.abs(w.astype(np.int32)).max()) for w in weights) <= 64
-    # the fp32 head is the decision: never quantised
-    assert not any(n.startswith("/action_head/") for n in dec.quantisation.quantised_nodes)
+    # the fp32 head is the decision: never quantised (its node reads its float weight directly)
+    heads = {
+        n for n in _float_weight_consumers(onnx.load(str(out / dec.file))) if "action_head" in n
+    }
+    assert heads, "the action head should read an fp32 weight"
 
 
 def test_static_int8_qdq_is_calibrated_symmetric_and_within_parity(ckpt, tmp_path, capsys):
     """--int8 --qdq: QuantizeLinear/DequantizeLinear around the weight MatMuls with int8 zero
     points of 0 (what TensorRT requires), no dynamic-quantisation ops (no CUDA kernels), the
-    calibration recorded in the manifest, action logits within the int8 bar, and the runtime
-    runs it. --force: this random tiny vision tower's static per-tensor scales measure 16-22 dB
-    (the shipped trained policy's: 27-33 dB, docs/export.md), so the vision gate is not what
-    this test checks; the decoder's is."""
+    calibration recorded in the manifest, parity within the int8 gates on held-out frames, and
+    the runtime runs it."""
     from PIL import Image
 
     from memvln_edge.runtime.onnx_policy import OnnxPolicy
@@ -188,11 +195,12 @@ def test_static_int8_qdq_is_calibrated_symmetric_and_within_parity(ckpt, tmp_pat
         coarse = Image.fromarray(rng.integers(0, 256, (4, 5, 3), dtype=np.uint8))
         coarse.resize((88, 72), Image.Resampling.BICUBIC).save(images / f"{i}.png")
     out = tmp_path / "qdq"
-    argv = ["--ckpt", str(ckpt), "--out", str(out), "--int8", "--qdq", "--quiet", "--force"]
+    argv = ["--ckpt", str(ckpt), "--out", str(out), "--int8", "--qdq", "--quiet"]
     argv += ["--calibration-steps", "10", "--frames", str(images)]
     assert cli.main(argv) == 0, capsys.readouterr().err
     m = B.load_manifest(out)
-    assert m.parity["frames"] == f"12 images from {images}, odd-numbered files"
+    assert m.parity["passed"] is True
+    assert m.parity["frames"] == f"12 images from {images}: files 7-12; 12 frames drawn"
     for case in ("prefill", "suffix", "one_token"):
         assert _metric(m, f"{case}.action_logits", "sqnr_db") > 20.0, case
     assert all(np.isfinite(_metric(m, f"vision_{r}.image_embeds", "sqnr_db")) for r in (32, 64, 96))
@@ -200,9 +208,26 @@ def test_static_int8_qdq_is_calibrated_symmetric_and_within_parity(ckpt, tmp_pat
         q = g.quantisation
         assert g.precision == "int8" and q.method == "static_int8_qdq", g.name
         assert q.options["calibration_steps"] == 10
-        assert q.options["calibration_frames"] == f"12 images from {images}, even-numbered files"
+        assert q.options["calibration_frames"].startswith(f"12 images from {images}: files 1-6; ")
         assert q.options["calibration_feeds"] >= 1
         model = onnx.load(str(out / g.file))
+        # Q/DQ on exactly the weight MatMuls the manifest lists: never on attention's
+        # activation x activation products (QK^T, softmax x V), never on the action head.
+        producer = {o: n for n in model.graph.node for o in n.output}
+        inits = {i.name for i in model.graph.initializer}
+        dq_fed = {
+            n.name: [producer[x] for x in n.input if x in producer]
+            for n in model.graph.node
+            if any(x in producer and producer[x].op_type == "DequantizeLinear" for x in n.input)
+        }
+        matmuls = {n.name for n in model.graph.node if n.op_type == "MatMul"}
+        assert {n for n in dq_fed if n in matmuls} == set(q.quantised_nodes), g.name
+        for name in q.quantised_nodes:  # B is a dequantised constant weight
+            weight_dq = dq_fed[name][-1]
+            assert weight_dq.op_type == "DequantizeLinear" and weight_dq.input[0] in inits, name
+        if g.kind != "lm_head":  # one MatMul, its weight's
+            assert len(matmuls - set(q.quantised_nodes)) >= 1, "attention MatMuls stay float"
+        assert not any("action_head" in n for n in dq_fed), g.name
         ops = {n.op_type for n in model.graph.node}
         assert {"QuantizeLinear", "DequantizeLinear"} <= ops, g.name
         assert not ops & {"DynamicQuantizeLinear", "MatMulInteger", "DynamicQuantizeMatMul"}
@@ -211,9 +236,7 @@ def test_static_int8_qdq_is_calibrated_symmetric_and_within_parity(ckpt, tmp_pat
             if n.op_type in ("QuantizeLinear", "DequantizeLinear") and len(n.input) > 2:
                 zp = inits[n.input[2]]
                 assert zp.dtype == np.int8 and not zp.any(), (g.name, n.name)
-    dec = m.graphs["decoder"].quantisation
-    assert "/layers.0/q_proj/MatMul" in dec.quantised_nodes
-    assert not any(n.startswith("/action_head/") for n in dec.quantised_nodes)
+    assert "/layers.0/q_proj/MatMul" in m.graphs["decoder"].quantisation.quantised_nodes
     policy = OnnxPolicy(out)
     policy.reset("go to the red box")
     for _ in range(3):

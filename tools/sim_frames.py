@@ -3,11 +3,12 @@
     python tools/sim_frames.py OUT [--env miniworld:rooms] [--env miniworld:hallway]
                                [--seeds 6000-6003] [--every 1] [--resolution 96]
 
-`memvln-export --int8 --qdq --calibration-images OUT` fits its activation scales to these frames:
-the distribution the policy sees at inference, where smooth random scenes are a stand-in. Each
-episode is driven by the oracle expert (`expert_mid_level_action`, executed as its low-level
-steps) until STOP or 40 decisions; every `--every`-th decision frame is written as
-`{family}_{seed}_{decision:03d}.png`. The default seeds 6000+ are outside every range the trainer
+`memvln-export --int8 --qdq --frames OUT` fits its activation scales to the first half of these
+frames and validates on the second half: the distribution the policy sees at inference, where
+smooth random scenes are a stand-in. Each episode is driven by the oracle expert
+(`expert_mid_level_action`, executed as its low-level steps) until STOP or 40 decisions; every
+`--every`-th decision frame is written as `{seed}_{family}_{decision:03d}.png`: seed first, so in
+file-name order each half of the folder holds whole episodes of every family. The default seeds 6000+ are outside every range the trainer
 (1000-4999, validation 5000+) and the held-out evaluation (0-99) use. OUT must not exist; it is
 written whole or not at all. Ends with one JSON line.
 """
@@ -75,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
                     frame = env.reset(ep)
                     for decision in range(MAX_DECISIONS):
                         if decision % args.every == 0:
-                            name = f"{family}_{ep.seed}_{decision:03d}.png"
+                            name = f"{ep.seed}_{family}_{decision:03d}.png"
                             Image.fromarray(frame).save(tmp / name)
                             written += 1
                         action = expert_mid_level_action(env, ep)
