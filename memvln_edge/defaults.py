@@ -2,8 +2,10 @@
 
 The shipped MiniWorld policy (memvln_edge/data/miniworld-policy, trained by
 tools/train_miniworld.py) when present, else a random tiny checkpoint, exported once to an int8
-bundle in the cache directory ($MEMVLN_EDGE_CACHE, default ~/.cache/memvln-edge). Building it
-needs the `export` extra (torch); running it afterwards does not.
+bundle in the cache directory ($MEMVLN_EDGE_CACHE, default ~/.cache/memvln-edge). The cached
+bundle's name carries the checkpoint's digest, so a new shipped policy is exported anew instead
+of running a stale bundle. Building it needs the `export` extra (torch); running it afterwards
+does not.
 """
 
 from __future__ import annotations
@@ -41,10 +43,13 @@ def default_bundle() -> Path:
     int8 (the CPU speed format) for the shipped trained policy; fp32 for the random fallback,
     whose near-tied random logits need not survive int8's parity gate.
     """
+    from memvln_edge.checkpoint import load_checkpoint
+
     shipped = (SHIPPED_CHECKPOINT / "memvln.json").is_file()
     ckpt_name = "miniworld-policy" if shipped else "tiny"
     precision = DEFAULT_PRECISION if shipped else "fp32"
-    path = cache_dir() / f"{ckpt_name}-{precision}"
+    digest = load_checkpoint(default_checkpoint()).digest()
+    path = cache_dir() / f"{ckpt_name}-{digest[:12]}-{precision}"
     if (path / "manifest.json").is_file():
         return path
     try:
