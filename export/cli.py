@@ -41,9 +41,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--qdq",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=None,
         help="with --int8: static int8 in QDQ form, activation scales calibrated at export time "
-        "(what TensorRT and the CUDA provider run; the default --int8 is dynamic, CPU-only)",
+        "(what TensorRT and the CUDA provider run; plain --int8 is dynamic, CPU-only). The "
+        "default with a --profile on CUDA/TensorRT; --no-qdq overrides",
     )
     p.add_argument(
         "--calibration-steps",
@@ -102,10 +104,22 @@ def _options(args: argparse.Namespace):
     from memvln_export.writer import ExportOptions
 
     keep = frozenset(k.strip() for k in args.keep_fp.split(",") if k.strip())
+    profile = None
+    if args.profile is not None:
+        from memvln_edge.profiles import load_profile
+
+        profile = load_profile(args.profile)
+    qdq = args.qdq if args.qdq is not None else default_qdq(args.precision, profile)
+    if qdq and args.qdq is None and not args.quiet:
+        print(
+            f"memvln-export: --profile {args.profile} runs on CUDA/TensorRT, which have no "
+            "kernels for dynamic int8: exporting static int8 (--qdq; pass --no-qdq to override)",
+            file=sys.stderr,
+        )
     quant = QuantConfig(
-        args.precision, args.block_size, args.int4_algorithm, keep, static=args.qdq
+        args.precision, args.block_size, args.int4_algorithm, keep, static=qdq
     ).validate()
-    if not args.qdq and args.calibration_steps is not None:
+    if not qdq and args.calibration_steps is not None:
         raise MemVLNError("--calibration-steps applies to --int8 --qdq only")
     calibration_steps = 8 if args.calibration_steps is None else args.calibration_steps
     if calibration_steps < 2:
@@ -127,18 +141,13 @@ def _options(args: argparse.Namespace):
         raise MemVLNError(
             f"--ckpt {args.ckpt}: not a directory; expected a MemVLN checkpoint directory"
         )
-    profile = None
-    if args.profile is not None:
-        from memvln_edge.profiles import load_profile
-
-        profile = load_profile(args.profile)
     extra = _extra_resolutions(args, profile)
     images = None
     if args.frames is not None:  # last of the checks: it decodes every image
         from memvln_export.calibrate import load_frames
 
         images = load_frames(args.frames)
-        if args.qdq and len(images) < 2:
+        if qdq and len(images) < 2:
             raise MemVLNError(
                 f"--frames {args.frames}: {len(images)} image; expected at least 2 with --qdq "
                 "(the first half of the files calibrates, the second half validates)"
@@ -166,6 +175,15 @@ def _options(args: argparse.Namespace):
         frames=images,
         frames_source=f"{len(images)} images from {args.frames}" if images else "synthetic",
     )
+
+
+def default_qdq(precision: str, profile) -> bool:
+    """Static int8 for an --int8 export to a profile whose providers include CUDA/TensorRT: their
+    kernel registries have QuantizeLinear/DequantizeLinear but nothing for dynamic int8."""
+    from memvln_edge.runtime.info import GPU_PROVIDERS
+
+    on_gpu = profile is not None and any(p in GPU_PROVIDERS for p in profile.providers)
+    return on_gpu and precision == "int8"
 
 
 def default_attention(precision: str, profile) -> str:

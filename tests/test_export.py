@@ -538,6 +538,11 @@ def test_default_attention_follows_the_profile_providers():
     from memvln_edge.profiles import load_profile
 
     nano, cpu = load_profile("jetson-orin-nano-8gb"), load_profile("cpu")
+    agx = load_profile("jetson-agx-orin")
+    # Static int8 where the providers have no dynamic-int8 kernels; dynamic on a CPU.
+    assert cli.default_qdq("int8", agx) is True
+    assert cli.default_qdq("int8", cpu) is False and cli.default_qdq("int8", None) is False
+    assert cli.default_qdq("int4", agx) is False
     assert cli.default_attention("int4", nano) == "eager"
     assert cli.default_attention("fp16", nano) == "fused"
     assert cli.default_attention("int8", cpu) == "fused"
