@@ -342,7 +342,7 @@ def _reuse_graphs(bundle_dir: Path):
 
     m = B.load_manifest(bundle_dir)
 
-    def build(ckpt, tmp, quant, stage, attention="eager", extra=()):
+    def build(ckpt, tmp, quant, stage, attention="eager", extra=(), calibration=None):
         for ref in m.files():
             shutil.copyfile(bundle_dir / ref.file, tmp / ref.file)
         graphs = [
@@ -393,7 +393,7 @@ def test_real_thresholds_pass_on_reused_graphs(exports, ckpt, tmp_path, monkeypa
 
 
 def _failing_build(exc: BaseException):
-    def build(ckpt, tmp, quant, stage, attention="eager", extra=()):
+    def build(ckpt, tmp, quant, stage, attention="eager", extra=(), calibration=None):
         (tmp / "vision_32.onnx").write_bytes(b"half a graph")
         raise exc
 
