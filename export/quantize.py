@@ -258,12 +258,6 @@ class _Feeds:
         self._i += 1
         return self._feeds[self._i - 1]
 
-    def rewind(self) -> None:
-        self._i = 0
-
-    def __len__(self) -> int:
-        return len(self._feeds)
-
 
 def _int8_static(
     src: Path, dst: Path, graph: TracedGraph, prefixes: tuple[str, ...], feeds: list[dict]
