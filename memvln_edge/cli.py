@@ -8,7 +8,7 @@
 
 stdout carries only step records (JSON lines); logs and the summary go to stderr. Bad input is
 one line `error: ...` and exit status 2. `run` with no model and no source runs the embedded
-default (docs/cli.md).
+default (README, "CLI at a glance").
 """
 
 from __future__ import annotations
