@@ -160,6 +160,8 @@ def test_profile_reference_against_itself(tiny_ckpt, tmp_path, capsys):
     rep = json.loads((out / "report.json").read_text())
     report.validate_report(rep)
     assert rep["schema_version"] == report.SCHEMA_VERSION
+    assert rep["host"]["cpu"] and rep["host"]["logical_cores"] >= 1  # which machine ran it
+    assert f"Host: {rep['host']['cpu']}" in (out / "report.md").read_text()
     assert rep["episodes"] == ["hallway-5", "hallway-6"]
     assert rep["model_order"] == ["reference", "reference-compare"]
     ref, cmp = rep["models"]["reference"], rep["models"]["reference-compare"]

@@ -237,7 +237,9 @@ def main(argv: list[str] | None = None) -> int:
             "ckpt_build_s": round(build_s, 1),
             "exports": bench(ckpt, work, [p for p in args.precisions.split(",") if p]),
         }
-    result["machine"] = f"{os.cpu_count()}-core CPU"
+    from memvln_edge.hostinfo import host_description
+
+    result["machine"] = host_description()
     print(json.dumps(result))
     return 0
 

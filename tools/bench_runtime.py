@@ -178,10 +178,13 @@ def main(argv: list[str] | None = None) -> int:
             )
             results[name] = res
             del policy
+    from memvln_edge.hostinfo import host_description
+
     ref_sps = results["reference-fp32"]["steps_per_s"]
     summary = {
         "bench": "runtime",
-        "machine": "2-core CPU dev machine, onnxruntime CPUExecutionProvider",
+        "machine": host_description(),
+        "provider": "CPUExecutionProvider",
         "checkpoint": "bench (29.5M params, pyramid 4/8/32 at 512/256/128)",
         "fill": args.fill,
         "timed_steps": args.steps,

@@ -32,6 +32,7 @@ from memvln_edge.evaluation.stats import (
     paired_bootstrap_ci,
     percentiles,
 )
+from memvln_edge.hostinfo import host_description, host_line
 from memvln_edge.metrics import METRIC_KEYS, aggregate
 
 if TYPE_CHECKING:
@@ -218,6 +219,7 @@ def build_report(
             "schema_version": SCHEMA_VERSION,
             "kind": kind,
             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "host": host_description(),
             "config": {
                 **asdict(settings),
                 "env": settings.env_spec,
@@ -330,6 +332,7 @@ def render_markdown(report: dict[str, Any]) -> str:
         f"frames {cfg['resolution']}x{cfg['resolution']}, profile `{cfg['profile']}`. "
         f"Reference: `{report['reference'] or '-'}`.",
         "",
+        *([f"Host: {host_line(report['host'])}.", ""] if report.get("host") else []),
         "## Speed and memory",
         "",
     ]

@@ -1,0 +1,60 @@
+"""What machine a measurement ran on, recorded next to every benchmark and report figure.
+
+Speed figures of this project depend on the CPU far more than on the code: onnxruntime's int8
+GEMM is several times faster with AVX512-VNNI or AMX than without, and the development machine's
+CPU is not fixed across sessions. So every benchmark's JSON line and every profile report carries
+``host_description()``, and a ratio is only compared with one from the same ``cpu``.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from pathlib import Path
+
+# CPU features that change which int8 / fp16 kernels onnxruntime and torch pick.
+KERNEL_FLAGS = ("avx2", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni", "avx512_fp16", "amx_tile")
+
+
+def _cpuinfo(path: Path) -> tuple[str, set[str]]:
+    model, flags = "", set()
+    try:
+        text = path.read_text(errors="replace")
+    except OSError:
+        return model, flags
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key == "model name" and not model:
+            model = value.strip()
+        elif key in ("flags", "Features") and not flags:
+            flags = set(value.split())
+    return model, flags
+
+
+def host_description(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict:
+    """CPU model, logical cores, the kernel-relevant CPU flags present, onnxruntime and providers."""
+    model, flags = _cpuinfo(cpuinfo)
+    info = {
+        "cpu": model or platform.processor() or platform.machine(),
+        "logical_cores": os.cpu_count(),
+        "cpu_flags": [f for f in KERNEL_FLAGS if f in flags],
+        "int8_acceleration": bool(flags & {"avx512_vnni", "avx_vnni", "amx_tile"}),
+    }
+    try:
+        import onnxruntime as ort
+
+        info["onnxruntime"] = ort.__version__
+        info["providers_available"] = list(ort.get_available_providers())
+    except ImportError:  # a training-only install
+        info["onnxruntime"] = None
+        info["providers_available"] = []
+    return info
+
+
+def host_line(info: dict | None = None) -> str:
+    """One human-readable line: 'Intel Xeon ... (2 cores; avx512f, avx512bw; no VNNI/AMX)'."""
+    info = info or host_description()
+    flags = ", ".join(info["cpu_flags"]) or "no listed SIMD flags"
+    accel = "int8 VNNI/AMX" if info["int8_acceleration"] else "no VNNI/AMX"
+    return f"{info['cpu']} ({info['logical_cores']} cores; {flags}; {accel})"

@@ -1,0 +1,39 @@
+"""The machine description recorded with every benchmark and report figure."""
+
+from memvln_edge.hostinfo import host_description, host_line
+
+CPUINFO = """processor\t: 0
+model name\t: Intel(R) Xeon(R) Processor @ 2.00GHz
+flags\t\t: fpu sse2 avx2 avx512f avx512bw avx512_fp16
+
+processor\t: 1
+model name\t: Intel(R) Xeon(R) Processor @ 2.00GHz
+flags\t\t: fpu sse2 avx2 avx512f avx512bw avx512_fp16
+"""
+
+
+def test_cpu_without_vnni(tmp_path):
+    path = tmp_path / "cpuinfo"
+    path.write_text(CPUINFO)
+    info = host_description(path)
+    assert info["cpu"] == "Intel(R) Xeon(R) Processor @ 2.00GHz"
+    assert info["cpu_flags"] == ["avx2", "avx512f", "avx512bw", "avx512_fp16"]
+    assert info["int8_acceleration"] is False
+    assert "CPUExecutionProvider" in info["providers_available"]
+    line = host_line(info)
+    assert "no VNNI/AMX" in line and "avx512bw" in line
+
+
+def test_cpu_with_amx(tmp_path):
+    path = tmp_path / "cpuinfo"
+    path.write_text(CPUINFO.replace("avx512_fp16", "avx512_fp16 avx512_vnni amx_tile"))
+    info = host_description(path)
+    assert info["int8_acceleration"] is True
+    assert {"avx512_vnni", "amx_tile"} <= set(info["cpu_flags"])
+    assert "int8 VNNI/AMX" in host_line(info)
+
+
+def test_unreadable_cpuinfo_still_describes(tmp_path):
+    info = host_description(tmp_path / "missing")
+    assert info["cpu"]  # falls back to platform's name, never empty
+    assert info["cpu_flags"] == [] and info["int8_acceleration"] is False
