@@ -58,6 +58,7 @@ def test_quick_training_runs_end_to_end(tmp_path):
     proc = _quick_train(out, "--rooms-twins")
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["steps"] == 2
+    assert summary["host"]["cpu"]  # the machine the training time was measured on
     assert math.isfinite(summary["final_loss"]) and summary["final_loss"] > 0
     events = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     kinds = {e["event"] for e in events}
@@ -76,7 +77,11 @@ def test_quick_training_runs_end_to_end(tmp_path):
 
 def test_fine_tuning_starts_from_a_checkpoint_and_validates_it_first(tmp_path):
     out = tmp_path / "ft"
-    _quick_train(out, "--init", str(SHIPPED), "--families", "rooms", "--seed-start", "2000")
+    _quick_train(
+        out,
+        *("--init", str(SHIPPED), "--families", "rooms", "--seed-start", "2000"),
+        *("--patch-embed", "linear"),
+    )
     events = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     vals = [e for e in events if e["event"] == "val"]
     assert vals[0]["round"] == "init" and vals[0]["step"] == 0
@@ -84,6 +89,30 @@ def test_fine_tuning_starts_from_a_checkpoint_and_validates_it_first(tmp_path):
     assert collected and all(e["new_samples"] > 0 for e in collected)
     config = next(e for e in events if e["event"] == "config")
     assert config["families"] == ["rooms"] and config["seed_start"] == 2000
+    assert config["patch_embed"] == "linear"
+
+
+def test_linear_patch_embed_is_the_conv_as_a_gemm():
+    import torch
+
+    from memvln_edge.reference import ReferencePolicy
+
+    trainer = _load_tool("train_miniworld")
+    model = ReferencePolicy(SHIPPED, dtype="fp32", device="cpu").model
+    embed = model.model.visual.patch_embed
+    x = torch.randn(40, embed.proj.weight[0].numel(), generator=torch.Generator().manual_seed(0))
+    conv = embed(x)
+    conv.sum().backward()
+    conv_grad = embed.proj.weight.grad.clone()
+    embed.proj.weight.grad = None
+    trainer.linear_patch_embed(model)
+    linear = embed(x)
+    linear.sum().backward()
+    assert linear.shape == conv.shape
+    scale = conv.abs().max()
+    assert (linear - conv).abs().max() <= 1e-5 * scale  # same function, other rounding
+    assert torch.allclose(embed.proj.weight.grad, conv_grad, rtol=1e-4, atol=1e-5)
+    assert embed.proj.weight.shape == conv_grad.shape  # the checkpoint format is unchanged
 
 
 @pytest.mark.parametrize(

@@ -118,6 +118,7 @@ class TrainConfig:
     init: str | None = None  # start from this checkpoint's weights instead of a random init
     families: tuple[str, ...] = FAMILIES  # families collected for training (validation: all)
     rooms_factor: float = 1.0  # rooms episodes (expert and per DAgger round) = factor x the counts
+    patch_embed: str = "conv"  # "linear": the same patch embedding as one GEMM (faster on CPU)
     seed_start: int = TRAIN_SEED_START  # first training episode seed of each family
     quick: bool = False
 
@@ -321,6 +322,25 @@ def write_checkpoint(model, init_dir: Path, out: Path) -> Path:
 # --------------------------------------------------------------------------------------------
 
 
+def linear_patch_embed(model) -> None:
+    """Compute the vision patch embedding as one GEMM instead of a stride = kernel Conv3d.
+
+    The same function (each patch is exactly one kernel window, so the Conv3d is a matrix
+    product), a different summation order: weights differ from a conv run in the last float
+    bits and then diverge, so a run's command must say which it used. The parameters keep the
+    Conv3d's shape, and the checkpoint is unchanged in format. Speed: docs/training.md.
+    """
+    embed = model.model.visual.patch_embed
+    proj = embed.proj
+
+    def forward(hidden_states: torch.Tensor) -> torch.Tensor:
+        weight = proj.weight
+        x = hidden_states.reshape(-1, weight[0].numel()).to(weight.dtype)
+        return F.linear(x, weight.reshape(weight.shape[0], -1), proj.bias)
+
+    embed.forward = forward
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
@@ -415,6 +435,8 @@ def train(cfg: TrainConfig, out: Path) -> dict:
             tiny.write_json(init_dir / "memvln.json", spec.as_dict())
         policy = ReferencePolicy(init_dir, dtype="fp32", device="cpu")
         model = policy.model
+        if cfg.patch_embed == "linear":
+            linear_patch_embed(model)
         n_params = sum(p.numel() for p in model.parameters())
         log("model", parameters=n_params)
         action_ids = policy.action_ids
@@ -556,6 +578,7 @@ def train(cfg: TrainConfig, out: Path) -> dict:
         shutil.rmtree(work, ignore_errors=True)
 
     from memvln_edge.checkpoint import load_checkpoint
+    from memvln_edge.hostinfo import host_description
 
     summary = {
         "checkpoint": str(ckpt_dir),
@@ -567,6 +590,8 @@ def train(cfg: TrainConfig, out: Path) -> dict:
         "val_curve": history,
         "seconds": round(time.perf_counter() - t_start, 1),
         "final_loss": float(np.mean(losses[-50:])),
+        "host": host_description(),
+        "torch_threads": cfg.threads,
     }
     log("done", **summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
@@ -663,6 +688,13 @@ def main(argv: list[str] | None = None) -> int:
         "where the instruction decides the goal; default 1)",
     )
     parser.add_argument(
+        "--patch-embed",
+        choices=("conv", "linear"),
+        default=d.patch_embed,
+        help="vision patch embedding in training: conv (transformers' Conv3d, what runs 1-6 "
+        "used) or linear (the same product as one GEMM, faster on CPU; other float rounding)",
+    )
+    parser.add_argument(
         "--quick",
         action="store_true",
         help="two optimisation steps (expert round + one DAgger round) on a handful of short episodes",
@@ -683,6 +715,7 @@ def main(argv: list[str] | None = None) -> int:
             "threads",
             "rooms_twins",
             "rooms_factor",
+            "patch_embed",
             "init",
             "seed_start",
             "quick",
@@ -723,7 +756,7 @@ def main(argv: list[str] | None = None) -> int:
         json.dumps(
             {
                 k: summary[k]
-                for k in ("digest", "samples", "steps", "seconds", "final_loss", "best_val")
+                for k in ("digest", "samples", "steps", "seconds", "final_loss", "best_val", "host")
             }
         )
     )
