@@ -1,0 +1,128 @@
+"""Benchmark one optimisation step of tools/train_miniworld.py (not a test).
+
+    python tools/bench_train_step.py [--ckpt memvln_edge/data/miniworld-policy] [--steps 12]
+                                     [--configs 1:conv,1:linear,2:conv,2:linear] [--repeats 2]
+
+Builds 32-decision batches exactly as the trainer does (ReferencePolicy.build_inputs over a
+60-frame episode of random frames, then the trainer's collate and action loss) and times
+collate + forward + backward + clip + AdamW per step, for each ``threads:patch_embed`` config.
+Each config runs in its own child process (torch's thread pool is fixed once it starts), the
+list is repeated ``--repeats`` times interleaved, and the median step time of each run (first two
+steps dropped) is reported. Ends with one JSON line on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def child(ckpt: str, threads: int, embed: str, steps: int) -> dict:
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(threads)
+    sys.path.insert(0, str(ROOT / "tools"))
+    import train_miniworld as tm
+
+    from memvln_edge.reference import ReferencePolicy
+
+    torch.manual_seed(0)
+    policy = ReferencePolicy(ckpt, dtype="fp32", device="cpu")
+    if embed == "linear":
+        tm.linear_patch_embed(policy.model)
+    store, samples, keys = tm.FrameStore(), [], []
+    rng = np.random.default_rng(0)
+    policy.reset("go to the red box")
+    for _ in range(steps + 40):
+        frame = rng.integers(0, 256, (96, 96, 3), dtype=np.uint8)
+        keys.append(store.add(frame))
+        _, seq = policy.build_inputs(frame)
+        samples.append(
+            tm.Sample(
+                seq.input_ids.astype(np.int32),
+                seq.position_ids.astype(np.int32),
+                tuple((keys[s.frame], s.resolution) for s in seq.frames),
+                int(rng.integers(0, 10)),
+            )
+        )
+    pad = policy.ckpt.tokenizer.token_to_id("<|endoftext|>")
+    model = policy.model
+    model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    times = []
+    for i in range(steps):
+        t0 = time.perf_counter()
+        batch = tm.collate(samples[8 + i : 40 + i], store, policy.ckpt.vision, pad)
+        loss, _ = tm.action_loss(model, batch, policy.action_ids)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        times.append(time.perf_counter() - t0)
+    return {"threads": threads, "patch_embed": embed, "step_s": float(np.median(times[2:]))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--ckpt", default=str(ROOT / "memvln_edge" / "data" / "miniworld-policy"))
+    parser.add_argument("--steps", type=int, default=12)
+    parser.add_argument("--configs", default="1:conv,1:linear,2:conv,2:linear")
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.child:
+        threads, embed = args.child.split(":")
+        print(json.dumps(child(args.ckpt, int(threads), embed, args.steps)))
+        return 0
+    configs = []
+    for item in args.configs.split(","):
+        threads, _, embed = item.partition(":")
+        if not threads.isdigit() or int(threads) < 1 or embed not in ("conv", "linear"):
+            print(
+                f"error: --configs item {item!r}; expected THREADS:conv or THREADS:linear",
+                file=sys.stderr,
+            )
+            return 2
+        configs.append(f"{int(threads)}:{embed}")
+    if args.steps < 3 or args.repeats < 1:
+        print("error: --steps must be >= 3 and --repeats >= 1", file=sys.stderr)
+        return 2
+    runs: dict[str, list[float]] = {c: [] for c in configs}
+    for _ in range(args.repeats):
+        for config in configs:
+            proc = subprocess.run(
+                [sys.executable, __file__, "--ckpt", args.ckpt, "--steps", str(args.steps)]
+                + ["--child", config],
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+            result = json.loads(proc.stdout.strip().splitlines()[-1])
+            runs[config].append(result["step_s"])
+            print(f"{config:10s} {result['step_s']:.3f} s/step", file=sys.stderr)
+    from memvln_edge.hostinfo import host_description
+
+    base = min(runs[configs[0]])
+    summary = {
+        "bench": "train_step",
+        "machine": host_description(),
+        "batch_size": 32,
+        "steps_per_run": args.steps,
+        "configs": {
+            c: {"step_s_runs": v, "step_s_best": min(v), "speedup_vs_first": base / min(v)}
+            for c, v in runs.items()
+        },
+    }
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
