@@ -12,8 +12,20 @@ import os
 import platform
 from pathlib import Path
 
-# CPU features that change which int8 / fp16 kernels onnxruntime and torch pick.
-KERNEL_FLAGS = ("avx2", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni", "avx512_fp16", "amx_tile")
+# CPU features that change which int8 / fp16 kernels onnxruntime and torch pick: x86, then Arm's
+# int8 dot product (asimddp; a Jetson Orin's Cortex-A78AE has it) and int8 matrix multiply (i8mm).
+KERNEL_FLAGS = (
+    "avx2",
+    "avx512f",
+    "avx512bw",
+    "avx512_vnni",
+    "avx_vnni",
+    "avx512_fp16",
+    "amx_tile",
+    "asimddp",
+    "i8mm",
+)
+INT8_FLAGS = {"avx512_vnni", "avx_vnni", "amx_tile", "asimddp", "i8mm"}
 
 
 def _cpuinfo(path: Path) -> tuple[str, set[str]]:
@@ -32,14 +44,22 @@ def _cpuinfo(path: Path) -> tuple[str, set[str]]:
     return model, flags
 
 
+def _usable_cores() -> int | None:
+    """Cores this process may run on (affinity, so a container's limit), else os.cpu_count()."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count()
+
+
 def host_description(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict:
     """CPU model, logical cores, the kernel-relevant CPU flags present, onnxruntime and providers."""
     model, flags = _cpuinfo(cpuinfo)
     info = {
         "cpu": model or platform.processor() or platform.machine(),
-        "logical_cores": os.cpu_count(),
+        "logical_cores": _usable_cores(),
         "cpu_flags": [f for f in KERNEL_FLAGS if f in flags],
-        "int8_acceleration": bool(flags & {"avx512_vnni", "avx_vnni", "amx_tile"}),
+        "int8_acceleration": bool(flags & INT8_FLAGS),
     }
     try:
         import onnxruntime as ort
@@ -56,5 +76,5 @@ def host_line(info: dict | None = None) -> str:
     """One human-readable line: 'Intel Xeon ... (2 cores; avx512f, avx512bw; no VNNI/AMX)'."""
     info = info or host_description()
     flags = ", ".join(info["cpu_flags"]) or "no listed SIMD flags"
-    accel = "int8 VNNI/AMX" if info["int8_acceleration"] else "no VNNI/AMX"
+    accel = "int8 dot-product instructions" if info["int8_acceleration"] else "no VNNI/AMX"
     return f"{info['cpu']} ({info['logical_cores']} cores; {flags}; {accel})"

@@ -19,7 +19,7 @@ def test_cpu_without_vnni(tmp_path):
     assert info["cpu"] == "Intel(R) Xeon(R) Processor @ 2.00GHz"
     assert info["cpu_flags"] == ["avx2", "avx512f", "avx512bw", "avx512_fp16"]
     assert info["int8_acceleration"] is False
-    assert "CPUExecutionProvider" in info["providers_available"]
+    assert isinstance(info["providers_available"], list)  # empty without onnxruntime
     line = host_line(info)
     assert "no VNNI/AMX" in line and "avx512bw" in line
 
@@ -30,7 +30,14 @@ def test_cpu_with_amx(tmp_path):
     info = host_description(path)
     assert info["int8_acceleration"] is True
     assert {"avx512_vnni", "amx_tile"} <= set(info["cpu_flags"])
-    assert "int8 VNNI/AMX" in host_line(info)
+    assert "int8 dot-product instructions" in host_line(info)
+
+
+def test_arm_int8_dot_product_counts(tmp_path):
+    path = tmp_path / "cpuinfo"
+    path.write_text("processor\t: 0\nFeatures\t: fp asimd asimddp i8mm\n")
+    info = host_description(path)
+    assert info["cpu_flags"] == ["asimddp", "i8mm"] and info["int8_acceleration"] is True
 
 
 def test_unreadable_cpuinfo_still_describes(tmp_path):

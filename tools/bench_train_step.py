@@ -3,9 +3,10 @@
     python tools/bench_train_step.py [--ckpt memvln_edge/data/miniworld-policy] [--steps 12]
                                      [--configs 1:conv,1:linear,2:conv,2:linear] [--repeats 2]
 
-Builds 32-decision batches exactly as the trainer does (ReferencePolicy.build_inputs over a
-60-frame episode of random frames, then the trainer's collate and action loss) and times
-collate + forward + backward + clip + AdamW per step, for each ``threads:patch_embed`` config.
+Builds one episode of random frames with ReferencePolicy.build_inputs (steps + 40 decisions)
+and times the trainer's collate + action loss + backward + clip + AdamW on 32-decision batches
+(consecutive windows with a full pyramid, constant learning rate; the trainer shuffles across
+episodes and left-pads), for each ``threads:patch_embed`` config.
 Each config runs in its own child process (torch's thread pool is fixed once it starts), the
 list is repeated ``--repeats`` times interleaved, and the median step time of each run (first two
 steps dropped) is reported. Ends with one JSON line on stdout.
@@ -102,8 +103,11 @@ def main(argv: list[str] | None = None) -> int:
                 + ["--child", config],
                 capture_output=True,
                 text=True,
-                check=True,
             )
+            if proc.returncode != 0:
+                sys.stderr.write(proc.stderr)
+                print(f"error: the {config} run failed (above)", file=sys.stderr)
+                return 1
             result = json.loads(proc.stdout.strip().splitlines()[-1])
             runs[config].append(result["step_s"])
             print(f"{config:10s} {result['step_s']:.3f} s/step", file=sys.stderr)
