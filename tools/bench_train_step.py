@@ -95,6 +95,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.steps < 3 or args.repeats < 1:
         print("error: --steps must be >= 3 and --repeats >= 1", file=sys.stderr)
         return 2
+    from memvln_edge.checkpoint import load_checkpoint
+    from memvln_edge.errors import MemVLNError
+
+    try:
+        load_checkpoint(args.ckpt)
+    except MemVLNError as exc:
+        print(f"error: --ckpt {args.ckpt}: {exc}", file=sys.stderr)
+        return 2
     runs: dict[str, list[float]] = {c: [] for c in configs}
     for _ in range(args.repeats):
         for config in configs:
