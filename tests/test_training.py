@@ -80,7 +80,7 @@ def test_fine_tuning_starts_from_a_checkpoint_and_validates_it_first(tmp_path):
     _quick_train(
         out,
         *("--init", str(SHIPPED), "--families", "rooms", "--seed-start", "2000"),
-        *("--patch-embed", "linear"),
+        *("--patch-embed", "linear", "--vision-attention", "batched"),
     )
     events = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     vals = [e for e in events if e["event"] == "val"]
@@ -90,6 +90,7 @@ def test_fine_tuning_starts_from_a_checkpoint_and_validates_it_first(tmp_path):
     config = next(e for e in events if e["event"] == "config")
     assert config["families"] == ["rooms"] and config["seed_start"] == 2000
     assert config["patch_embed"] == "linear"
+    assert config["vision_attention"] == "batched"
 
 
 def test_linear_patch_embed_is_the_conv_as_a_gemm():
@@ -113,6 +114,47 @@ def test_linear_patch_embed_is_the_conv_as_a_gemm():
     assert (linear - conv).abs().max() <= 1e-5 * scale  # same function, other rounding
     assert torch.allclose(embed.proj.weight.grad, conv_grad, rtol=1e-4, atol=1e-5)
     assert embed.proj.weight.shape == conv_grad.shape  # the checkpoint format is unchanged
+
+
+def test_batched_vision_attention_is_the_per_image_loop_in_one_call():
+    import numpy as np
+    import torch
+
+    from memvln_edge.preprocess import preprocess_frame
+    from memvln_edge.reference import ReferencePolicy
+
+    trainer = _load_tool("train_miniworld")
+    policy = ReferencePolicy(SHIPPED, dtype="fp32", device="cpu")
+    model, visual = policy.model, policy.model.model.visual
+    rng = np.random.default_rng(0)
+    patches, grids = [], []
+    for res in (96, 32, 64, 96, 32, 64, 32, 96):  # interleaved sizes, as a batch's frames are
+        p, grid = preprocess_frame(
+            rng.integers(0, 256, (96, 96, 3), dtype=np.uint8), res, policy.ckpt.vision
+        )
+        patches.append(p)
+        grids.append(grid)
+    x = torch.from_numpy(np.concatenate(patches))
+    thw = torch.tensor(grids)
+
+    def run():
+        model.zero_grad(set_to_none=True)
+        out = visual(x, grid_thw=thw)
+        embeds = out.pooler_output if hasattr(out, "pooler_output") else out[0]
+        embeds = torch.cat(list(embeds)) if isinstance(embeds, (list, tuple)) else embeds
+        (embeds * torch.linspace(-1, 1, embeds.numel()).reshape(embeds.shape)).sum().backward()
+        grads = {n: p.grad.clone() for n, p in visual.named_parameters() if p.grad is not None}
+        return embeds.detach(), grads
+
+    loop, loop_grads = run()
+    trainer.batched_vision_attention(model)
+    batched, batched_grads = run()
+    assert batched.shape == loop.shape and loop.shape[0] == 3 * 9 + 2 * 4 + 3 * 1  # merged tokens per tier
+    scale = loop.abs().max()
+    assert (batched - loop).abs().max() <= 1e-5 * scale  # same function, other rounding
+    assert loop_grads.keys() == batched_grads.keys() and len(loop_grads) > 10
+    for name, g in loop_grads.items():
+        assert torch.allclose(batched_grads[name], g, rtol=1e-4, atol=1e-6), name
 
 
 @pytest.mark.parametrize(

@@ -1,12 +1,14 @@
 """Benchmark one optimisation step of tools/train_miniworld.py (not a test).
 
     python tools/bench_train_step.py [--ckpt memvln_edge/data/miniworld-policy] [--steps 12]
-                                     [--configs 1:conv,1:linear,2:conv,2:linear] [--repeats 2]
+                                     [--configs 1:conv,1:linear,2:conv,2:linear,2:linear:batched]
+                                     [--repeats 2]
 
 Builds one episode of random frames with ReferencePolicy.build_inputs (steps + 40 decisions)
 and times the trainer's collate + action loss + backward + clip + AdamW on 32-decision batches
 (consecutive windows with a full pyramid, constant learning rate; the trainer shuffles across
-episodes and left-pads), for each ``threads:patch_embed`` config.
+episodes and left-pads), for each ``threads:patch_embed[:vision_attention]`` config (attention ``loop``, the default, or
+``batched``).
 Each config runs in its own child process (torch's thread pool is fixed once it starts), the
 list is repeated ``--repeats`` times interleaved, and the median step time of each run (first two
 steps dropped) is reported. Ends with one JSON line on stdout.
@@ -24,7 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def child(ckpt: str, threads: int, embed: str, steps: int) -> dict:
+def child(ckpt: str, threads: int, embed: str, attention: str, steps: int) -> dict:
     import numpy as np
     import torch
 
@@ -38,6 +40,8 @@ def child(ckpt: str, threads: int, embed: str, steps: int) -> dict:
     policy = ReferencePolicy(ckpt, dtype="fp32", device="cpu")
     if embed == "linear":
         tm.linear_patch_embed(policy.model)
+    if attention == "batched":
+        tm.batched_vision_attention(policy.model)
     store, samples, keys = tm.FrameStore(), [], []
     rng = np.random.default_rng(0)
     policy.reset("go to the red box")
@@ -67,31 +71,43 @@ def child(ckpt: str, threads: int, embed: str, steps: int) -> dict:
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         times.append(time.perf_counter() - t0)
-    return {"threads": threads, "patch_embed": embed, "step_s": float(np.median(times[2:]))}
+    return {
+        "threads": threads,
+        "patch_embed": embed,
+        "vision_attention": attention,
+        "step_s": float(np.median(times[2:])),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--ckpt", default=str(ROOT / "memvln_edge" / "data" / "miniworld-policy"))
     parser.add_argument("--steps", type=int, default=12)
-    parser.add_argument("--configs", default="1:conv,1:linear,2:conv,2:linear")
+    parser.add_argument("--configs", default="1:conv,1:linear,2:conv,2:linear,2:linear:batched")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
-        threads, embed = args.child.split(":")
-        print(json.dumps(child(args.ckpt, int(threads), embed, args.steps)))
+        threads, embed, attention = args.child.split(":")
+        print(json.dumps(child(args.ckpt, int(threads), embed, attention, args.steps)))
         return 0
     configs = []
     for item in args.configs.split(","):
-        threads, _, embed = item.partition(":")
-        if not threads.isdigit() or int(threads) < 1 or embed not in ("conv", "linear"):
+        threads, _, rest = item.partition(":")
+        embed, _, attention = rest.partition(":")
+        attention = attention or "loop"
+        if (
+            not threads.isdigit()
+            or int(threads) < 1
+            or embed not in ("conv", "linear")
+            or attention not in ("loop", "batched")
+        ):
             print(
-                f"error: --configs item {item!r}; expected THREADS:conv or THREADS:linear",
+                f"error: --configs item {item!r}; expected THREADS:conv|linear[:loop|batched]",
                 file=sys.stderr,
             )
             return 2
-        configs.append(f"{int(threads)}:{embed}")
+        configs.append(f"{int(threads)}:{embed}:{attention}")
     if args.steps < 3 or args.repeats < 1:
         print("error: --steps must be >= 3 and --repeats >= 1", file=sys.stderr)
         return 2

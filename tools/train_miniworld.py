@@ -119,6 +119,7 @@ class TrainConfig:
     families: tuple[str, ...] = FAMILIES  # families collected for training (validation: all)
     rooms_factor: float = 1.0  # rooms episodes (expert and per DAgger round) = factor x the counts
     patch_embed: str = "conv"  # "linear": the same patch embedding as one GEMM (faster on CPU)
+    vision_attention: str = "loop"  # "batched": one SDPA call per image size (faster on CPU)
     seed_start: int = TRAIN_SEED_START  # first training episode seed of each family
     quick: bool = False
 
@@ -341,6 +342,50 @@ def linear_patch_embed(model) -> None:
     embed.forward = forward
 
 
+def batched_vision_attention(model) -> None:
+    """Run the vision attention of all same-size images of a batch as one SDPA call.
+
+    transformers' non-flash path calls SDPA once per image (a Python loop over 256 images per
+    32-decision batch here); images of one pyramid tier have the same patch count, so they
+    stack into one (images, heads, patches, head_dim) call. Same function (attention never
+    crosses images in either), a different summation order: like ``linear_patch_embed``,
+    weights differ from a loop run in the last float bits, so a run's command must say which
+    it used. Speed: docs/training.md.
+    """
+    from transformers.models.qwen3_vl.modeling_qwen3_vl import apply_rotary_pos_emb_vision
+
+    for block in model.model.visual.blocks:
+        attn = block.attn
+
+        def forward(hidden_states, cu_seqlens, position_embeddings=None, _attn=attn, **kwargs):
+            n = hidden_states.shape[0]
+            heads = _attn.num_heads
+            q, k, v = _attn.qkv(hidden_states).reshape(n, 3, heads, -1).permute(1, 0, 2, 3).unbind(0)
+            cos, sin = position_embeddings
+            q, k = apply_rotary_pos_emb_vision(q, k, cos, sin)
+            starts = cu_seqlens[:-1].tolist()
+            lengths = (cu_seqlens[1:] - cu_seqlens[:-1]).tolist()
+            groups: dict[int, list[int]] = {}
+            for start, length in zip(starts, lengths):
+                groups.setdefault(length, []).append(start)
+            order, outs = [], []
+            for length, group in groups.items():
+                idx = (torch.tensor(group)[:, None] + torch.arange(length)).reshape(-1)
+                qg, kg, vg = (
+                    t.index_select(0, idx).reshape(len(group), length, heads, -1).transpose(1, 2)
+                    for t in (q, k, v)
+                )
+                o = F.scaled_dot_product_attention(qg, kg, vg, scale=_attn.scaling)
+                outs.append(o.transpose(1, 2).reshape(len(group) * length, -1))
+                order.append(idx)
+            merged = torch.cat(outs) if len(outs) > 1 else outs[0]
+            if len(outs) > 1 or not torch.equal(order[0], torch.arange(n)):
+                merged = merged.index_select(0, torch.argsort(torch.cat(order)))
+            return _attn.proj(merged)
+
+        attn.forward = forward
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
@@ -437,6 +482,8 @@ def train(cfg: TrainConfig, out: Path) -> dict:
         model = policy.model
         if cfg.patch_embed == "linear":
             linear_patch_embed(model)
+        if cfg.vision_attention == "batched":
+            batched_vision_attention(model)
         n_params = sum(p.numel() for p in model.parameters())
         log("model", parameters=n_params)
         action_ids = policy.action_ids
@@ -695,6 +742,14 @@ def main(argv: list[str] | None = None) -> int:
         "used) or linear (the same product as one GEMM, faster on CPU; other float rounding)",
     )
     parser.add_argument(
+        "--vision-attention",
+        choices=("loop", "batched"),
+        default=d.vision_attention,
+        help="vision attention in training, collection and validation: loop (transformers' "
+        "one SDPA call per image, what runs 1-7 used) or batched (one call per image size, "
+        "faster on CPU; other float rounding)",
+    )
+    parser.add_argument(
         "--quick",
         action="store_true",
         help="two optimisation steps (expert round + one DAgger round) on a handful of short episodes",
@@ -716,6 +771,7 @@ def main(argv: list[str] | None = None) -> int:
             "rooms_twins",
             "rooms_factor",
             "patch_embed",
+            "vision_attention",
             "init",
             "seed_start",
             "quick",
