@@ -116,7 +116,7 @@ def test_linear_patch_embed_is_the_conv_as_a_gemm():
     assert embed.proj.weight.shape == conv_grad.shape  # the checkpoint format is unchanged
 
 
-def test_batched_vision_attention_is_the_per_image_loop_in_one_call():
+def test_batched_vision_attention_is_the_per_image_loop_in_one_call(monkeypatch):
     import numpy as np
     import torch
 
@@ -127,31 +127,41 @@ def test_batched_vision_attention_is_the_per_image_loop_in_one_call():
     policy = ReferencePolicy(SHIPPED, dtype="fp32", device="cpu")
     model, visual = policy.model, policy.model.model.visual
     rng = np.random.default_rng(0)
+    sizes = (96, 32, 64, 96, 32, 64, 32, 96)  # interleaved, as a batch's frames are
     patches, grids = [], []
-    for res in (96, 32, 64, 96, 32, 64, 32, 96):  # interleaved sizes, as a batch's frames are
-        p, grid = preprocess_frame(
-            rng.integers(0, 256, (96, 96, 3), dtype=np.uint8), res, policy.ckpt.vision
-        )
+    for res in sizes:
+        frame = rng.integers(0, 256, (96, 96, 3), dtype=np.uint8)
+        p, grid = preprocess_frame(frame, res, policy.ckpt.vision)
         patches.append(p)
         grids.append(grid)
     x = torch.from_numpy(np.concatenate(patches))
     thw = torch.tensor(grids)
+    sdpa = torch.nn.functional.scaled_dot_product_attention
+    calls = []
+
+    def counting_sdpa(*args, **kwargs):
+        calls.append(args[0].shape[0])
+        return sdpa(*args, **kwargs)
+
+    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", counting_sdpa)
 
     def run():
+        calls.clear()
         model.zero_grad(set_to_none=True)
-        out = visual(x, grid_thw=thw)
-        embeds = out.pooler_output if hasattr(out, "pooler_output") else out[0]
-        embeds = torch.cat(list(embeds)) if isinstance(embeds, (list, tuple)) else embeds
+        embeds = visual(x, grid_thw=thw).pooler_output  # merged tokens of all images
         (embeds * torch.linspace(-1, 1, embeds.numel()).reshape(embeds.shape)).sum().backward()
         grads = {n: p.grad.clone() for n, p in visual.named_parameters() if p.grad is not None}
-        return embeds.detach(), grads
+        return embeds.detach(), grads, list(calls)
 
-    loop, loop_grads = run()
+    loop, loop_grads, loop_calls = run()
     trainer.batched_vision_attention(model)
-    batched, batched_grads = run()
-    assert batched.shape == loop.shape and loop.shape[0] == 3 * 9 + 2 * 4 + 3 * 1  # merged tokens per tier
+    batched, batched_grads, batched_calls = run()
+    depth = len(visual.blocks)
+    assert loop_calls == [1] * len(sizes) * depth  # transformers: one call per image
+    assert sorted(batched_calls) == sorted([3, 2, 3] * depth)  # one per size: 3x96, 2x64, 3x32
+    assert loop.shape == batched.shape == (3 * 9 + 2 * 4 + 3 * 1, loop.shape[1])
     scale = loop.abs().max()
-    assert (batched - loop).abs().max() <= 1e-5 * scale  # same function, other rounding
+    assert (batched - loop).abs().max() <= 1e-5 * scale  # same function, maybe other rounding
     assert loop_grads.keys() == batched_grads.keys() and len(loop_grads) > 10
     for name, g in loop_grads.items():
         assert torch.allclose(batched_grads[name], g, rtol=1e-4, atol=1e-6), name

@@ -7,9 +7,9 @@
 Builds one episode of random frames with ReferencePolicy.build_inputs (steps + 40 decisions)
 and times the trainer's collate + action loss + backward + clip + AdamW on 32-decision batches
 (consecutive windows with a full pyramid, constant learning rate; the trainer shuffles across
-episodes and left-pads), for each ``threads:patch_embed[:vision_attention]`` config (attention ``loop``, the default, or
-``batched``).
-Each config runs in its own child process (torch's thread pool is fixed once it starts), the
+episodes and left-pads), for each ``THREADS:PATCH_EMBED[:VISION_ATTENTION]`` config (patch
+embedding ``conv`` or ``linear``, attention ``loop``, the default, or ``batched``; the JSON keys
+always spell all three, e.g. ``2:linear:loop``). Each config runs in its own child process (torch's thread pool is fixed once it starts), the
 list is repeated ``--repeats`` times interleaved, and the median step time of each run (first two
 steps dropped) is reported. Ends with one JSON line on stdout.
 """
@@ -94,8 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     configs = []
     for item in args.configs.split(","):
         threads, _, rest = item.partition(":")
-        embed, _, attention = rest.partition(":")
-        attention = attention or "loop"
+        embed, colon, attention = rest.partition(":")
+        attention = attention if colon else "loop"
         if (
             not threads.isdigit()
             or int(threads) < 1
@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
                 return 1
             result = json.loads(proc.stdout.strip().splitlines()[-1])
             runs[config].append(result["step_s"])
-            print(f"{config:10s} {result['step_s']:.3f} s/step", file=sys.stderr)
+            print(f"{config:18s} {result['step_s']:.3f} s/step", file=sys.stderr)
     from memvln_edge.hostinfo import host_description
 
     base = min(runs[configs[0]])

@@ -348,9 +348,10 @@ def batched_vision_attention(model) -> None:
     transformers' non-flash path calls SDPA once per image (a Python loop over 256 images per
     32-decision batch here); images of one pyramid tier have the same patch count, so they
     stack into one (images, heads, patches, head_dim) call. Same function (attention never
-    crosses images in either), a different summation order: like ``linear_patch_embed``,
-    weights differ from a loop run in the last float bits, so a run's command must say which
-    it used. Speed: docs/training.md.
+    crosses images in either); SDPA's kernel may round differently for a batch than for one
+    image, so, like ``linear_patch_embed``, a run's command says which it used. Always SDPA,
+    as the trainer's fp32 CPU model uses (an eager bf16 model would round differently again).
+    Speed: docs/training.md.
     """
     from transformers.models.qwen3_vl.modeling_qwen3_vl import apply_rotary_pos_emb_vision
 
@@ -360,17 +361,20 @@ def batched_vision_attention(model) -> None:
         def forward(hidden_states, cu_seqlens, position_embeddings=None, _attn=attn, **kwargs):
             n = hidden_states.shape[0]
             heads = _attn.num_heads
-            q, k, v = _attn.qkv(hidden_states).reshape(n, 3, heads, -1).permute(1, 0, 2, 3).unbind(0)
+            qkv = _attn.qkv(hidden_states).reshape(n, 3, heads, -1)
+            q, k, v = qkv.permute(1, 0, 2, 3).unbind(0)
             cos, sin = position_embeddings
             q, k = apply_rotary_pos_emb_vision(q, k, cos, sin)
             starts = cu_seqlens[:-1].tolist()
             lengths = (cu_seqlens[1:] - cu_seqlens[:-1]).tolist()
             groups: dict[int, list[int]] = {}
-            for start, length in zip(starts, lengths):
+            for start, length in zip(starts, lengths, strict=True):
                 groups.setdefault(length, []).append(start)
             order, outs = [], []
             for length, group in groups.items():
-                idx = (torch.tensor(group)[:, None] + torch.arange(length)).reshape(-1)
+                dev = hidden_states.device
+                idx = torch.tensor(group, device=dev)[:, None] + torch.arange(length, device=dev)
+                idx = idx.reshape(-1)
                 qg, kg, vg = (
                     t.index_select(0, idx).reshape(len(group), length, heads, -1).transpose(1, 2)
                     for t in (q, k, v)
@@ -378,9 +382,9 @@ def batched_vision_attention(model) -> None:
                 o = F.scaled_dot_product_attention(qg, kg, vg, scale=_attn.scaling)
                 outs.append(o.transpose(1, 2).reshape(len(group) * length, -1))
                 order.append(idx)
-            merged = torch.cat(outs) if len(outs) > 1 else outs[0]
-            if len(outs) > 1 or not torch.equal(order[0], torch.arange(n)):
-                merged = merged.index_select(0, torch.argsort(torch.cat(order)))
+            merged = outs[0]  # one size: its images are already in order
+            if len(outs) > 1:
+                merged = torch.cat(outs).index_select(0, torch.argsort(torch.cat(order)))
             return _attn.proj(merged)
 
         attn.forward = forward
