@@ -9,8 +9,8 @@ and times the trainer's collate + action loss + backward + clip + AdamW on 32-de
 (consecutive windows with a full pyramid, constant learning rate; the trainer shuffles across
 episodes and left-pads), for each ``THREADS:PATCH_EMBED[:VISION_ATTENTION]`` config (patch
 embedding ``conv`` or ``linear``, attention ``loop``, the default, or ``batched``; the JSON keys
-always spell all three, e.g. ``2:linear:loop``). Each config runs in its own child process (torch's thread pool is fixed once it starts), the
-list is repeated ``--repeats`` times interleaved, and the median step time of each run (first two
+always spell all three, e.g. ``2:linear:loop``). Each config runs in its own child process
+(torch's thread pool is fixed once it starts), the list is repeated ``--repeats`` times interleaved, and the median step time of each run (first two
 steps dropped) is reported. Ends with one JSON line on stdout.
 """
 
@@ -38,10 +38,7 @@ def child(ckpt: str, threads: int, embed: str, attention: str, steps: int) -> di
 
     torch.manual_seed(0)
     policy = ReferencePolicy(ckpt, dtype="fp32", device="cpu")
-    if embed == "linear":
-        tm.linear_patch_embed(policy.model)
-    if attention == "batched":
-        tm.batched_vision_attention(policy.model)
+    tm.apply_speed_options(policy.model, embed, attention)
     store, samples, keys = tm.FrameStore(), [], []
     rng = np.random.default_rng(0)
     policy.reset("go to the red box")
@@ -65,11 +62,7 @@ def child(ckpt: str, threads: int, embed: str, attention: str, steps: int) -> di
     for i in range(steps):
         t0 = time.perf_counter()
         batch = tm.collate(samples[8 + i : 40 + i], store, policy.ckpt.vision, pad)
-        loss, _ = tm.action_loss(model, batch, policy.action_ids)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
+        tm.optimisation_step(model, opt, batch, policy.action_ids, i)
         times.append(time.perf_counter() - t0)
     return {
         "threads": threads,

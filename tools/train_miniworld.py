@@ -263,6 +263,18 @@ def action_loss(model, batch: dict[str, torch.Tensor], action_ids: torch.Tensor)
     return loss, acc
 
 
+def optimisation_step(model, opt, batch: dict[str, torch.Tensor], action_ids, step: int):
+    """One step of the objective: loss, backward, clip at 1.0, AdamW; returns (loss, acc)."""
+    loss, acc = action_loss(model, batch, action_ids)
+    if not torch.isfinite(loss):
+        raise RuntimeError(f"loss is {loss.item()} at step {step}")
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    opt.step()
+    return loss, acc
+
+
 def lr_at(step: int, total: int, cfg: TrainConfig) -> float:
     """Linear warmup, then cosine decay to 10% of the peak."""
     if step < cfg.warmup_steps:
@@ -371,8 +383,8 @@ def batched_vision_attention(model) -> None:
             for start, length in zip(starts, lengths, strict=True):
                 groups.setdefault(length, []).append(start)
             order, outs = [], []
+            dev = hidden_states.device
             for length, group in groups.items():
-                dev = hidden_states.device
                 idx = torch.tensor(group, device=dev)[:, None] + torch.arange(length, device=dev)
                 idx = idx.reshape(-1)
                 qg, kg, vg = (
@@ -388,6 +400,14 @@ def batched_vision_attention(model) -> None:
             return _attn.proj(merged)
 
         attn.forward = forward
+
+
+def apply_speed_options(model, patch_embed: str, vision_attention: str) -> None:
+    """The trainer's `--patch-embed` / `--vision-attention` choices (also tools/bench_train_step)."""
+    if patch_embed == "linear":
+        linear_patch_embed(model)
+    if vision_attention == "batched":
+        batched_vision_attention(model)
 
 
 def seed_everything(seed: int) -> None:
@@ -484,10 +504,7 @@ def train(cfg: TrainConfig, out: Path) -> dict:
             tiny.write_json(init_dir / "memvln.json", spec.as_dict())
         policy = ReferencePolicy(init_dir, dtype="fp32", device="cpu")
         model = policy.model
-        if cfg.patch_embed == "linear":
-            linear_patch_embed(model)
-        if cfg.vision_attention == "batched":
-            batched_vision_attention(model)
+        apply_speed_options(model, cfg.patch_embed, cfg.vision_attention)
         n_params = sum(p.numel() for p in model.parameters())
         log("model", parameters=n_params)
         action_ids = policy.action_ids
@@ -564,13 +581,7 @@ def train(cfg: TrainConfig, out: Path) -> dict:
                     )
                     for g in opt.param_groups:
                         g["lr"] = lr_at(round_step, total, cfg)
-                    loss, acc = action_loss(model, batch, action_ids)
-                    if not torch.isfinite(loss):
-                        raise RuntimeError(f"loss is {loss.item()} at step {step}")
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-                    opt.step()
+                    loss, acc = optimisation_step(model, opt, batch, action_ids, step)
                     losses.append(loss.item())
                     accs.append(acc.item())
                     step += 1
