@@ -438,3 +438,70 @@ def test_profile_decoder_tool_reports_per_operator_time(fp32_bundle):
     assert report["chunks"] == 2 and report["step_ms_median"] > 0
     assert "GroupQueryAttention" in report["ops"]  # the fused decoder the fixture exports
     assert abs(sum(op["share"] for op in report["ops"].values()) - 1.0) < 1e-6
+
+
+def _bench_runtime_tool():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "bench_runtime.py"
+    spec = importlib.util.spec_from_file_location("bench_runtime", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bench_runtime_speed_bound_arithmetic():
+    from types import SimpleNamespace
+
+    tool = _bench_runtime_tool()
+    dims = SimpleNamespace(
+        hidden_size=8, num_heads=2, num_kv_heads=1, head_dim=4, num_layers=3, num_deepstack=1
+    )
+    # Query i of 3 new tokens after 2 past ones sees 2 + i + 1 keys: 3 + 4 + 5 = 12 in all.
+    assert tool.causal_attention_flops(dims, 3, 2) == 2 * 2 * 12 * 2 * 4
+    shapes = tool.projection_shapes(dims, 16)
+    assert shapes == {
+        "q": (8, 8), "k": (8, 4), "v": (8, 4), "o": (8, 8),
+        "gate": (8, 16), "up": (8, 16), "down": (16, 8),
+    }  # fmt: skip
+    rates = {name: 2.0 for name in shapes}  # GFLOP/s
+    rates["down"] = 4.0
+    new, past = 3, 2
+    weights_s = 2 * new * (64 + 32 + 32 + 64 + 128 + 128) / 1e9 / 2.0 + 2 * new * 128 / 1e9 / 4.0
+    attn_s = tool.causal_attention_flops(dims, new, past) / 1e9 / 0.5
+    kv_s = 2 * new * (32 + 32) / 1e9 / 2.0
+    expected_ms = 1e3 * (2 * (weights_s + attn_s) + kv_s)  # last layer: K/V only
+    floor = tool.decoder_floor_ms(dims, 16, new, past, rates, 0.5)
+    assert abs(floor - expected_ms) < 1e-9 * expected_ms
+    # A model whose last layer keeps DeepStack (num_deepstack == num_layers) pays it in full.
+    full = SimpleNamespace(**{**vars(dims), "num_deepstack": 3})
+    assert tool.decoder_floor_ms(full, 16, new, past, rates, 0.5) > floor
+
+
+def test_bench_runtime_vision_frame_work_counts_the_tower():
+    from types import SimpleNamespace
+
+    tool = _bench_runtime_tool()
+    dims = SimpleNamespace(patch_size=16, merge_size=2, patch_dim=1536)
+    config = {
+        "hidden_size": 8,
+        "intermediate_size": 32,
+        "out_hidden_size": 12,
+        "depth": 2,
+        "deepstack_visual_indexes": [0],
+    }
+    matmuls, attention = tool.vision_frame_work(dims, config, 64)  # 4x4 patches, 2x2 merged
+    block = [(16, 8, 24), (16, 8, 8), (16, 8, 32), (16, 32, 8)]
+    merger = [(4, 32, 32), (4, 32, 12)]
+    assert matmuls == [(16, 1536, 8), *block, *block, *merger, *merger]
+    assert attention == 2 * 2 * 2 * 16 * 16 * 8  # depth x (QK^T + PV) x 2 FLOPs x N^2 x hidden
+
+
+def test_bench_runtime_kernel_rates_run_on_tiny_shapes():
+    from types import SimpleNamespace
+
+    tool = _bench_runtime_tool()
+    dims = SimpleNamespace(num_heads=2, num_kv_heads=1, head_dim=8)
+    assert 0 < tool.int8_matmul_gflops(8, 16, 8, repeats=1) < 1e5
+    assert 0 < tool.gqa_gflops(dims, 5, 3, repeats=1) < 1e5

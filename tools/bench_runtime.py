@@ -10,7 +10,14 @@ off (and, with reuse on, each --decoder-chunks prefill chunk size). Every model 
 state but its frame memory, so its fill only pushes frames), then `--steps` timed steps.
 Reports per-stage p50 latency, steps/s, the ratio to the reference, tokens recomputed/reused,
 the decoder's achieved GFLOP/s against onnxruntime's fp32 MatMul rate measured here
-(1024x2048x2048), and the process's peak RSS. Ends with one JSON line on stdout.
+(1024x2048x2048), and the process's peak RSS.
+
+With int8 among the precisions it also reports a "bound": the int8 + reuse row's decoder at this
+machine's measured kernel rates (DynamicQuantizeMatMul at each projection's shape,
+GroupQueryAttention at the step's shape), counting only the weight MatMuls and the causal half
+of attention. Every simplification makes that floor lower, so the ratio to the reference it gives
+is the most this runtime's kernels could reach here (decoder_floor_ms). Ends with one JSON line on
+stdout.
 """
 
 from __future__ import annotations
@@ -73,6 +80,240 @@ def decoder_flops(dims, new_tokens: int, total_tokens: int, intermediate: int) -
     return (dims.num_layers - 1) * layer(new_tokens) + last
 
 
+def causal_attention_flops(dims, new_tokens: int, past_tokens: int) -> float:
+    """QK^T and PV FLOPs of one layer when each new query sees only the past and its causal prefix.
+
+    Query i (0-based) of the new tokens attends to past_tokens + i + 1 keys.
+    """
+    keys = new_tokens * past_tokens + new_tokens * (new_tokens + 1) / 2
+    return 2 * 2 * keys * dims.num_heads * dims.head_dim
+
+
+def projection_shapes(dims, intermediate: int) -> dict[str, tuple[int, int]]:
+    """(K, N) of each weight MatMul of one decoder layer: q, k, v, o, gate, up, down."""
+    h, q, kv = dims.hidden_size, dims.num_heads * dims.head_dim, dims.num_kv_heads * dims.head_dim
+    return {
+        "q": (h, q),
+        "k": (h, kv),
+        "v": (h, kv),
+        "o": (q, h),
+        "gate": (h, intermediate),
+        "up": (h, intermediate),
+        "down": (intermediate, h),
+    }
+
+
+def _session(graph, opsets: dict[str, int]):
+    import onnxruntime as ort
+    from onnx import helper
+
+    model = helper.make_model(
+        graph, opset_imports=[helper.make_opsetid(d, v) for d, v in opsets.items()]
+    )
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 2
+    return ort.InferenceSession(
+        model.SerializeToString(), options, providers=["CPUExecutionProvider"]
+    )
+
+
+def _median_s(sess, feeds: dict, repeats: int) -> float:
+    sess.run(None, feeds)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        sess.run(None, feeds)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def int8_matmul_gflops(m: int, k: int, n: int, repeats: int = 10) -> float:
+    """Rate of onnxruntime's DynamicQuantizeMatMul (the int8 bundles' kernel) on [m,k] @ [k,n]."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(0)
+    weights = [
+        numpy_helper.from_array(rng.integers(-63, 64, (k, n), dtype=np.int8), "w"),
+        numpy_helper.from_array(np.full(n, 0.01, dtype=np.float32), "scale"),
+    ]
+    graph = helper.make_graph(
+        [
+            helper.make_node(
+                "DynamicQuantizeMatMul", ["a", "w", "scale"], ["c"], domain="com.microsoft"
+            )
+        ],
+        "int8_matmul",
+        [helper.make_tensor_value_info("a", TensorProto.FLOAT, [m, k])],
+        [helper.make_tensor_value_info("c", TensorProto.FLOAT, None)],
+        weights,
+    )
+    sess = _session(graph, {"": 18, "com.microsoft": 1})
+    a = rng.standard_normal((m, k), dtype=np.float32)
+    return 2 * m * k * n / _median_s(sess, {"a": a}, repeats) / 1e9
+
+
+def gqa_gflops(dims, new_tokens: int, past_tokens: int, repeats: int = 5) -> float:
+    """Rate of onnxruntime's GroupQueryAttention at the step's shape, on full score rows.
+
+    The CPU kernel computes every query's row over all past + new keys and masks afterwards, so
+    the FLOPs counted are those of the full rows: the rate the kernel really achieves.
+    """
+    from onnx import TensorProto, helper
+
+    nh, kvh, hd = dims.num_heads, dims.num_kv_heads, dims.head_dim
+    f, i32 = TensorProto.FLOAT, TensorProto.INT32
+    graph = helper.make_graph(
+        [
+            helper.make_node(
+                "GroupQueryAttention",
+                ["q", "k", "v", "past_k", "past_v", "seqlens_k", "total"],
+                ["out", "present_k", "present_v"],
+                domain="com.microsoft",
+                num_heads=nh,
+                kv_num_heads=kvh,
+                scale=hd**-0.5,
+            )
+        ],
+        "gqa",
+        [
+            helper.make_tensor_value_info("q", f, [1, new_tokens, nh * hd]),
+            helper.make_tensor_value_info("k", f, [1, new_tokens, kvh * hd]),
+            helper.make_tensor_value_info("v", f, [1, new_tokens, kvh * hd]),
+            helper.make_tensor_value_info("past_k", f, [1, kvh, past_tokens, hd]),
+            helper.make_tensor_value_info("past_v", f, [1, kvh, past_tokens, hd]),
+            helper.make_tensor_value_info("seqlens_k", i32, [1]),
+            helper.make_tensor_value_info("total", i32, []),
+        ],
+        [helper.make_tensor_value_info(n, f, None) for n in ("out", "present_k", "present_v")],
+    )
+    sess = _session(graph, {"": 18, "com.microsoft": 1})
+    rng = np.random.default_rng(0)
+    total = past_tokens + new_tokens
+    feeds = {
+        "q": rng.standard_normal((1, new_tokens, nh * hd), dtype=np.float32),
+        "k": rng.standard_normal((1, new_tokens, kvh * hd), dtype=np.float32),
+        "v": rng.standard_normal((1, new_tokens, kvh * hd), dtype=np.float32),
+        "past_k": rng.standard_normal((1, kvh, past_tokens, hd), dtype=np.float32),
+        "past_v": rng.standard_normal((1, kvh, past_tokens, hd), dtype=np.float32),
+        "seqlens_k": np.array([total - 1], dtype=np.int32),
+        "total": np.array(total, dtype=np.int32),
+    }
+    full_rows = 2 * 2 * new_tokens * total * nh * hd
+    return full_rows / _median_s(sess, feeds, repeats) / 1e9
+
+
+def decoder_floor_ms(
+    dims,
+    intermediate: int,
+    new_tokens: int,
+    past_tokens: int,
+    matmul_gflops: dict,
+    attn_gflops: float,
+) -> float:
+    """Lower bound on one decoder call's time at the given kernel rates.
+
+    Optimistic on every count, so a ratio computed from it is an upper bound: only the weight
+    MatMuls (at `matmul_gflops[name]` each) and causal attention (the masked half skipped, at
+    `attn_gflops`) cost anything; norms, RoPE, DeepStack adds, activations and the head are free;
+    the last layer, like DecoderLayer.forward_last, pays K/V for every new token and nothing else.
+    """
+    shapes = projection_shapes(dims, intermediate)
+
+    def matmul_ms(names) -> float:
+        return sum(
+            2 * new_tokens * shapes[n][0] * shapes[n][1] / (matmul_gflops[n] * 1e9) * 1e3
+            for n in names
+        )
+
+    layer = (
+        matmul_ms(shapes)
+        + causal_attention_flops(dims, new_tokens, past_tokens) / (attn_gflops * 1e9) * 1e3
+    )
+    last = matmul_ms(("k", "v")) if dims.num_deepstack < dims.num_layers else layer
+    return (dims.num_layers - 1) * layer + last
+
+
+def vision_frame_work(dims, vision_config: dict, resolution: int) -> tuple[list, float]:
+    """One frame through the vision tower: its weight MatMuls as (M, K, N), and attention FLOPs.
+
+    Patch embedding, `depth` blocks (qkv, proj, fc1, fc2 and bidirectional attention over the
+    frame's patches), then the merger and one DeepStack merger per deepstack index (fc1, fc2 on
+    the 2x2-merged tokens), as export/modules.py builds them.
+    """
+    h, inter = vision_config["hidden_size"], vision_config["intermediate_size"]
+    out, depth = vision_config["out_hidden_size"], vision_config["depth"]
+    mergers = 1 + len(vision_config.get("deepstack_visual_indexes", []))
+    patches = (resolution // dims.patch_size) ** 2
+    merged, wide = patches // dims.merge_size**2, h * dims.merge_size**2
+    matmuls = [(patches, dims.patch_dim, h)]
+    matmuls += depth * [
+        (patches, h, 3 * h),
+        (patches, h, h),
+        (patches, h, inter),
+        (patches, inter, h),
+    ]
+    matmuls += mergers * [(merged, wide, wide), (merged, wide, out)]
+    return matmuls, depth * 2 * 2 * patches * patches * h
+
+
+def speed_bound(
+    dims,
+    intermediate: int,
+    vision_config: dict,
+    immediate_resolution: int,
+    reference_ms: float,
+    row: dict,
+    gemm_fp32_gflops: float,
+) -> dict:
+    """The best ratio to the reference that this machine's kernels allow for one measured row.
+
+    The floor of a step is the decoder's (decoder_floor_ms) plus the one piece of vision no reuse
+    can avoid: the new frame at the immediate resolution, its weight MatMuls at the int8 rate
+    measured at each of their shapes and its attention at the fp32 MatMul rate (the bundles'
+    vision attention is fp32 MatMul/Softmax, which cannot beat it). Frames that change tier,
+    preprocessing, the sequence assembly and every elementwise op count as free. Given twice:
+    with decoder attention at GroupQueryAttention's measured rate, and, for an attention kernel
+    this runtime does not have (flash-style, fp32), at the fp32 MatMul rate.
+    """
+    new, past = round(row["tokens_recomputed"]), round(row["tokens_reused"])
+    cache: dict[tuple[int, int, int], float] = {}
+
+    def rate(m: int, k: int, n: int) -> float:
+        if (m, k, n) not in cache:
+            cache[(m, k, n)] = int8_matmul_gflops(m, k, n)
+        return cache[(m, k, n)]
+
+    rates = {
+        name: rate(new, k, n) for name, (k, n) in projection_shapes(dims, intermediate).items()
+    }
+    attn = gqa_gflops(dims, new, past)
+    decoder = decoder_floor_ms(dims, intermediate, new, past, rates, attn)
+    decoder_at_gemm = decoder_floor_ms(
+        dims, intermediate, new, past, rates, max(attn, gemm_fp32_gflops)
+    )
+    matmuls, vision_attn = vision_frame_work(dims, vision_config, immediate_resolution)
+    vision = 1e3 * (
+        sum(2 * m * k * n / (rate(m, k, n) * 1e9) for m, k, n in matmuls)
+        + vision_attn / (gemm_fp32_gflops * 1e9)
+    )
+    measured = row["latency_ms_mean"]
+    return {
+        "new_tokens": new,
+        "past_tokens": past,
+        "int8_matmul_gflops": {f"{m}x{k}x{n}": r for (m, k, n), r in cache.items()},
+        "gqa_gflops_full_rows": attn,
+        "gemm_fp32_gflops": gemm_fp32_gflops,
+        "decoder_floor_ms": decoder,
+        "decoder_floor_ms_attention_at_fp32_gemm_rate": decoder_at_gemm,
+        "vision_floor_ms_new_frame": vision,
+        "decoder_measured_ms": measured["decoder"],
+        "non_decoder_measured_ms": measured["total"] - measured["decoder"],
+        "max_speedup": reference_ms / (decoder + vision),
+        "max_speedup_attention_at_fp32_gemm_rate": reference_ms / (decoder_at_gemm + vision),
+        "max_speedup_decoder_only": reference_ms / decoder,
+    }
+
+
 def frames(n: int, seed: int = 0) -> list[np.ndarray]:
     rng = np.random.default_rng(seed)
     base = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
@@ -96,6 +337,7 @@ def measure(policy, stream: list[np.ndarray], fill: int, fill_push_only: bool = 
     return {
         "steps_per_s": 1000.0 / total,
         "latency_ms_p50": {k: float(np.median(v)) for k, v in stages.items()},
+        "latency_ms_mean": {k: float(np.mean(v)) for k, v in stages.items()},
         "tokens_recomputed": float(np.mean([r.tokens_recomputed for r in rows])),
         "tokens_reused": float(np.mean([r.tokens_reused for r in rows])),
         "actions": [r.action_id for r in rows],
@@ -154,6 +396,8 @@ def main(argv: list[str] | None = None) -> int:
     ref = ReferencePolicy(ckpt, dtype="fp32", device="cpu")
     results["reference-fp32"] = measure(ref, stream, args.fill, fill_push_only=True)
     ref_intermediate = ref.ckpt.text_config["intermediate_size"]
+    ref_vision = ref.ckpt.vision_config
+    pyramid_resolutions = ref.pyramid.resolutions
     del ref
     gemm = gemm_gflops()
     variants = [(True, c) for c in chunks] + [(False, chunks[0])]
@@ -177,6 +421,7 @@ def main(argv: list[str] | None = None) -> int:
                 np.mean(np.array(res["actions"]) == np.array(results["reference-fp32"]["actions"]))
             )
             results[name] = res
+            dims = policy.dims
             del policy
     from memvln_edge.hostinfo import host_description
 
@@ -192,6 +437,31 @@ def main(argv: list[str] | None = None) -> int:
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "models": {},
     }
+    int8_reuse = "onnx-int8-reuse" + (f"-chunk{chunks[0]}" if chunks[0] else "")
+    if int8_reuse in results:
+        # What the no-reuse and fp32 rows cannot reach either: the int8 + reuse row at kernel rates.
+        summary["bound"] = {
+            "model": int8_reuse,
+            **speed_bound(
+                dims,
+                ref_intermediate,
+                ref_vision,
+                pyramid_resolutions[0],
+                results["reference-fp32"]["latency_ms_mean"]["total"],
+                results[int8_reuse],
+                gemm,
+            ),
+        }
+        b = summary["bound"]
+        print(
+            f"bound for {int8_reuse}: floor decoder {b['decoder_floor_ms']:.0f} ms (measured "
+            f"{b['decoder_measured_ms']:.0f}) + new frame {b['vision_floor_ms_new_frame']:.0f} ms "
+            f"(measured rest {b['non_decoder_measured_ms']:.0f}): at most "
+            f"x{b['max_speedup']:.2f}, x{b['max_speedup_attention_at_fp32_gemm_rate']:.2f} with "
+            f"attention at the fp32 MatMul rate, x{b['max_speedup_decoder_only']:.2f} with vision "
+            "free too",
+            file=sys.stderr,
+        )
     for name, res in results.items():
         res.pop("_rows")
         res["speedup_vs_reference"] = res["steps_per_s"] / ref_sps
