@@ -179,6 +179,42 @@ def test_int8_quantises_matmuls_with_sqnr_above_20db(exports):
     assert heads, "the action head should read an fp32 weight"
 
 
+def test_bench_runtime_counts_the_int8_bundles_weight_matmuls(exports, ckpt):
+    """tools/bench_runtime.py's speed bound counts the weight MatMuls an int8 export really has."""
+    import collections
+    import importlib.util
+    import json
+
+    import onnx
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "bench_runtime.py"
+    spec = importlib.util.spec_from_file_location("bench_runtime", path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    out = exports("int8")
+    manifest = B.load_manifest(out)
+    config = json.loads((ckpt / "config.json").read_text())
+
+    def weight_shapes(file):
+        model = onnx.load(file)
+        inits = {i.name: tuple(i.dims) for i in model.graph.initializer}
+        return collections.Counter(
+            inits[n.input[1]] for n in model.graph.node if n.op_type == "MatMulInteger"
+        )
+
+    d = manifest.dims
+    groups = tool.decoder_groups(d, config["text_config"]["intermediate_size"])
+    layer = collections.Counter((k, n) for k, ns in groups.values() for n in ns)
+    # Every layer has all seven weights (the last runs q/o/MLP for the last position only), and
+    # the action head runs for the last position: both are free in the floor.
+    expected = collections.Counter({shape: count * d.num_layers for shape, count in layer.items()})
+    expected[(d.hidden_size, len(manifest.action_token_ids))] += 1
+    assert weight_shapes(out / "decoder.onnx") == expected
+    vision = next(g for g in manifest.graphs.values() if g.kind == "vision")
+    matmuls, _ = tool.vision_frame_work(d, config["vision_config"], vision.resolution)
+    assert weight_shapes(out / vision.file) == collections.Counter((k, n) for _, k, n in matmuls)
+
+
 def test_static_int8_qdq_is_calibrated_symmetric_and_within_parity(ckpt, tmp_path, capsys):
     """--int8 --qdq: QuantizeLinear/DequantizeLinear around the weight MatMuls with int8 zero
     points of 0 (what TensorRT requires), no dynamic-quantisation ops (no CUDA kernels), the

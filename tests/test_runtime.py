@@ -460,13 +460,14 @@ def test_bench_runtime_speed_bound_arithmetic():
     )
     # Query i of 3 new tokens after 2 past ones sees 2 + i + 1 keys: 3 + 4 + 5 = 12 in all.
     assert tool.causal_attention_flops(dims, 3, 2) == 2 * 2 * 12 * 2 * 4
-    shapes = tool.projection_shapes(dims, 16)
-    assert shapes == {
-        "q": (8, 8), "k": (8, 4), "v": (8, 4), "o": (8, 8),
-        "gate": (8, 16), "up": (8, 16), "down": (16, 8),
-    }  # fmt: skip
-    rates = {name: 2.0 for name in shapes}  # GFLOP/s
-    rates["down"] = 4.0
+    groups = tool.decoder_groups(dims, 16)
+    assert groups == {
+        "qkv": (8, (8, 4, 4)),
+        "o": (8, (8,)),
+        "gate_up": (8, (16, 16)),
+        "down": (16, (8,)),
+    }
+    rates = {"qkv": 2.0, "o": 2.0, "gate_up": 2.0, "down": 4.0}  # GFLOP/s
     new, past = 3, 2
     weights_s = 2 * new * (64 + 32 + 32 + 64 + 128 + 128) / 1e9 / 2.0 + 2 * new * 128 / 1e9 / 4.0
     attn_s = tool.causal_attention_flops(dims, new, past) / 1e9 / 0.5
@@ -498,10 +499,76 @@ def test_bench_runtime_vision_frame_work_counts_the_tower():
     assert attention == 2 * 2 * 2 * 16 * 16 * 8  # depth x (QK^T + PV) x 2 FLOPs x N^2 x hidden
 
 
-def test_bench_runtime_kernel_rates_run_on_tiny_shapes():
+def test_bench_runtime_kernel_graphs_compute_what_they_time():
+    """The timed int8 group and GroupQueryAttention graphs give the products they stand for."""
+    from types import SimpleNamespace
+
+    import onnxruntime as ort
+    from onnx import helper, numpy_helper
+
+    tool = _bench_runtime_tool()
+    graph, inits = tool.int8_group_graph(6, 16, (8, 4))
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    sess = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    a = np.random.default_rng(3).standard_normal((6, 16), dtype=np.float32)
+    outs = sess.run(None, {"a": a})
+    arrays = {i.name: numpy_helper.to_array(i) for i in inits}
+    for i, out in enumerate(outs):
+        w = arrays[f"w{i}"].astype(np.float32) * arrays[f"w{i}_scale"]
+        want = a @ w
+        assert out.shape == want.shape
+        assert (
+            np.abs(out - want).max() < 0.02 * np.abs(want).max()
+        )  # activation quantised to 8 bits
+    dims = SimpleNamespace(num_heads=4, num_kv_heads=2, head_dim=8)
+    new, past = 5, 3
+    feeds = tool.gqa_feeds(dims, new, past)
+    model = helper.make_model(
+        tool.gqa_graph(dims, new, past),
+        opset_imports=[helper.make_opsetid("", 18), helper.make_opsetid("com.microsoft", 1)],
+    )
+    sess = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    got = sess.run(["out"], feeds)[0].reshape(new, 4, 8)
+    q = feeds["q"].reshape(new, 4, 8)
+    k = np.concatenate([feeds["past_k"][0], feeds["k"].reshape(new, 2, 8).transpose(1, 0, 2)], 1)
+    v = np.concatenate([feeds["past_v"][0], feeds["v"].reshape(new, 2, 8).transpose(1, 0, 2)], 1)
+    for h in range(4):
+        scores = q[:, h] @ k[h // 2].T / np.sqrt(8)
+        scores[np.arange(past + new)[None, :] > past + np.arange(new)[:, None]] = -np.inf
+        p = np.exp(scores - scores.max(1, keepdims=True))
+        want = (p / p.sum(1, keepdims=True)) @ v[h // 2]
+        assert np.abs(got[:, h] - want).max() < 1e-5
+
+
+def test_bench_runtime_speed_bound_averages_the_steps_floors():
     from types import SimpleNamespace
 
     tool = _bench_runtime_tool()
-    dims = SimpleNamespace(num_heads=2, num_kv_heads=1, head_dim=8)
-    assert 0 < tool.int8_matmul_gflops(8, 16, 8, repeats=1) < 1e5
-    assert 0 < tool.gqa_gflops(dims, 5, 3, repeats=1) < 1e5
+    dims = SimpleNamespace(
+        hidden_size=16, num_heads=2, num_kv_heads=1, head_dim=8, num_layers=2, num_deepstack=1,
+        patch_size=16, merge_size=2, patch_dim=1536,
+    )  # fmt: skip
+    vision = {
+        "hidden_size": 16, "intermediate_size": 32, "out_hidden_size": 16, "depth": 1,
+        "deepstack_visual_indexes": [],
+    }  # fmt: skip
+    rows = [
+        SimpleNamespace(
+            tokens_recomputed=n, tokens_reused=p, latency_ms={"decoder": 5.0, "total": 9.0}
+        )
+        for n, p in ((20, 4), (30, 2))
+    ]
+    b = tool.speed_bound(dims, 32, vision, 64, 100.0, rows, 50.0)
+    floors = [
+        tool.decoder_floor_ms(dims, 32, r.tokens_recomputed, r.tokens_reused,
+                              b["int8_group_gflops"], b["gqa_gflops_full_rows"])
+        for r in rows
+    ]  # fmt: skip
+    assert abs(b["decoder_floor_ms"] - np.mean(floors)) < 1e-9
+    assert b["new_tokens_mean"] == 25 and b["non_decoder_measured_ms"] == 4.0
+    assert b["vision_floor_ms_new_frame"] > 0
+    assert b["max_speedup"] == 100.0 / (b["decoder_floor_ms"] + b["vision_floor_ms_new_frame"])
+    assert b["max_speedup"] <= b["max_speedup_attention_at_fp32_gemm_rate"] or (
+        b["gqa_gflops_full_rows"] >= 50.0
+    )
+    assert b["max_speedup_decoder_only"] > b["max_speedup"]

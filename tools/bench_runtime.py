@@ -6,17 +6,20 @@
 On the "bench" checkpoint (29.5 M parameters, 4/8/32 frames at 512/256/128 = 2,048 visual
 tokens): exports one bundle per precision (cached in --work), then on the SAME frames measures
 the transformers reference (fp32, full recompute every step) and each bundle with reuse on and
-off (and, with reuse on, each --decoder-chunks prefill chunk size). Every model first sees `--fill` frames untimed so the pyramid is full (the reference has no
-state but its frame memory, so its fill only pushes frames), then `--steps` timed steps.
-Reports per-stage p50 latency, steps/s, the ratio to the reference, tokens recomputed/reused,
-the decoder's achieved GFLOP/s against onnxruntime's fp32 MatMul rate measured here
-(1024x2048x2048), and the process's peak RSS.
+off (and, with reuse on, each --decoder-chunks prefill chunk size). Every model first sees
+`--fill` frames untimed so the pyramid is full (the reference has no state but its frame memory,
+so its fill only pushes frames), then `--steps` timed steps. Reports per-stage p50 and mean
+latency, steps/s, the ratio to the reference, tokens recomputed/reused, the decoder's achieved
+GFLOP/s against onnxruntime's fp32 MatMul rate measured here (1024x2048x2048), and the process's
+peak RSS.
 
-With int8 among the precisions it also reports a "bound": the int8 + reuse row's decoder at this
-machine's measured kernel rates (DynamicQuantizeMatMul at each projection's shape,
-GroupQueryAttention at the step's shape), counting only the weight MatMuls and the causal half
-of attention. Every simplification makes that floor lower, so the ratio to the reference it gives
-is the most this runtime's kernels could reach here (decoder_floor_ms). Ends with one JSON line on
+With int8 among the precisions it also reports a "bound" for the int8 + reuse row (the first
+--decoder-chunks value): the least time its steps could take with this onnxruntime's kernels at
+the best rates measured here. It counts only the decoder's int8 weight MatMuls (timed as the
+bundle's DynamicQuantizeLinear + MatMulInteger groups), its causal attention with the masked half
+skipped (at GroupQueryAttention's full-row rate, or the fp32 MatMul rate), and the new frame
+through the vision tower; everything else is free (speed_bound). It is an estimate of the ceiling
+for these kernels on this machine, not a proof about other kernels. Ends with one JSON line on
 stdout.
 """
 
@@ -89,17 +92,18 @@ def causal_attention_flops(dims, new_tokens: int, past_tokens: int) -> float:
     return 2 * 2 * keys * dims.num_heads * dims.head_dim
 
 
-def projection_shapes(dims, intermediate: int) -> dict[str, tuple[int, int]]:
-    """(K, N) of each weight MatMul of one decoder layer: q, k, v, o, gate, up, down."""
+def decoder_groups(dims, intermediate: int) -> dict[str, tuple[int, tuple[int, ...]]]:
+    """One decoder layer's int8 weight MatMuls as (K, (N, ...)) groups that share a quantised input.
+
+    As quantize_dynamic writes them into the int8 bundles: q, k and v read one
+    DynamicQuantizeLinear of the normed hidden state, gate and up another, o and down one each.
+    """
     h, q, kv = dims.hidden_size, dims.num_heads * dims.head_dim, dims.num_kv_heads * dims.head_dim
     return {
-        "q": (h, q),
-        "k": (h, kv),
-        "v": (h, kv),
-        "o": (q, h),
-        "gate": (h, intermediate),
-        "up": (h, intermediate),
-        "down": (intermediate, h),
+        "qkv": (h, (q, kv, kv)),
+        "o": (q, (h,)),
+        "gate_up": (h, (intermediate, intermediate)),
+        "down": (intermediate, (h,)),
     }
 
 
@@ -110,59 +114,68 @@ def _session(graph, opsets: dict[str, int]):
     model = helper.make_model(
         graph, opset_imports=[helper.make_opsetid(d, v) for d, v in opsets.items()]
     )
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 2
-    return ort.InferenceSession(
-        model.SerializeToString(), options, providers=["CPUExecutionProvider"]
-    )
+    # Default threads (all cores), as OnnxPolicy's sessions and gemm_gflops use.
+    return ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
 
 
-def _median_s(sess, feeds: dict, repeats: int) -> float:
+def _best_s(sess, feeds: dict, repeats: int) -> float:
+    """Fastest of `repeats` runs after one warm-up: a floor wants the kernel's best rate."""
     sess.run(None, feeds)
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         sess.run(None, feeds)
         times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    return min(times)
 
 
-def int8_matmul_gflops(m: int, k: int, n: int, repeats: int = 10) -> float:
-    """Rate of onnxruntime's DynamicQuantizeMatMul (the int8 bundles' kernel) on [m,k] @ [k,n]."""
+def int8_group_graph(m: int, k: int, ns: tuple[int, ...], seed: int = 0):
+    """DynamicQuantizeLinear of an [m, k] input feeding one MatMulInteger per N (int8 weights,
+    per-column zero points and scales) + Cast + scale Mul: the int8 bundles' pattern, which
+    onnxruntime fuses to MatMulIntegerToFloat (DynamicQuantizeMatMul for a group of one)."""
     from onnx import TensorProto, helper, numpy_helper
 
-    rng = np.random.default_rng(0)
-    weights = [
-        numpy_helper.from_array(rng.integers(-63, 64, (k, n), dtype=np.int8), "w"),
-        numpy_helper.from_array(np.full(n, 0.01, dtype=np.float32), "scale"),
-    ]
+    rng = np.random.default_rng(seed)
+    nodes = [helper.make_node("DynamicQuantizeLinear", ["a"], ["aq", "a_scale", "a_zp"])]
+    inits, outputs = [], []
+    for i, n in enumerate(ns):
+        inits += [
+            numpy_helper.from_array(rng.integers(-63, 64, (k, n), dtype=np.int8), f"w{i}"),
+            numpy_helper.from_array(np.zeros(n, dtype=np.int8), f"w{i}_zp"),
+            numpy_helper.from_array(rng.uniform(0.005, 0.02, n).astype(np.float32), f"w{i}_scale"),
+        ]
+        nodes += [
+            helper.make_node("Mul", ["a_scale", f"w{i}_scale"], [f"s{i}"]),
+            helper.make_node("MatMulInteger", ["aq", f"w{i}", "a_zp", f"w{i}_zp"], [f"y{i}"]),
+            helper.make_node("Cast", [f"y{i}"], [f"f{i}"], to=TensorProto.FLOAT),
+            helper.make_node("Mul", [f"f{i}", f"s{i}"], [f"c{i}"]),
+        ]
+        outputs.append(helper.make_tensor_value_info(f"c{i}", TensorProto.FLOAT, None))
     graph = helper.make_graph(
-        [
-            helper.make_node(
-                "DynamicQuantizeMatMul", ["a", "w", "scale"], ["c"], domain="com.microsoft"
-            )
-        ],
-        "int8_matmul",
+        nodes,
+        "int8_group",
         [helper.make_tensor_value_info("a", TensorProto.FLOAT, [m, k])],
-        [helper.make_tensor_value_info("c", TensorProto.FLOAT, None)],
-        weights,
+        outputs,
+        inits,
     )
-    sess = _session(graph, {"": 18, "com.microsoft": 1})
-    a = rng.standard_normal((m, k), dtype=np.float32)
-    return 2 * m * k * n / _median_s(sess, {"a": a}, repeats) / 1e9
+    return graph, inits
 
 
-def gqa_gflops(dims, new_tokens: int, past_tokens: int, repeats: int = 5) -> float:
-    """Rate of onnxruntime's GroupQueryAttention at the step's shape, on full score rows.
+def int8_group_s(m: int, k: int, ns: tuple[int, ...], repeats: int = 10) -> float:
+    """Best time of one int8 group (int8_group_graph) on an [m, k] input, seconds."""
+    graph, _ = int8_group_graph(m, k, ns)
+    sess = _session(graph, {"": 18})
+    a = np.random.default_rng(1).standard_normal((m, k), dtype=np.float32)
+    return _best_s(sess, {"a": a}, repeats)
 
-    The CPU kernel computes every query's row over all past + new keys and masks afterwards, so
-    the FLOPs counted are those of the full rows: the rate the kernel really achieves.
-    """
+
+def gqa_graph(dims, new_tokens: int, past_tokens: int):
+    """One GroupQueryAttention node with the decoder's attributes and I/O layout."""
     from onnx import TensorProto, helper
 
     nh, kvh, hd = dims.num_heads, dims.num_kv_heads, dims.head_dim
     f, i32 = TensorProto.FLOAT, TensorProto.INT32
-    graph = helper.make_graph(
+    return helper.make_graph(
         [
             helper.make_node(
                 "GroupQueryAttention",
@@ -186,10 +199,13 @@ def gqa_gflops(dims, new_tokens: int, past_tokens: int, repeats: int = 5) -> flo
         ],
         [helper.make_tensor_value_info(n, f, None) for n in ("out", "present_k", "present_v")],
     )
-    sess = _session(graph, {"": 18, "com.microsoft": 1})
-    rng = np.random.default_rng(0)
+
+
+def gqa_feeds(dims, new_tokens: int, past_tokens: int, seed: int = 0) -> dict:
+    nh, kvh, hd = dims.num_heads, dims.num_kv_heads, dims.head_dim
+    rng = np.random.default_rng(seed)
     total = past_tokens + new_tokens
-    feeds = {
+    return {
         "q": rng.standard_normal((1, new_tokens, nh * hd), dtype=np.float32),
         "k": rng.standard_normal((1, new_tokens, kvh * hd), dtype=np.float32),
         "v": rng.standard_normal((1, new_tokens, kvh * hd), dtype=np.float32),
@@ -198,8 +214,18 @@ def gqa_gflops(dims, new_tokens: int, past_tokens: int, repeats: int = 5) -> flo
         "seqlens_k": np.array([total - 1], dtype=np.int32),
         "total": np.array(total, dtype=np.int32),
     }
-    full_rows = 2 * 2 * new_tokens * total * nh * hd
-    return full_rows / _median_s(sess, feeds, repeats) / 1e9
+
+
+def gqa_gflops(dims, new_tokens: int, past_tokens: int, repeats: int = 5) -> float:
+    """Best rate of onnxruntime's GroupQueryAttention at the step's shape, on full score rows.
+
+    The CPU kernel computes every query's row over all past + new keys and masks afterwards, so
+    the FLOPs counted are those of the full rows: the rate the kernel really achieves.
+    """
+    sess = _session(gqa_graph(dims, new_tokens, past_tokens), {"": 18, "com.microsoft": 1})
+    best = _best_s(sess, gqa_feeds(dims, new_tokens, past_tokens), repeats)
+    full_rows = 2 * 2 * new_tokens * (past_tokens + new_tokens) * dims.num_heads * dims.head_dim
+    return full_rows / best / 1e9
 
 
 def decoder_floor_ms(
@@ -207,51 +233,44 @@ def decoder_floor_ms(
     intermediate: int,
     new_tokens: int,
     past_tokens: int,
-    matmul_gflops: dict,
+    group_gflops: dict[str, float],
     attn_gflops: float,
 ) -> float:
     """Lower bound on one decoder call's time at the given kernel rates.
 
-    Optimistic on every count, so a ratio computed from it is an upper bound: only the weight
-    MatMuls (at `matmul_gflops[name]` each) and causal attention (the masked half skipped, at
-    `attn_gflops`) cost anything; norms, RoPE, DeepStack adds, activations and the head are free;
-    the last layer, like DecoderLayer.forward_last, pays K/V for every new token and nothing else.
+    Only the int8 weight MatMul groups (decoder_groups, each at `group_gflops[name]`) and causal
+    attention (the masked half skipped, at `attn_gflops`) cost anything; norms, RoPE, DeepStack
+    adds, activations and the head are free; the last layer, like DecoderLayer.forward_last,
+    pays K/V for every new token and nothing else (at the qkv group's rate).
     """
-    shapes = projection_shapes(dims, intermediate)
+    groups = decoder_groups(dims, intermediate)
 
-    def matmul_ms(names) -> float:
-        return sum(
-            2 * new_tokens * shapes[n][0] * shapes[n][1] / (matmul_gflops[n] * 1e9) * 1e3
-            for n in names
-        )
+    def ms(flops: float, gflops: float) -> float:
+        return flops / (gflops * 1e9) * 1e3
 
-    layer = (
-        matmul_ms(shapes)
-        + causal_attention_flops(dims, new_tokens, past_tokens) / (attn_gflops * 1e9) * 1e3
-    )
-    last = matmul_ms(("k", "v")) if dims.num_deepstack < dims.num_layers else layer
+    layer = sum(ms(2 * new_tokens * k * sum(ns), group_gflops[g]) for g, (k, ns) in groups.items())
+    layer += ms(causal_attention_flops(dims, new_tokens, past_tokens), attn_gflops)
+    kv = 2 * dims.num_kv_heads * dims.head_dim
+    last = ms(2 * new_tokens * dims.hidden_size * kv, group_gflops["qkv"])
+    if dims.num_deepstack >= dims.num_layers:
+        last = layer
     return (dims.num_layers - 1) * layer + last
 
 
 def vision_frame_work(dims, vision_config: dict, resolution: int) -> tuple[list, float]:
-    """One frame through the vision tower: its weight MatMuls as (M, K, N), and attention FLOPs.
+    """One frame through the vision tower: its int8 weight MatMuls as (M, K, N), and attention FLOPs.
 
     Patch embedding, `depth` blocks (qkv, proj, fc1, fc2 and bidirectional attention over the
     frame's patches), then the merger and one DeepStack merger per deepstack index (fc1, fc2 on
-    the 2x2-merged tokens), as export/modules.py builds them.
+    the 2x2-merged tokens), as export/modules.py builds them. Each MatMul has its own input.
     """
     h, inter = vision_config["hidden_size"], vision_config["intermediate_size"]
     out, depth = vision_config["out_hidden_size"], vision_config["depth"]
     mergers = 1 + len(vision_config.get("deepstack_visual_indexes", []))
     patches = (resolution // dims.patch_size) ** 2
     merged, wide = patches // dims.merge_size**2, h * dims.merge_size**2
-    matmuls = [(patches, dims.patch_dim, h)]
-    matmuls += depth * [
-        (patches, h, 3 * h),
-        (patches, h, h),
-        (patches, h, inter),
-        (patches, inter, h),
-    ]
+    block = [(patches, h, 3 * h), (patches, h, h), (patches, h, inter), (patches, inter, h)]
+    matmuls = [(patches, dims.patch_dim, h), *depth * block]
     matmuls += mergers * [(merged, wide, wide), (merged, wide, out)]
     return matmuls, depth * 2 * 2 * patches * patches * h
 
@@ -262,55 +281,69 @@ def speed_bound(
     vision_config: dict,
     immediate_resolution: int,
     reference_ms: float,
-    row: dict,
+    rows: list,
     gemm_fp32_gflops: float,
 ) -> dict:
-    """The best ratio to the reference that this machine's kernels allow for one measured row.
+    """An estimate of the most this runtime's kernels allow here, for one measured model's steps.
 
-    The floor of a step is the decoder's (decoder_floor_ms) plus the one piece of vision no reuse
-    can avoid: the new frame at the immediate resolution, its weight MatMuls at the int8 rate
-    measured at each of their shapes and its attention at the fp32 MatMul rate (the bundles'
-    vision attention is fp32 MatMul/Softmax, which cannot beat it). Frames that change tier,
-    preprocessing, the sequence assembly and every elementwise op count as free. Given twice:
-    with decoder attention at GroupQueryAttention's measured rate, and, for an attention kernel
-    this runtime does not have (flash-style, fp32), at the fp32 MatMul rate.
+    The floor of a step is the decoder's (decoder_floor_ms, with that step's own recomputed and
+    reused tokens) plus the one piece of vision no reuse can avoid: the new frame at the
+    immediate resolution, its int8 MatMuls at their measured times and its attention at the
+    fp32 MatMul rate (the bundles' vision attention is fp32 MatMul/Softmax; assumed no faster
+    than the large fp32 GEMM). Frames that change tier, preprocessing, the sequence assembly and
+    every elementwise op count as free. Each int8 group's rate is the best of one call's mean
+    token count and 512- and 256-row chunks. Given twice: with decoder attention at
+    GroupQueryAttention's measured rate, and, for an attention kernel this runtime does not have
+    (flash-style, fp32), at the fp32 MatMul rate.
     """
-    new, past = round(row["tokens_recomputed"]), round(row["tokens_reused"])
-    cache: dict[tuple[int, int, int], float] = {}
-
-    def rate(m: int, k: int, n: int) -> float:
-        if (m, k, n) not in cache:
-            cache[(m, k, n)] = int8_matmul_gflops(m, k, n)
-        return cache[(m, k, n)]
-
-    rates = {
-        name: rate(new, k, n) for name, (k, n) in projection_shapes(dims, intermediate).items()
-    }
+    news = [r.tokens_recomputed for r in rows]
+    pasts = [r.tokens_reused for r in rows]
+    new, past = round(float(np.mean(news))), round(float(np.mean(pasts)))
+    group_rates: dict[str, float] = {}
+    for name, (k, ns) in decoder_groups(dims, intermediate).items():
+        group_rates[name] = max(
+            2 * m * k * sum(ns) / int8_group_s(m, k, ns) / 1e9
+            for m in sorted({new, min(new, 512), min(new, 256)})
+        )
     attn = gqa_gflops(dims, new, past)
-    decoder = decoder_floor_ms(dims, intermediate, new, past, rates, attn)
-    decoder_at_gemm = decoder_floor_ms(
-        dims, intermediate, new, past, rates, max(attn, gemm_fp32_gflops)
-    )
+    faster_attn = max(attn, gemm_fp32_gflops)
+
+    def decoder(attn_rate: float) -> float:
+        return float(
+            np.mean(
+                [
+                    decoder_floor_ms(dims, intermediate, n, p, group_rates, attn_rate)
+                    for n, p in zip(news, pasts, strict=True)
+                ]
+            )
+        )
+
     matmuls, vision_attn = vision_frame_work(dims, vision_config, immediate_resolution)
-    vision = 1e3 * (
-        sum(2 * m * k * n / (rate(m, k, n) * 1e9) for m, k, n in matmuls)
-        + vision_attn / (gemm_fp32_gflops * 1e9)
-    )
-    measured = row["latency_ms_mean"]
+    times: dict[tuple[int, int, int], float] = {}
+    for m, k, n in matmuls:
+        if (m, k, n) not in times:
+            times[(m, k, n)] = int8_group_s(m, k, (n,))
+    vision = 1e3 * (sum(times[s] for s in matmuls) + vision_attn / (gemm_fp32_gflops * 1e9))
+    floor, floor_fast = decoder(attn), decoder(faster_attn)
+    decoder_ms = float(np.mean([r.latency_ms["decoder"] for r in rows]))
+    total_ms = float(np.mean([r.latency_ms["total"] for r in rows]))
     return {
-        "new_tokens": new,
-        "past_tokens": past,
-        "int8_matmul_gflops": {f"{m}x{k}x{n}": r for (m, k, n), r in cache.items()},
+        "new_tokens_mean": float(np.mean(news)),
+        "past_tokens_mean": float(np.mean(pasts)),
+        "int8_group_gflops": group_rates,
+        "int8_vision_gflops": {
+            f"{m}x{k}x{n}": 2 * m * k * n / t / 1e9 for (m, k, n), t in times.items()
+        },
         "gqa_gflops_full_rows": attn,
         "gemm_fp32_gflops": gemm_fp32_gflops,
-        "decoder_floor_ms": decoder,
-        "decoder_floor_ms_attention_at_fp32_gemm_rate": decoder_at_gemm,
+        "decoder_floor_ms": floor,
+        "decoder_floor_ms_attention_at_fp32_gemm_rate": floor_fast,
         "vision_floor_ms_new_frame": vision,
-        "decoder_measured_ms": measured["decoder"],
-        "non_decoder_measured_ms": measured["total"] - measured["decoder"],
-        "max_speedup": reference_ms / (decoder + vision),
-        "max_speedup_attention_at_fp32_gemm_rate": reference_ms / (decoder_at_gemm + vision),
-        "max_speedup_decoder_only": reference_ms / decoder,
+        "decoder_measured_ms": decoder_ms,
+        "non_decoder_measured_ms": total_ms - decoder_ms,
+        "max_speedup": reference_ms / (floor + vision),
+        "max_speedup_attention_at_fp32_gemm_rate": reference_ms / (floor_fast + vision),
+        "max_speedup_decoder_only": reference_ms / floor,
     }
 
 
@@ -336,8 +369,10 @@ def measure(policy, stream: list[np.ndarray], fill: int, fill_push_only: bool = 
     total = float(np.mean(stages["total"]))
     return {
         "steps_per_s": 1000.0 / total,
+        # p50 over the steps that ran the stage (a tier's vision does not run every step); the
+        # mean over all steps, a step without the stage counting 0 ms, so the means add up.
         "latency_ms_p50": {k: float(np.median(v)) for k, v in stages.items()},
-        "latency_ms_mean": {k: float(np.mean(v)) for k, v in stages.items()},
+        "latency_ms_mean": {k: float(np.sum(v)) / len(rows) for k, v in stages.items()},
         "tokens_recomputed": float(np.mean([r.tokens_recomputed for r in rows])),
         "tokens_reused": float(np.mean([r.tokens_reused for r in rows])),
         "actions": [r.action_id for r in rows],
@@ -448,7 +483,7 @@ def main(argv: list[str] | None = None) -> int:
                 ref_vision,
                 pyramid_resolutions[0],
                 results["reference-fp32"]["latency_ms_mean"]["total"],
-                results[int8_reuse],
+                results[int8_reuse]["_rows"],
                 gemm,
             ),
         }
