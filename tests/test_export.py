@@ -210,6 +210,18 @@ def test_bench_runtime_counts_the_int8_bundles_weight_matmuls(exports, ckpt):
     expected = collections.Counter({shape: count * d.num_layers for shape, count in layer.items()})
     expected[(d.hidden_size, len(manifest.action_token_ids))] += 1
     assert weight_shapes(out / "decoder.onnx") == expected
+    # The groups share one quantised input each, as decoder_groups says (every layer but the
+    # last, whose q/o/MLP read the last position only).
+    model = onnx.load(out / "decoder.onnx")
+    inits = {i.name: tuple(i.dims) for i in model.graph.initializer}
+    want = sorted((k, tuple(sorted(ns))) for k, ns in groups.values())
+    for layer_index in range(d.num_layers - 1):
+        shared: dict[str, list[tuple[int, int]]] = collections.defaultdict(list)
+        for n in model.graph.node:
+            if n.op_type == "MatMulInteger" and n.name.startswith(f"/layers.{layer_index}/"):
+                shared[n.input[0]].append(inits[n.input[1]])
+        got = sorted((ws[0][0], tuple(sorted(w[1] for w in ws))) for ws in shared.values())
+        assert got == want, (layer_index, got)
     vision = next(g for g in manifest.graphs.values() if g.kind == "vision")
     matmuls, _ = tool.vision_frame_work(d, config["vision_config"], vision.resolution)
     assert weight_shapes(out / vision.file) == collections.Counter((k, n) for _, k, n in matmuls)

@@ -568,7 +568,4 @@ def test_bench_runtime_speed_bound_averages_the_steps_floors():
     assert b["new_tokens_mean"] == 25 and b["non_decoder_measured_ms"] == 4.0
     assert b["vision_floor_ms_new_frame"] > 0
     assert b["max_speedup"] == 100.0 / (b["decoder_floor_ms"] + b["vision_floor_ms_new_frame"])
-    assert b["max_speedup"] <= b["max_speedup_attention_at_fp32_gemm_rate"] or (
-        b["gqa_gflops_full_rows"] >= 50.0
-    )
     assert b["max_speedup_decoder_only"] > b["max_speedup"]

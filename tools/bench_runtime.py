@@ -36,8 +36,9 @@ from pathlib import Path
 import numpy as np
 
 
-def gemm_gflops(repeats: int = 10) -> float:
-    """onnxruntime CPU fp32 MatMul rate on a 1024x2048 @ 2048x2048 product."""
+def gemm_gflops(repeats: int = 10, best: bool = False) -> float:
+    """onnxruntime CPU fp32 MatMul rate on a 1024x2048 @ 2048x2048 product: the median run's,
+    or with `best` the fastest run's (for speed_bound, which wants the kernel's best rate)."""
     import onnx
     import onnxruntime as ort
     from onnx import TensorProto, helper
@@ -63,7 +64,7 @@ def gemm_gflops(repeats: int = 10) -> float:
         sess.run(None, {"a": a, "b": b})
         times.append(time.perf_counter() - t0)
     del onnx
-    return 2 * m * k * n / float(np.median(times)) / 1e9
+    return 2 * m * k * n / float(np.min(times) if best else np.median(times)) / 1e9
 
 
 def decoder_flops(dims, new_tokens: int, total_tokens: int, intermediate: int) -> float:
@@ -484,7 +485,7 @@ def main(argv: list[str] | None = None) -> int:
                 pyramid_resolutions[0],
                 results["reference-fp32"]["latency_ms_mean"]["total"],
                 results[int8_reuse]["_rows"],
-                gemm,
+                gemm_gflops(best=True),
             ),
         }
         b = summary["bound"]
