@@ -507,12 +507,12 @@ def test_bench_runtime_kernel_graphs_compute_what_they_time():
     from onnx import helper, numpy_helper
 
     tool = _bench_runtime_tool()
-    graph, inits = tool.int8_group_graph(6, 16, (8, 4))
+    graph = tool.int8_group_graph(6, 16, (8, 4))
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
     sess = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
     a = np.random.default_rng(3).standard_normal((6, 16), dtype=np.float32)
     outs = sess.run(None, {"a": a})
-    arrays = {i.name: numpy_helper.to_array(i) for i in inits}
+    arrays = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
     for i, out in enumerate(outs):
         w = arrays[f"w{i}"].astype(np.float32) * arrays[f"w{i}_scale"]
         want = a @ w
@@ -569,3 +569,22 @@ def test_bench_runtime_speed_bound_averages_the_steps_floors():
     assert b["vision_floor_ms_new_frame"] > 0
     assert b["max_speedup"] == 100.0 / (b["decoder_floor_ms"] + b["vision_floor_ms_new_frame"])
     assert b["max_speedup_decoder_only"] > b["max_speedup"]
+
+
+def test_bench_attention_tool_checks_each_kernel_against_numpy():
+    from pathlib import Path
+
+    tool = Path(__file__).resolve().parents[1] / "tools" / "bench_attention.py"
+    cmd = [sys.executable, str(tool), "--new", "12", "--past", "5", "--repeats", "1"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert len(report["kernels"]) == 3
+    for name, kernel in report["kernels"].items():
+        assert kernel["max_abs_error"] < 1e-5, name  # each computes the function it is labelled
+        assert kernel["ms"] > 0
+    bad = subprocess.run(
+        [*cmd[:2], "--heads", "6", "--kv-heads", "4"], capture_output=True, text=True, timeout=60
+    )
+    assert bad.returncode == 2 and bad.stdout == ""
+    assert bad.stderr.strip().count("\n") == 0 and "--kv-heads" in bad.stderr

@@ -36,11 +36,36 @@ from pathlib import Path
 import numpy as np
 
 
+def _session(graph, opsets: dict[str, int]):
+    import onnxruntime as ort
+    from onnx import helper
+
+    model = helper.make_model(
+        graph, opset_imports=[helper.make_opsetid(d, v) for d, v in opsets.items()]
+    )
+    # Default threads (all cores), as OnnxPolicy's sessions and gemm_gflops use.
+    return ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+
+
+def _run_times(sess, feeds: dict, repeats: int) -> list[float]:
+    """Seconds of each of `repeats` runs after one warm-up."""
+    sess.run(None, feeds)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        sess.run(None, feeds)
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def _best_s(sess, feeds: dict, repeats: int) -> float:
+    """Fastest of `repeats` runs: a floor wants the kernel's best rate."""
+    return min(_run_times(sess, feeds, repeats))
+
+
 def gemm_gflops(repeats: int = 10, best: bool = False) -> float:
     """onnxruntime CPU fp32 MatMul rate on a 1024x2048 @ 2048x2048 product: the median run's,
     or with `best` the fastest run's (for speed_bound, which wants the kernel's best rate)."""
-    import onnx
-    import onnxruntime as ort
     from onnx import TensorProto, helper
 
     m, k, n = 1024, 2048, 2048
@@ -53,17 +78,10 @@ def gemm_gflops(repeats: int = 10, best: bool = False) -> float:
         ],
         [helper.make_tensor_value_info("c", TensorProto.FLOAT, [m, n])],
     )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    sess = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    sess = _session(graph, {"": 17})
     a = np.random.default_rng(0).standard_normal((m, k), dtype=np.float32)
     b = np.random.default_rng(1).standard_normal((k, n), dtype=np.float32)
-    sess.run(None, {"a": a, "b": b})
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        sess.run(None, {"a": a, "b": b})
-        times.append(time.perf_counter() - t0)
-    del onnx
+    times = _run_times(sess, {"a": a, "b": b}, repeats)
     return 2 * m * k * n / float(np.min(times) if best else np.median(times)) / 1e9
 
 
@@ -73,9 +91,9 @@ def decoder_flops(dims, new_tokens: int, total_tokens: int, intermediate: int) -
     The last layer (export/modules.py, DecoderLayer.forward_last) computes K/V for every new
     token but its q/o projections, attention and MLP for the last position only.
     """
-    h, nh, kvh, hd = dims.hidden_size, dims.num_heads, dims.num_kv_heads, dims.head_dim
-    kv = 2 * (2 * h * kvh * hd)
-    rest = 2 * (h * nh * hd + nh * hd * h + 3 * h * intermediate)
+    kv = 2 * dims.hidden_size * 2 * dims.num_kv_heads * dims.head_dim
+    rest = sum(2 * k * sum(ns) for k, ns in decoder_groups(dims, intermediate).values()) - kv
+    nh, hd = dims.num_heads, dims.head_dim
 
     def layer(queries: int) -> float:
         return new_tokens * kv + queries * rest + 2 * 2 * queries * total_tokens * nh * hd
@@ -108,28 +126,6 @@ def decoder_groups(dims, intermediate: int) -> dict[str, tuple[int, tuple[int, .
     }
 
 
-def _session(graph, opsets: dict[str, int]):
-    import onnxruntime as ort
-    from onnx import helper
-
-    model = helper.make_model(
-        graph, opset_imports=[helper.make_opsetid(d, v) for d, v in opsets.items()]
-    )
-    # Default threads (all cores), as OnnxPolicy's sessions and gemm_gflops use.
-    return ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
-
-
-def _best_s(sess, feeds: dict, repeats: int) -> float:
-    """Fastest of `repeats` runs after one warm-up: a floor wants the kernel's best rate."""
-    sess.run(None, feeds)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        sess.run(None, feeds)
-        times.append(time.perf_counter() - t0)
-    return min(times)
-
-
 def int8_group_graph(m: int, k: int, ns: tuple[int, ...], seed: int = 0):
     """DynamicQuantizeLinear of an [m, k] input feeding one MatMulInteger per N (int8 weights,
     per-column zero points and scales) + Cast + scale Mul: the int8 bundles' pattern, which
@@ -159,12 +155,12 @@ def int8_group_graph(m: int, k: int, ns: tuple[int, ...], seed: int = 0):
         outputs,
         inits,
     )
-    return graph, inits
+    return graph
 
 
 def int8_group_s(m: int, k: int, ns: tuple[int, ...], repeats: int = 10) -> float:
     """Best time of one int8 group (int8_group_graph) on an [m, k] input, seconds."""
-    graph, _ = int8_group_graph(m, k, ns)
+    graph = int8_group_graph(m, k, ns)
     sess = _session(graph, {"": 18})
     a = np.random.default_rng(1).standard_normal((m, k), dtype=np.float32)
     return _best_s(sess, {"a": a}, repeats)
@@ -475,7 +471,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     int8_reuse = "onnx-int8-reuse" + (f"-chunk{chunks[0]}" if chunks[0] else "")
     if int8_reuse in results:
-        # What the no-reuse and fp32 rows cannot reach either: the int8 + reuse row at kernel rates.
+        # The ceiling for the fastest format on a CPU: the int8 + reuse row at kernel rates.
         summary["bound"] = {
             "model": int8_reuse,
             **speed_bound(
