@@ -747,3 +747,22 @@ def test_the_check_sees_onnxruntime_telemetry_when_it_is_on(traced_runs):
     assert "ORT_DISABLE_TELEMETRY=1" in done.stderr  # make_session says it is on, once
     assert done.stderr.count("telemetry is on") == 1
     assert network_calls(trace, allowed={sink}), "the control made no lookup in 13 s"
+
+
+def test_forks_share_sessions_and_keep_their_own_episodes(fp32_bundle, frames):
+    """Two forks interleaved step by step act exactly as each does alone (a server's sessions)."""
+    base = OnnxPolicy(fp32_bundle)
+    solo = {}
+    for instr in ("walk to the red chair.", "turn left at the door."):
+        p = base.fork()
+        p.reset(instr)
+        solo[instr] = [p.step(f).logits for f in frames[:6]]
+    a, b = base.fork(), base.fork()
+    assert a.decoder is base.decoder and a.vision is base.vision  # loaded once
+    a.reset("walk to the red chair.")
+    b.reset("turn left at the door.")
+    for i, f in enumerate(frames[:6]):
+        np.testing.assert_array_equal(a.step(f).logits, solo["walk to the red chair."][i])
+        np.testing.assert_array_equal(b.step(f).logits, solo["turn left at the door."][i])
+    assert a.counters.decoder_calls == b.counters.decoder_calls == 6
+    assert base.counters.decoder_calls == 0 and base._kv is None

@@ -128,6 +128,22 @@ class OnnxPolicy:
         self._kv: list[Any] | None = None  # present KV of the previous step, per layer (key, value)
         self._last_hidden: np.ndarray | None = None
 
+    def fork(self) -> OnnxPolicy:
+        """A policy with its own episode state (memory, vision cache, KV, counters) over the same
+        loaded bundle and onnxruntime sessions: one per robot in a server, no second load.
+        onnxruntime allows concurrent Run calls on one session; each fork is still driven by one
+        thread at a time."""
+        other = object.__new__(OnnxPolicy)
+        other.__dict__.update(self.__dict__)
+        other.memory = EpisodicMemory(self.pyramid)
+        other.counters = Counters()
+        other._prompt = None
+        other._text_embeds = {}
+        other._prev = None
+        other._kv = None
+        other._last_hidden = None
+        return other
+
     # -- episode -----------------------------------------------------------------------------
     def reset(self, instruction: str) -> None:
         self.memory.reset()
