@@ -93,6 +93,7 @@ def _add_run(sub: Any) -> None:
         help="--video: replay at the file's frame rate, like a camera (and with its deadline)",
     )
     p.add_argument("--seed", type=int, default=0, help="--sim: episode seed")
+    _add_serve_client(p)
     p.set_defaults(func=cmd_run)
 
 
@@ -110,7 +111,19 @@ def _add_evaluation(sub: Any) -> None:
     add_profile(sub)
 
 
-COMMANDS: list[Callable[[Any], None]] = [_add_run, _add_info, _add_evaluation]
+def _add_serve_client(p: Any) -> None:
+    from memvln_edge.serve.cli import add_run_options  # run --server (no grpc import here)
+
+    add_run_options(p)
+
+
+def _add_serve(sub: Any) -> None:
+    from memvln_edge.serve.cli import add_serve
+
+    add_serve(sub)
+
+
+COMMANDS: list[Callable[[Any], None]] = [_add_run, _add_info, _add_evaluation, _add_serve]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -259,7 +272,12 @@ def cmd_run(args: Any) -> int:
     )
     profile = load_profile(args.profile)
     instruction = args.instruction
-    policy = make_policy(args, profile)
+    if args.server is not None:  # the policy runs on a memvln-edge serve
+        from memvln_edge.serve.client import remote_policy
+
+        policy = remote_policy(args, profile)
+    else:
+        policy = make_policy(args, profile)
     source = make_source(args, profile, resolution=max(policy.pyramid.resolutions))
     if instruction is None:
         instruction = getattr(source, "instruction", None) if no_source or args.sim else None
@@ -279,7 +297,8 @@ def cmd_run(args: Any) -> int:
     )
     try:
         with source:
-            summary = ControlLoop(policy, source, sink, config).run()
+            loop = getattr(policy, "control_loop", ControlLoop)  # RemoteLoop for --server
+            summary = loop(policy, source, sink, config).run()
     finally:
         close_error = _close(sink)
     if close_error is not None and summary.exit_code == 0:

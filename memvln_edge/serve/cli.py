@@ -1,0 +1,202 @@
+"""The `serve` subcommand and the `run --server` options (hooked into memvln_edge.cli).
+
+    memvln-edge serve --bundle B [--profile P] [--host 127.0.0.1] [--port 50051]
+                      [--token-file F] [--tls-cert C --tls-key K] [--max-sessions N]
+                      [--max-concurrent N] [--session-ttl S] [--max-pixels N] [--metrics-port P]
+
+Argument parsing imports nothing heavy; grpc is imported when a command runs.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+import signal
+import stat
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+from memvln_edge.errors import MemVLNError
+
+
+def add_serve(sub: Any) -> None:
+    p = sub.add_parser(
+        "serve", help="a gRPC policy server: one loaded bundle, one session per robot"
+    )
+    p.add_argument("--bundle", required=True, help="exported bundle directory")
+    p.add_argument("--profile", default="cpu", help="device profile name or .toml path")
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to bind (default loopback; any other needs --token-file)",
+    )
+    p.add_argument("--port", type=int, default=50051, help="0 picks a free port (printed)")
+    p.add_argument("--token-file", help="file holding the bearer token every call must carry")
+    p.add_argument("--tls-cert", help="PEM certificate chain (with --tls-key)")
+    p.add_argument("--tls-key", help="PEM private key (with --tls-cert)")
+    p.add_argument("--max-sessions", type=int, default=16)
+    p.add_argument(
+        "--max-concurrent", type=int, default=2, help="steps of different sessions at once"
+    )
+    p.add_argument(
+        "--session-ttl", type=float, default=300.0, help="seconds idle before a session expires"
+    )
+    p.add_argument(
+        "--max-pixels", type=int, default=2048 * 2048, help="largest frame (width x height)"
+    )
+    p.add_argument(
+        "--max-message-bytes",
+        type=int,
+        default=16 * 1024 * 1024,
+        help="largest gRPC message (default 16 MiB)",
+    )
+    p.add_argument("--metrics-port", type=int, default=None, help="Prometheus /metrics port")
+    p.add_argument("--strict-provider", action="store_true", help="refuse to fall back to CPU")
+    p.set_defaults(func=cmd_serve)
+
+
+def add_run_options(p: Any) -> None:
+    """`run --server HOST:PORT`: the policy runs on a `memvln-edge serve`."""
+    p.add_argument(
+        "--server",
+        metavar="HOST:PORT",
+        help="run the policy on a memvln-edge serve (instead of --bundle/--reference)",
+    )
+    p.add_argument("--token-file", help="--server: file holding the server's bearer token")
+    p.add_argument("--server-ca", help="--server: PEM CA certificate to talk TLS to the server")
+    p.add_argument(
+        "--frame-format",
+        default="raw",
+        choices=("raw", "png", "jpeg"),
+        help="--server: how frames travel (raw and png are exact; jpeg is lossy)",
+    )
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def read_token(path: str, flag: str = "--token-file") -> str:
+    """The token in ``path`` (surrounding whitespace removed). Raises MemVLNError (one line)."""
+    try:
+        text = Path(path).read_text(encoding="utf-8").strip()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MemVLNError(f"{flag} {path}: cannot be read ({exc.__class__.__name__})") from None
+    if not text or any(c.isspace() for c in text) or not text.isprintable():
+        raise MemVLNError(
+            f"{flag} {path}: holds no usable token; expected one line of printable, "
+            "non-space characters"
+        )
+    try:
+        mode = os.stat(path).st_mode
+        if mode & (stat.S_IRWXG | stat.S_IRWXO):
+            print(
+                f"memvln-edge: warning: {flag} {path} is readable by other users (chmod 600 it)",
+                file=sys.stderr,
+            )
+    except OSError:
+        pass
+    return text
+
+
+def _read_pem(path: str, flag: str) -> bytes:
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise MemVLNError(f"{flag} {path}: cannot be read ({exc.__class__.__name__})") from None
+    if b"-----BEGIN" not in data:
+        raise MemVLNError(f"{flag} {path}: is not PEM; expected a -----BEGIN ...----- block")
+    return data
+
+
+def serve_config(args: Any) -> Any:
+    """A ServeConfig from the command line. Raises MemVLNError for bad or unsafe options."""
+    from memvln_edge.serve.server import ServeConfig
+
+    if not is_loopback(args.host) and args.token_file is None:
+        raise MemVLNError(
+            f"--host {args.host} listens beyond this machine; expected --token-file F as well "
+            "(every call must then carry its bearer token), or the default --host 127.0.0.1"
+        )
+    if (args.tls_cert is None) != (args.tls_key is None):
+        raise MemVLNError("--tls-cert and --tls-key go together; expected both or neither")
+    if args.metrics_port is not None and not (0 <= args.metrics_port <= 65535):
+        raise MemVLNError(f"--metrics-port {args.metrics_port} is not valid; expected 0..65535")
+    token = read_token(args.token_file) if args.token_file else None
+    tls = None
+    if args.tls_cert:
+        tls = (_read_pem(args.tls_cert, "--tls-cert"), _read_pem(args.tls_key, "--tls-key"))
+    return ServeConfig(
+        host=args.host,
+        port=args.port,
+        max_sessions=args.max_sessions,
+        max_concurrent=args.max_concurrent,
+        session_ttl_s=args.session_ttl,
+        max_pixels=args.max_pixels,
+        max_message_bytes=args.max_message_bytes,
+        token=token,
+        tls=tls,
+    )
+
+
+def load_base_policy(bundle: str, profile: Any, strict_provider: bool = False) -> Any:
+    """The policy `memvln-edge run --bundle B --profile P` would build (memory check
+    included), so a session over the server acts exactly like a local run."""
+    from memvln_edge import cli
+
+    # run's own parser, so every option of run keeps its default here.
+    args = cli.build_parser().parse_args(["run", "--bundle", str(bundle)])
+    args.strict_provider = strict_provider
+    return cli.make_policy(args, profile)
+
+
+def cmd_serve(args: Any) -> int:
+    from memvln_edge.profiles import load_profile
+    from memvln_edge.serve.server import PolicyServer
+
+    config = serve_config(args)  # options first: nothing loads for a bad one
+    profile = load_profile(args.profile)
+    policy = load_base_policy(args.bundle, profile, args.strict_provider)
+    server = PolicyServer(policy, config, profile.executor, bundle_name=str(args.bundle))
+    metrics = ""
+    if args.metrics_port is not None:
+        try:
+            http, _ = server.metrics.serve_http(args.metrics_port, config.host)
+        except OSError as exc:
+            raise MemVLNError(
+                f"--metrics-port {args.metrics_port}: cannot bind ({exc.strerror}); "
+                "expected a free port"
+            ) from None
+        metrics = f", metrics on http://{config.host}:{http.server_port}/metrics"
+    server.start()
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    auth = "token" if config.token else "no token"
+    tls = "TLS" if config.tls else "plaintext"
+    print(
+        f"memvln-edge serve: listening on {config.host}:{server.port} ({policy.name}, "
+        f"{args.bundle}; {tls}, {auth}; max {config.max_sessions} sessions, "
+        f"{config.max_concurrent} concurrent, ttl {config.session_ttl_s:g} s{metrics})",
+        file=sys.stderr,
+        flush=True,
+    )
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        server.stop(grace=2.0)
+        print("memvln-edge serve: stopped", file=sys.stderr, flush=True)
+    return 0
