@@ -5,10 +5,12 @@ The streamed export has two phases that never overlap:
     trace + precision pass   one part at a time (a decoder layer, a vision block, the text head):
                              its float32 weights in the module, in the traced program, and in the
                              quantiser's working copies  ->  PART_COPIES x the largest part
-    validation               transformers in float32 with every decoder layer streamed
+    validation               first transformers in float32 with every decoder layer streamed
                              (memvln_export.streamref): the resident tensors (vision tower,
-                             embeddings, norm, an untied head) plus one layer, and the bundle's
-                             graphs in onnxruntime sessions, plus the episode's activations
+                             embeddings, norm, an untied head) plus one layer and the episode's
+                             activations; released, then each vision graph in its own
+                             onnxruntime session; then the decoder session with the mapped
+                             embedding table. The peak is the largest of these, not their sum.
 
 Both add the interpreter and libraries (BASE_BYTES). The constants were fitted to measured peaks
 (docs/export.md, "Memory plan"); the estimate is conservative, not exact.
@@ -113,9 +115,25 @@ def estimate(
         export = max(export, BASE_BYTES + reference)
     validate_bytes = 0
     if validate:
-        params = sum(_numel(i.shape) for n, i in ckpt.tensors.items() if n != "lm_head.weight")
-        bundle = _PER_BYTE[precision] * params
-        validate_bytes = int(BASE_BYTES + reference + SESSION_FACTOR * bundle)
+        # memvln_export.validate runs in phases that never overlap: the reference (above), then
+        # each vision graph in its own session, then the decoder (+ lm_head) with the mapped
+        # embedding table. The largest phase is the peak.
+        per = _PER_BYTE[precision]
+        vision = sum(
+            _numel(i.shape) for n, i in ckpt.tensors.items() if n.startswith("model.visual.")
+        )
+        vocab = tc["vocab_size"] * tc["hidden_size"]
+        text = (
+            sum(
+                _numel(i.shape)
+                for n, i in ckpt.tensors.items()
+                if not n.startswith("model.visual.") and n != "lm_head.weight"
+            )
+            - vocab
+        )  # the embedding table is mapped, not a session weight
+        decoder = SESSION_FACTOR * per * (text + (vocab if text_head else 0)) + per * vocab
+        onnx_phase = max(SESSION_FACTOR * per * vision, decoder) + activations
+        validate_bytes = int(BASE_BYTES + max(reference, onnx_phase))
     return ExportBudget(largest, export, validate_bytes, available)
 
 

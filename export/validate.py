@@ -399,29 +399,117 @@ class _Episode:
         return feeds
 
 
-def _check_every_vision_graph(ep: _Episode, graphs: list[TracedGraph], stat) -> None:
-    """Two more frames through every vision graph, so a tier the short episode never reached
-    (e.g. long-term frames after 12 steps) is still compared with the reference."""
+@dataclass
+class _RefStep:
+    """One step of the episode on the reference side, kept for the onnxruntime phase."""
+
+    seq: Any
+    pixel_values: np.ndarray  # the step's patches, all frames (sequence order)
+    vision: dict[int, tuple[np.ndarray, np.ndarray]]  # res -> reference (embeds, deepstack)
+    last: np.ndarray  # final-norm hidden of the last position
+    actions: np.ndarray  # the ten action logits
+    token: int  # the reference's action token, appended for the one-token case
+    one_last: np.ndarray
+    one_logits: np.ndarray  # full vocabulary, after that token
+
+
+def _tier_index(seq) -> dict[int, list[int]]:
+    """{resolution: indexes of that tier's frames in sequence order}."""
+    tiers: dict[int, list[int]] = {}
+    for i, s in enumerate(seq.frames):
+        tiers.setdefault(s.resolution, []).append(i)
+    return dict(sorted(tiers.items()))
+
+
+def _reference_phase(ep: _Episode, steps: int, graphs: list[TracedGraph], instruction: str):
+    """The whole episode through transformers, before any onnxruntime session exists: the
+    validation peak is the larger of the two phases, not their sum (memvln_export.budget)."""
     from memvln_edge.preprocess import preprocess_frame
 
-    torch = ep.torch
+    torch, model = ep.torch, ep.model
+    ep.policy.reset(instruction)
+    out: list[_RefStep] = []
+    for _ in range(steps):
+        inputs, seq = ep.policy.build_inputs(ep.frame())
+        with torch.inference_mode():
+            vision = model.model.get_image_features(
+                inputs["pixel_values"], inputs["image_grid_thw"], return_dict=True
+            )
+        per_tier = {}
+        for res, idx in _tier_index(seq).items():
+            ref_emb = np.stack([vision.pooler_output[i].numpy() for i in idx])
+            ref_ds = np.stack(
+                [np.stack([f[i].numpy() for f in vision.deepstack_features], 0) for i in idx]
+            )
+            per_tier[res] = (ref_emb, ref_ds)
+        ids = inputs["input_ids"]
+        ref_last, ref_logits = ep.reference(inputs, vision, ids, inputs["position_ids"])
+        actions = ref_logits[ep.action_ids]
+        tok = ep.action_ids[int(np.argmax(actions))]
+        pos = np.full((3, 1), seq.next_position, np.int64)
+        ids1 = torch.cat([ids, torch.tensor([[tok]])], dim=1)
+        pos1 = torch.cat([inputs["position_ids"], torch.from_numpy(pos)[:, None]], dim=2)
+        one_last, one_logits = ep.reference(inputs, vision, ids1, pos1)
+        out.append(
+            _RefStep(
+                seq,
+                inputs["pixel_values"].numpy().copy(),
+                per_tier,
+                ref_last.copy(),
+                actions.copy(),
+                tok,
+                one_last.copy(),
+                one_logits.copy(),
+            )
+        )
+    # Two more frames through every vision graph, so a tier the short episode never reached
+    # (e.g. long-term frames after 12 steps) is still compared with the reference.
+    extra: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     for g in graphs:
         if g.kind != "vision":
             continue
         pairs = [preprocess_frame(ep.frame(), g.resolution, ep.ckpt.vision) for _ in range(2)]
-        batch = np.stack([p for p, _ in pairs])
         with torch.inference_mode():
-            ref = ep.model.model.get_image_features(
+            ref = model.model.get_image_features(
                 torch.from_numpy(np.concatenate([p for p, _ in pairs])),
                 torch.tensor([grid for _, grid in pairs]),
                 return_dict=True,
             )
-        emb, ds = ep.sessions[g.name].run(None, {"pixel_values": batch})
-        stat(f"{g.name}.image_embeds").add(np.stack([t.numpy() for t in ref.pooler_output]), emb)
         ref_ds = np.stack(
             [np.stack([f[i].numpy() for f in ref.deepstack_features]) for i in range(2)]
         )
-        stat(f"{g.name}.deepstack_embeds").add(ref_ds, ds)
+        extra[g.name] = (
+            np.stack([p for p, _ in pairs]),
+            np.stack([t.numpy() for t in ref.pooler_output]),
+            ref_ds,
+        )
+    return out, extra
+
+
+def _slices(seq) -> list[tuple[int, int]]:
+    """(offset, patches) of each frame inside the step's pixel_values, sequence order."""
+    spans, off = [], 0
+    for slot in seq.frames:
+        n = slot.grid_thw[1] * slot.grid_thw[2]
+        spans.append((off, n))
+        off += n
+    return spans
+
+
+def _structure_check(report: ParityReport, session, g: TracedGraph) -> bool:
+    problem = check_structure(session, g)
+    report.checks.append(
+        {
+            "name": f"io.{g.name}",
+            "metric": "contract",
+            "op": "==",
+            "threshold": "names+axes",
+            "value": problem or "ok",
+            "passed": problem is None,
+            "why": "I/O names and dynamic axes of the graph contract",
+        }
+    )
+    return problem is None
 
 
 def validate_bundle(
@@ -440,8 +528,14 @@ def validate_bundle(
     """Run every check; never raises for a failed check (the report says which failed).
     `frames`: the episode's frames (cycled) instead of smooth random scenes. `counts`: frames per
     tier for the episode (default the checkpoint's pyramid; a shorter sequence bounds the time of
-    a real-size validation; every vision graph is still checked at its own resolution)."""
+    a real-size validation; every vision graph is still checked at its own resolution).
+
+    Three phases, so that at most one large thing is resident at a time: the episode through
+    transformers (decoder layers streamed), which is then released; each vision graph in its own
+    onnxruntime session, opened, run on its tier's frames and closed; the decoder (and the
+    optional lm_head)."""
     import dataclasses
+    import gc
 
     from memvln_export.streamref import streamed_hf_model
 
@@ -452,63 +546,68 @@ def validate_bundle(
     report = ParityReport(precision, steps, seed, " ".join(words) + ".", frames_label)
     report.pyramid = {"counts": list(pyramid.counts), "resolutions": list(pyramid.resolutions)}
     limits = THRESHOLDS[precision]
-    sessions = {}
-    for g in graphs:
-        sessions[g.name] = open_session(bundle_dir / g.file, threads)
-        problem = check_structure(sessions[g.name], g)
-        report.checks.append(
-            {
-                "name": f"io.{g.name}",
-                "metric": "contract",
-                "op": "==",
-                "threshold": "names+axes",
-                "value": problem or "ok",
-                "passed": problem is None,
-                "why": "I/O names and dynamic axes of the graph contract",
-            }
-        )
-    if not report.passed:
-        return report
-    # transformers itself, its decoder layers streamed from disk: any size fits (streamref.py)
-    model = model if model is not None else streamed_hf_model(ckpt)
     embed = B.export_embeddings(bundle_dir)
-    ep = _Episode(ckpt, model, sessions, embed, seed, frames, pyramid)
     stats: dict[str, ErrorStat] = {}
 
     def stat(name: str) -> ErrorStat:
         return stats.setdefault(name, ErrorStat())
 
-    ep.policy.reset(report.instruction)
+    # 1. transformers itself, its decoder layers streamed from disk: any size fits (streamref.py)
+    own_model = model is None
+    model = model if model is not None else streamed_hf_model(ckpt)
+    ep = _Episode(ckpt, model, {}, embed, seed, frames, pyramid)
+    ref_steps, extra = _reference_phase(ep, steps, graphs, report.instruction)
+    ep.model = ep.policy = model = None  # type: ignore[assignment]
+    if own_model:
+        gc.collect()
+
+    # 2. each vision graph alone: the ONNX image/deepstack embeddings of every frame of its tier
+    image: list[list[np.ndarray | None]] = [[None] * len(r.seq.frames) for r in ref_steps]
+    deep: list[list[np.ndarray | None]] = [[None] * len(r.seq.frames) for r in ref_steps]
+    for g in graphs:
+        if g.kind != "vision":
+            continue
+        session = open_session(bundle_dir / g.file, threads)
+        if not _structure_check(report, session, g):
+            return report
+        for k, r in enumerate(ref_steps):
+            idx = _tier_index(r.seq).get(g.resolution)
+            if not idx:
+                continue
+            spans = _slices(r.seq)
+            batch = np.stack([r.pixel_values[spans[i][0] : spans[i][0] + spans[i][1]] for i in idx])
+            emb, ds = session.run(None, {"pixel_values": batch})
+            for j, i in enumerate(idx):
+                image[k][i], deep[k][i] = emb[j], ds[j]
+            stat(f"vision_{g.resolution}.image_embeds").add(r.vision[g.resolution][0], emb)
+            stat(f"vision_{g.resolution}.deepstack_embeds").add(r.vision[g.resolution][1], ds)
+        batch, ref_emb, ref_ds = extra[g.name]
+        emb, ds = session.run(None, {"pixel_values": batch})
+        stat(f"{g.name}.image_embeds").add(ref_emb, emb)
+        stat(f"{g.name}.deepstack_embeds").add(ref_ds, ds)
+        del session
+        gc.collect()
+
+    # 3. the decoder (and the optional text head) on the ONNX vision outputs
+    for g in graphs:
+        if g.kind == "vision":
+            continue
+        ep.sessions[g.name] = open_session(bundle_dir / g.file, threads)
+        if not _structure_check(report, ep.sessions[g.name], g):
+            return report
     prev_seq, prev_present = None, None
     agree = []
-    for _ in range(steps):
-        inputs, seq = ep.policy.build_inputs(ep.frame())
-        torch = ep.torch
-        with torch.inference_mode():
-            vision = model.model.get_image_features(
-                inputs["pixel_values"], inputs["image_grid_thw"], return_dict=True
-            )
-        image, deep, batches = ep.vision(seq, inputs)
-        for res, (idx, emb, ds) in batches.items():
-            ref_emb = np.stack([vision.pooler_output[i].numpy() for i in idx])
-            ref_ds = np.stack(
-                [np.stack([f[i].numpy() for f in vision.deepstack_features], 0) for i in idx]
-            )
-            stat(f"vision_{res}.image_embeds").add(ref_emb, emb)
-            stat(f"vision_{res}.deepstack_embeds").add(ref_ds, ds)
-        ids = inputs["input_ids"]
-        ref_last, ref_logits = ep.reference(inputs, vision, ids, inputs["position_ids"])
-        ref_actions = ref_logits[ep.action_ids]
-
+    for k, r in enumerate(ref_steps):
+        seq = r.seq
         embeds = embed[seq.input_ids].astype(np.float32)
-        embeds[seq.visual_mask] = np.concatenate(image)
-        deepstack = np.concatenate(deep, axis=1)  # [n_ds, V, H], frames in sequence order
+        embeds[seq.visual_mask] = np.concatenate(image[k])
+        deepstack = np.concatenate(deep[k], axis=1)  # [n_ds, V, H], frames in sequence order
         logits, last, present = ep.decoder(
             embeds, seq.position_ids, seq.visual_mask, deepstack, None
         )
-        stat("prefill.action_logits").add(ref_actions, logits)
-        stat("prefill.last_hidden_state").add(ref_last, last)
-        agree.append(int(np.argmax(logits)) == int(np.argmax(ref_actions)))
+        stat("prefill.action_logits").add(r.actions, logits)
+        stat("prefill.last_hidden_state").add(r.last, last)
+        agree.append(int(np.argmax(logits)) == int(np.argmax(r.actions)))
         report.cases["prefill"] = report.cases.get("prefill", 0) + 1
 
         cp = seq.common_prefix(prev_seq)
@@ -518,30 +617,25 @@ def validate_bundle(
             s_logits, s_last, _ = ep.decoder(
                 embeds[cp:], seq.position_ids[:, cp:], seq.visual_mask[cp:], deepstack[:, v0:], past
             )
-            stat("suffix.action_logits").add(ref_actions, s_logits)
-            stat("suffix.last_hidden_state").add(ref_last, s_last)
+            stat("suffix.action_logits").add(r.actions, s_logits)
+            stat("suffix.last_hidden_state").add(r.last, s_last)
             report.cases["suffix"] = report.cases.get("suffix", 0) + 1
             report.cases["suffix_tokens_reused"] = report.cases.get("suffix_tokens_reused", 0) + cp
 
-        tok = ep.action_ids[int(np.argmax(ref_actions))]
         pos = np.full((3, 1), seq.next_position, np.int64)
-        ids1 = torch.cat([ids, torch.tensor([[tok]])], dim=1)
-        pos1 = torch.cat([inputs["position_ids"], torch.from_numpy(pos)[:, None]], dim=2)
-        ref1_last, ref1_logits = ep.reference(inputs, vision, ids1, pos1)
         o_logits, o_last, _ = ep.decoder(
-            embed[[tok]].astype(np.float32), pos, np.zeros(1, bool), deepstack[:, :0], present
+            embed[[r.token]].astype(np.float32), pos, np.zeros(1, bool), deepstack[:, :0], present
         )
-        stat("one_token.action_logits").add(ref1_logits[ep.action_ids], o_logits)
-        stat("one_token.last_hidden_state").add(ref1_last, o_last)
-        if "lm_head" in sessions:  # the optional text-action head (--text-head)
-            head = sessions["lm_head"].run(
+        stat("one_token.action_logits").add(r.one_logits[ep.action_ids], o_logits)
+        stat("one_token.last_hidden_state").add(r.one_last, o_last)
+        if "lm_head" in ep.sessions:  # the optional text-action head (--text-head)
+            head = ep.sessions["lm_head"].run(
                 None, {"last_hidden_state": o_last[None].astype(np.float32)}
             )[0][0]
-            stat("lm_head.logits").add(ref1_logits, head)
+            stat("lm_head.logits").add(r.one_logits, head)
         report.cases["one_token"] = report.cases.get("one_token", 0) + 1
         prev_seq, prev_present = seq, present
 
-    _check_every_vision_graph(ep, graphs, stat)
     if frames:
         report.frames = f"{frames_label}; {ep.frames_drawn} frames drawn"
     report.metrics = {k: s.as_dict() for k, s in sorted(stats.items())}
