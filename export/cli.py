@@ -42,7 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
     for name in ("fp32", "fp16", "int8", "int4"):
         prec.add_argument(f"--{name}", dest="precision", action="store_const", const=name)
     p.add_argument(
-        "--block-size", type=int, default=32, help=f"int4 block size: one of {BLOCK_SIZES}"
+        "--block-size",
+        type=int,
+        default=32,
+        help=f"int4 (and int8 blockwise) block size: one of {BLOCK_SIZES}",
     )
     p.add_argument(
         "--qdq",
@@ -97,7 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="dynamic --int8: 'smooth' (default: SmoothQuant scales from a calibration pass of "
         "transformers folded into the norms and weights, exact in floating point, same graph) "
-        "or 'dynamic' (plain per-tensor dynamic activations)",
+        "or 'dynamic' (plain per-tensor dynamic activations) or 'blockwise' (8-bit MatMulNBits "
+        "blocks of --block-size with per-block int8 activations, after the SmoothQuant scales: "
+        "for checkpoints with activation outliers; slower than dynamic int8 on CPUs)",
     )
     p.add_argument(
         "--smooth-alpha", type=float, default=None, help="SmoothQuant migration strength (0.5)"
@@ -134,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-INT8_RECIPES = ("smooth", "dynamic")
+INT8_RECIPES = ("smooth", "dynamic", "blockwise")
 
 
 def _options(args: argparse.Namespace):
@@ -163,6 +168,7 @@ def _options(args: argparse.Namespace):
         keep,
         static=qdq,
         smooth_alpha=_smooth_alpha(args, qdq),
+        blockwise=args.int8_recipe == "blockwise" and args.int8_recipe_given,
     ).validate()
     if not qdq and args.calibration_steps is not None:
         raise MemVLNError("--calibration-steps applies to --int8 --qdq only")
@@ -172,9 +178,10 @@ def _options(args: argparse.Namespace):
             f"--calibration-steps {calibration_steps}; expected at least 2 (the suffix "
             "case needs a previous step)"
         )
-    if args.block_size != 32 and args.precision != "int4":
+    if args.block_size != 32 and args.precision != "int4" and not quant.blockwise:
         raise MemVLNError(
-            f"--block-size {args.block_size} applies to --int4 only; got --{args.precision}"
+            f"--block-size {args.block_size} applies to --int4 and --int8 --int8-recipe "
+            f"blockwise only; got --{args.precision}"
         )
     if args.steps < 2:
         raise MemVLNError(
@@ -246,7 +253,14 @@ def _smooth_alpha(args: argparse.Namespace, qdq: bool) -> float | None:
         if args.int8_recipe_given:
             raise MemVLNError("--int8-recipe/--smooth-alpha apply to dynamic --int8 only")
         return None
-    return args.smooth_alpha if recipe == "smooth" else None
+    return args.smooth_alpha if recipe in ("smooth", "blockwise") else None
+
+
+def precision_args(token: str) -> list[str]:
+    """memvln-export flags for a benchmark's precision token: "int8" -> ["--int8"],
+    "int8:blockwise" -> ["--int8", "--int8-recipe", "blockwise"] (PRECISION[:INT8_RECIPE])."""
+    precision, _, recipe = token.partition(":")
+    return [f"--{precision}"] + (["--int8-recipe", recipe] if recipe else [])
 
 
 def default_qdq(precision: str, profile) -> bool:

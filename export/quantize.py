@@ -11,6 +11,12 @@
           overflow. Measured on the shipped policy on a CPU without VNNI: prefill action logits
           28.0 dB with 8-bit weights (the one-token check failed its 20 dB gate), 41.5 dB with
           7-bit ones (docs/export.md). A bundle is exported once and runs on any CPU.
+    int8 --int8-recipe blockwise  onnxruntime's MatMulNBitsQuantizer with 8 bits: symmetric
+          int8 weights in blocks of --block-size (32) along K, and accuracy_level 4, so the kernel
+          quantises the activations per row and per block too (one scale per 32 values, not per
+          tensor: an outlier channel costs only its own block), after the SmoothQuant scales.
+          The robust recipe for checkpoints with activation outliers; slower than dynamic int8
+          on CPUs (docs/export.md), so not the default
     int8 --qdq (static) onnxruntime.quantization.quantize_static, QDQ format: per-channel
           symmetric QInt8 weights and per-tensor symmetric QInt8 activation scales fixed from a
           calibration episode (memvln_export.calibrate, MinMax), QuantizeLinear/DequantizeLinear
@@ -80,6 +86,9 @@ class QuantConfig:
     static: bool = False  # int8 only: static QDQ from a calibration episode
     # int8 only: SmoothQuant migration strength (memvln_export.smooth); None = plain dynamic int8
     smooth_alpha: float | None = None
+    # int8 only: 8-bit block-wise MatMulNBits with per-block int8 activations instead of
+    # per-tensor dynamic activations (the "blockwise" recipe)
+    blockwise: bool = False
 
     def validate(self) -> QuantConfig:
         if self.precision not in QUANTISERS:
@@ -97,6 +106,11 @@ class QuantConfig:
                 raise MemVLNError(
                     f"--smooth-alpha {self.smooth_alpha}; expected a number in (0, 1)"
                 )
+        if self.blockwise and (self.precision != "int8" or self.static):
+            raise MemVLNError(
+                f"--int8-recipe blockwise applies to dynamic --int8 only; got --{self.precision}"
+                + (" --qdq" if self.static else "")
+            )
         if self.block_size not in BLOCK_SIZES:
             raise MemVLNError(
                 f"--block-size {self.block_size}; expected a power of two 16..256 ({', '.join(map(str, BLOCK_SIZES))})"
@@ -239,6 +253,8 @@ def _int8(
 ) -> Quantisation:
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
+    if config.blockwise:
+        return _nbits(src, dst, graph, config, prefixes, bits=8, accuracy_level=4)
     model = onnx.load(str(src), load_external_data=False)
     quantised, kept = split_nodes(model, prefixes)
     del model
@@ -342,11 +358,26 @@ def _int8_static(
 def _int4(
     src: Path, dst: Path, graph: TracedGraph, config: QuantConfig, prefixes: tuple[str, ...]
 ) -> Quantisation:
+    return _nbits(src, dst, graph, config, prefixes, bits=4, accuracy_level=0)
+
+
+def _nbits(
+    src: Path,
+    dst: Path,
+    graph: TracedGraph,
+    config: QuantConfig,
+    prefixes: tuple[str, ...],
+    bits: int,
+    accuracy_level: int,
+) -> Quantisation:
+    """MatMulNBits: `bits`-bit symmetric block-wise weights. accuracy_level 0 computes in
+    float32 from the dequantised blocks; 4 quantises the activations to int8 per block."""
     from onnxruntime.quantization import matmul_nbits_quantizer as nbits
 
     model = onnx.load(str(src))
     quantised, kept = split_nodes(model, prefixes)
-    if config.algorithm == "hqq":
+    level = accuracy_level or None  # 0 is the op's default: not written
+    if config.algorithm == "hqq" and bits == 4:
         algo = nbits.HQQWeightOnlyQuantConfig(
             block_size=config.block_size, bits=4, op_types_to_quantize=("MatMul",)
         )
@@ -354,7 +385,8 @@ def _int4(
         algo = nbits.DefaultWeightOnlyQuantConfig(
             block_size=config.block_size,
             is_symmetric=True,
-            bits=4,
+            bits=bits,
+            accuracy_level=level,
             op_types_to_quantize=("MatMul",),
         )
     quantizer = nbits.MatMulNBitsQuantizer(model, nodes_to_exclude=kept, algo_config=algo)
@@ -362,12 +394,15 @@ def _int4(
     _save(quantizer.model.model, dst, graph.external_data)
     return Quantisation(
         method="matmul_nbits",
-        weight_type="int4",
+        weight_type=f"int{bits}",
         block_size=config.block_size,
-        algorithm=config.algorithm,
+        algorithm=config.algorithm if bits == 4 else "rtn",
         quantised_nodes=tuple(quantised),
         kept_fp=tuple(kept),
-        options={"symmetric": config.algorithm == "rtn", "accuracy_level": 0},
+        options={
+            "symmetric": config.algorithm == "rtn" or bits != 4,
+            "accuracy_level": accuracy_level,
+        },
     )
 
 

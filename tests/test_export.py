@@ -619,7 +619,15 @@ def test_cli_rejects_bad_input_with_one_line(ckpt, tmp_path, capsys):
     assert "not allowed with" in _bad([*base, "--int8", "--int4"], capsys)
     assert "required" in _bad(base, capsys)
     assert "--keep-fp" in _bad([*base, "--int8", "--keep-fp", "first,middle"], capsys)
-    assert "applies to --int4 only" in _bad([*base, "--int8", "--block-size", "64"], capsys)
+    assert "applies to --int4 and --int8 --int8-recipe blockwise only" in _bad(
+        [*base, "--int8", "--block-size", "64"], capsys
+    )
+    assert "apply to dynamic --int8 only" in _bad(
+        [*base, "--int4", "--int8-recipe", "blockwise"], capsys
+    )
+    assert "expected one of smooth, dynamic, blockwise" in _bad(
+        [*base, "--int8", "--int8-recipe", "perchannel"], capsys
+    )
     assert "multiples of 32" in _bad([*base, "--int8", "--resolutions", "96,100"], capsys)
     assert "sets no pyramid resolutions" in _bad([*base, "--int8", "--profile", "cpu"], capsys)
     assert "nope" in _bad([*base, "--int8", "--profile", "nope"], capsys)
@@ -809,21 +817,27 @@ def test_smoothing_is_exact_in_floating_point(ckpt):
     assert not torch.allclose(sb[2], sa[2])  # V is scaled per channel
 
 
-def test_smoothquant_recovers_int8_on_activation_outliers(tmp_path):
-    """On a checkpoint whose RMSNorm weights carry outlier channels (20-100x), the default int8
-    recipe (SmoothQuant) beats plain dynamic int8 by a wide margin with the same graph ops."""
+def test_int8_recipes_on_activation_outliers(tmp_path):
+    """On a checkpoint whose RMSNorm weights carry outlier channels (20-100x): the default int8
+    recipe (SmoothQuant) beats plain dynamic int8 by a wide margin with the same graph ops, and
+    the blockwise recipe (8-bit MatMulNBits, per-block activations) holds issue 14's stress bar:
+    25 dB or more on every decoder case and every action equal to transformers'."""
     from memvln_export.geometries import add_outliers
     from memvln_export.tiny import make_checkpoint
 
     ck = make_checkpoint(tmp_path / "out", "tiny", seed=0)
     assert add_outliers(ck, seed=0) == 2 * 3
     bundles = {}
-    for recipe in ("smooth", "dynamic"):
+    for recipe in ("smooth", "dynamic", "blockwise"):
         out = bundles[recipe] = tmp_path / recipe
+        # the stress bar is judged on the default 6-step validation; the comparison needs 3
+        steps = [] if recipe == "blockwise" else ["--steps", "3"]
         argv = ["--ckpt", str(ck), "--out", str(out), "--int8", "--int8-recipe", recipe,
-                "--quiet", "--force", "--steps", "3"]  # fmt: skip
+                "--quiet", "--force", *steps]  # fmt: skip
         assert cli.main(argv) == 0
-    smooth, dynamic = (B.load_manifest(bundles[r]) for r in ("smooth", "dynamic"))
+    smooth, dynamic, blockwise = (
+        B.load_manifest(bundles[r]) for r in ("smooth", "dynamic", "blockwise")
+    )
     assert smooth.graphs["decoder"].quantisation.options["smoothquant"]["alpha"] == 0.5
     assert "smoothquant" not in dynamic.graphs["decoder"].quantisation.options
     for case in ("prefill", "suffix"):
@@ -833,9 +847,21 @@ def test_smoothquant_recovers_int8_on_activation_outliers(tmp_path):
         )
     ops = [
         sorted(n.op_type for n in onnx.load(str(bundles[r] / B.DECODER_FILE)).graph.node)
-        for r in bundles
+        for r in ("smooth", "dynamic")
     ]
     assert ops[0] == ops[1]  # the same kernels: no speed cost
+
+    q = blockwise.graphs["decoder"].quantisation
+    assert (q.method, q.weight_type, q.block_size) == ("matmul_nbits", "int8", 32)
+    assert q.options["accuracy_level"] == 4 and q.options["smoothquant"]["alpha"] == 0.5
+    nodes = [n for n in onnx.load(str(bundles["blockwise"] / B.DECODER_FILE)).graph.node]
+    nbits = [n for n in nodes if n.op_type == "MatMulNBits"]
+    assert nbits and not [n for n in nodes if n.op_type == "MatMulInteger"]
+    attrs = {a.name: a.i for a in nbits[0].attribute}
+    assert attrs["bits"] == 8 and attrs["accuracy_level"] == 4 and attrs["block_size"] == 32
+    for case in ("prefill", "suffix", "one_token"):
+        assert _metric(blockwise, f"{case}.action_logits", "sqnr_db") >= 25.0, case
+    assert blockwise.parity["agreement"]["rate"] == 1.0
 
 
 def test_an_export_that_cannot_fit_is_refused_before_any_work(ckpt, tmp_path, monkeypatch, capsys):

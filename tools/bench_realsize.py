@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from memvln_export.cli import precision_args
+
 TOOLS = Path(__file__).resolve().parent
 INSTRUCTION = "go down the hallway and stop at the red box"
 
@@ -169,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"exporting {prec} ...", file=sys.stderr, flush=True)
             t0 = time.perf_counter()
             subprocess.run(
-                ["memvln-export", "--ckpt", str(ckpt), "--out", str(out), f"--{prec}", "--text-head",
+                ["memvln-export", "--ckpt", str(ckpt), "--out", str(out), *precision_args(prec), "--text-head",
                  "--no-validate", "--overwrite", "--quiet"],
                 check=True, stdout=subprocess.DEVNULL,
             )  # fmt: skip

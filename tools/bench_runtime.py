@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from memvln_export.cli import precision_args
+
 
 def _session(graph, opsets: dict[str, int]):
     import onnxruntime as ort
@@ -423,7 +425,15 @@ def main(argv: list[str] | None = None) -> int:
         if not (out / "manifest.json").is_file():
             print(f"exporting {p} ...", file=sys.stderr)
             subprocess.run(
-                ["memvln-export", "--ckpt", str(ckpt), "--out", str(out), f"--{p}", "--overwrite"],
+                [
+                    "memvln-export",
+                    "--ckpt",
+                    str(ckpt),
+                    "--out",
+                    str(out),
+                    *precision_args(p),
+                    "--overwrite",
+                ],  # fmt: skip
                 stdout=subprocess.DEVNULL,  # keep stdout for this script's one JSON line
                 check=True,
             )
