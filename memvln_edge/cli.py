@@ -21,7 +21,7 @@ from typing import Any
 
 from memvln_edge.errors import MemVLNError
 
-SOURCE_FLAGS = ("camera", "video", "images", "sim")
+SOURCE_FLAGS = ("camera", "video", "images", "sim", "rosbag")
 DEFAULT_INSTRUCTION = "go down the hallway and stop at the red box"
 
 
@@ -37,6 +37,8 @@ def _add_run(sub: Any) -> None:
     src.add_argument("--video", help="video file, read one frame per decision")
     src.add_argument("--images", help="folder of images, read in natural order")
     src.add_argument("--sim", metavar="ENV", help="simulator, e.g. miniworld or miniworld:hallway")
+    src.add_argument("--rosbag", metavar="BAG", help="rosbag2 directory (with --topic; ros extra)")
+    p.add_argument("--topic", help="--rosbag: the image topic, e.g. /camera/color/image_raw")
     p.add_argument(
         "--instruction",
         default=None,
@@ -233,6 +235,10 @@ def make_source(args: Any, profile: Any, resolution: int | None = None) -> Any:
         return make("video", args.video, realtime=args.realtime)
     if args.images is not None:
         return make("images", args.images)
+    if args.rosbag is not None:
+        from memvln_edge.sources.rosbag import RosbagSource
+
+        return RosbagSource(args.rosbag, topic=args.topic)
     # Frames rendered at the policy's largest tier: the resolution a sim-trained policy saw.
     return make("sim", args.sim or "miniworld", seed=args.seed, resolution=resolution)
 
