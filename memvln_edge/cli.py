@@ -125,7 +125,19 @@ def _add_serve(sub: Any) -> None:
     add_serve(sub)
 
 
-COMMANDS: list[Callable[[Any], None]] = [_add_run, _add_info, _add_evaluation, _add_serve]
+def _add_ros2(sub: Any) -> None:
+    from memvln_edge.serve.ros2 import add_ros2  # rclpy is imported when it runs
+
+    add_ros2(sub)
+
+
+COMMANDS: list[Callable[[Any], None]] = [
+    _add_run,
+    _add_info,
+    _add_evaluation,
+    _add_serve,
+    _add_ros2,
+]
 
 
 def build_parser() -> argparse.ArgumentParser:
