@@ -242,6 +242,13 @@ def test_serve_and_run_server_import_neither_torch_nor_transformers(fp32_bundle,
         status = json.loads(client.stderr.strip().splitlines()[-1])
         assert status == {"rc": 0, "torch": False, "tf": False}, client.stderr
         assert len(records(client.stdout)) == 3
+        import urllib.request
+
+        url = re.search(r"metrics on (http://\S+/metrics)", listening)[1]
+        with urllib.request.urlopen(url, timeout=10) as response:
+            scraped = response.read().decode()
+        assert 'memvln_steps_total{outcome="ok"} 3.0' in scraped
+        assert 'memvln_stage_latency_seconds_count{stage="decoder"} 3.0' in scraped
         serve.send_signal(signal.SIGTERM)
         _, rest = serve.communicate(timeout=30)
         assert serve.returncode == 0 and "stopped" in rest
