@@ -564,6 +564,7 @@ def make_manifest(
         patch_dim=geo.patch_dim,
         image_mean=tuple(geo.image_mean),
         image_std=tuple(geo.image_std),  # type: ignore[arg-type]
+        rope=B.RopeConfig(text.rope_theta, tuple(text.mrope_section)),  # type: ignore[arg-type]
     )
     spec = ckpt.spec
     actions = tuple(

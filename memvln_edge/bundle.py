@@ -173,6 +173,25 @@ class GraphEntry:
 
 
 @dataclass(frozen=True)
+class RopeConfig:
+    """The decoder's M-RoPE as the export builds it (export/parts.py, DecoderPrologue.rotary):
+    frequency j < head_dim/2 is theta^(-2j/head_dim), driven by position axis t, h or w by the
+    interleaved mrope_section layout. Host-side re-rotation of cached keys needs it
+    (memvln_edge/runtime/rerotate.py, approximate reuse)."""
+
+    theta: float
+    mrope_section: tuple[int, int, int]
+    interleaved: bool = True
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "theta": self.theta,
+            "mrope_section": list(self.mrope_section),
+            "interleaved": self.interleaved,
+        }
+
+
+@dataclass(frozen=True)
 class ModelDims:
     hidden_size: int
     num_layers: int
@@ -188,10 +207,16 @@ class ModelDims:
     patch_dim: int
     image_mean: tuple[float, float, float]
     image_std: tuple[float, float, float]
+    # Optional: bundles written before it have none (approximate reuse then refuses them).
+    rope: RopeConfig | None = None
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["image_mean"], d["image_std"] = list(self.image_mean), list(self.image_std)
+        if self.rope is None:
+            del d["rope"]
+        else:
+            d["rope"] = self.rope.as_dict()
         return d
 
 
@@ -520,7 +545,40 @@ def _dims(r: _Reader) -> ModelDims:
             f"{MANIFEST}: dims.patch_dim = {ints['patch_dim']}; expected in_channels x "
             f"temporal_patch_size x patch_size^2 = {expected_patch}"
         )
-    return ModelDims(**ints, **triples)
+    rope = _rope(r.sub("rope")) if "rope" in r.data else None
+    return ModelDims(**ints, **triples, rope=rope)
+
+
+def _check_rope(d: ModelDims) -> None:
+    """After the graphs agree with dims.head_dim: the M-RoPE sections cover its frequencies."""
+    if d.rope is not None and sum(d.rope.mrope_section) != d.head_dim // 2:
+        raise BundleError(
+            f"{MANIFEST}: dims.rope.mrope_section = {list(d.rope.mrope_section)}; expected three "
+            f"non-negative integers summing to head_dim / 2 = {d.head_dim // 2}"
+        )
+
+
+def _rope(r: _Reader) -> RopeConfig:
+    theta = r.get("theta", (int, float))
+    if not (math.isfinite(theta) and theta > 1.0):
+        raise BundleError(
+            f"{MANIFEST}: {r._name('theta')} = {theta!r}; expected a finite number above 1"
+        )
+    section = r.get("mrope_section", list)
+    if len(section) != 3 or not all(
+        isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in section
+    ):
+        raise BundleError(
+            f"{MANIFEST}: {r._name('mrope_section')} = {section!r:.80}; expected three "
+            "non-negative integers summing to head_dim / 2"
+        )
+    interleaved = r.get("interleaved", bool)
+    if not interleaved:
+        raise BundleError(
+            f"{MANIFEST}: {r._name('interleaved')} = false; expected true (the only M-RoPE "
+            "layout memvln-export writes)"
+        )
+    return RopeConfig(float(theta), (section[0], section[1], section[2]), interleaved)
 
 
 _KV_NAME = re.compile(r"(past_key_values|present)\.(\d+)\.(key|value)")
@@ -609,6 +667,7 @@ def parse_manifest(data: Any) -> Manifest:
     graphs_r = r.sub("graphs")
     graphs = {name: _graph(name, graphs_r.sub(name), dims.num_layers) for name in graphs_r.data}
     _check_against_dims(graphs, dims)
+    _check_rope(dims)
     memvln = r.get("memvln", dict)
     try:
         spec = parse_spec(memvln, f"{MANIFEST}: memvln", dims.patch_size * dims.merge_size)
