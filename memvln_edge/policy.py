@@ -30,6 +30,7 @@ class StepOutput:
     latency_ms: dict[str, float] = field(default_factory=dict)  # per stage, plus "total"
     tokens_recomputed: int = 0  # decoder tokens run this step
     tokens_reused: int = 0  # decoder tokens taken from the previous step's KV
+    tokens_rerotated: int = 0  # of those, moved to new positions (approximate reuse)
     text: str | None = None  # autoregressive text-action mode: the generated text
     parsed: bool = True  # text-action mode: False when the text did not parse (-> stop)
 

@@ -217,6 +217,7 @@ class ControlLoop:
             "latency_ms": latency,
             "tokens_recomputed": getattr(out, "tokens_recomputed", 0),
             "tokens_reused": getattr(out, "tokens_reused", 0),
+            "tokens_rerotated": getattr(out, "tokens_rerotated", 0),
         }
         if out is not None and getattr(out, "text", None) is not None:
             record["text"] = out.text

@@ -11,6 +11,12 @@ Per step (docs/architecture.md, "Performance model"):
 Text spans (the prompt head with the instruction, and the tail) are tokenised and embedded once
 per episode. Each kept frame carries its own cache of vision outputs per resolution, dropped with
 the frame when the pyramid no longer needs it, so memory is bounded for any episode length.
+
+``reuse_mode="approximate"`` (docs/reuse.md) also takes from the previous step's KV every frame
+that is still held at the same resolution wherever it moved, its keys re-rotated to the new
+M-RoPE positions (memvln_edge/runtime/rerotate.py), and recomputes only the new frame, the frames
+that changed tier and the tail, each recomputed run as a decoder call that attends to exactly the
+tokens before it (memvln_edge/runtime/reuse_plan.py); ``refresh=N`` makes every N-th step exact.
 Imports numpy and onnxruntime only: never torch or transformers.
 """
 
@@ -28,8 +34,14 @@ from memvln_edge.errors import BundleError
 from memvln_edge.memory import TIER_NAMES, EpisodicMemory
 from memvln_edge.policy import PolicyFault, StepOutput, argmax_action
 from memvln_edge.preprocess import preprocess_frame
+from memvln_edge.runtime.reuse_plan import ReusePlan, plan_step
 from memvln_edge.runtime.sessions import SessionConfig, make_session
 from memvln_edge.spec import PyramidConfig
+
+REUSE_MODES = ("exact", "approximate")
+# Exact steps every this many steps under approximate reuse unless told otherwise (docs/reuse.md,
+# "Choosing refresh": the measured speed/fidelity trade-off).
+DEFAULT_REFRESH = 8
 
 
 @dataclass(eq=False)
@@ -50,6 +62,10 @@ class Counters:
     decoder_tokens: int = 0
     decoder_calls: int = 0  # decisions that ran the decoder
     decoder_runs: int = 0  # decoder session runs (more than calls when prefill is chunked)
+    reused_tokens: int = 0  # taken from the previous step's KV (re-rotated ones included)
+    rerotated_tokens: int = 0  # reused at a new position: keys re-rotated on the host
+    exact_steps: int = 0  # decisions whose plan was exact (every one under reuse_mode exact)
+    approximate_steps: int = 0
 
 
 def _ms(t0: float) -> float:
@@ -67,8 +83,22 @@ class OnnxPolicy:
         pyramid: PyramidConfig | None = None,
         io_binding: bool | None = None,
         decoder_chunk: int = 0,
+        reuse_mode: str = "exact",
+        refresh: int | None = None,
     ) -> None:
         from memvln_edge.bundle import Bundle, vision_graph_name
+
+        if reuse_mode not in REUSE_MODES:
+            raise ValueError(f"reuse_mode {reuse_mode!r}; expected one of {', '.join(REUSE_MODES)}")
+        if refresh is None:
+            refresh = DEFAULT_REFRESH if reuse_mode == "approximate" else 1
+        if not isinstance(refresh, int) or isinstance(refresh, bool) or refresh < 0:
+            raise ValueError(f"refresh {refresh!r}; expected an integer >= 0 (0 = never)")
+        if reuse_mode == "approximate" and not reuse:
+            raise ValueError("reuse_mode 'approximate' needs reuse=True (it reuses more, not less)")
+        self.reuse_mode = reuse_mode
+        # Under approximate reuse, steps 0, N, 2N, ... of an episode are exact (N = 1: all).
+        self.refresh = refresh
 
         if (
             not isinstance(decoder_chunk, int)
@@ -109,6 +139,11 @@ class OnnxPolicy:
         self._lm_head = None
         self.embed_table = b.embeddings()
         self.dims = b.dims
+        self.rerotator = None
+        if reuse_mode == "approximate":
+            from memvln_edge.runtime.rerotate import Rerotator
+
+            self.rerotator = Rerotator.for_bundle(b)
         self.io_dtype = {i.name: i.type for i in self.decoder.get_inputs()}
         self.float_type = np.float16 if "float16" in self.io_dtype["inputs_embeds"] else np.float32
         providers = self.decoder.get_providers()
@@ -119,6 +154,11 @@ class OnnxPolicy:
         self.name = (
             f"onnx-{b.precision}"
             + ("" if reuse else "-noreuse")
+            + (
+                f"-approx-{'r' + str(refresh) if refresh else 'never'}"
+                if reuse_mode == "approximate"
+                else ""
+            )
             + (f"-chunk{decoder_chunk}" if decoder_chunk else "")
         )
         self.counters = Counters()
@@ -126,11 +166,14 @@ class OnnxPolicy:
         self._text_embeds: dict[str, np.ndarray] = {}
         self._prev: Sequence | None = None
         self._kv: list[Any] | None = None  # present KV of the previous step, per layer (key, value)
+        self._exact = 0  # leading tokens of _kv that a full recompute would give
+        self._steps = 0  # decisions since reset (the refresh schedule)
         self._last_hidden: np.ndarray | None = None
 
     def fork(self) -> OnnxPolicy:
-        """A policy with its own episode state (memory, vision cache, KV, counters) over the same
-        loaded bundle and onnxruntime sessions: one per robot in a server, no second load.
+        """A policy with its own episode state (memory, vision cache, KV, counters, the refresh
+        schedule) over the same loaded bundle and onnxruntime sessions: one per robot in a
+        server, no second load. It keeps this policy's reuse mode and refresh interval.
         onnxruntime allows concurrent Run calls on one session; each fork is still driven by one
         thread at a time."""
         other = object.__new__(OnnxPolicy)
@@ -141,6 +184,8 @@ class OnnxPolicy:
         other._text_embeds = {}
         other._prev = None
         other._kv = None
+        other._exact = 0
+        other._steps = 0
         other._last_hidden = None
         return other
 
@@ -159,6 +204,8 @@ class OnnxPolicy:
         }
         self._prev = None
         self._kv = None
+        self._exact = 0
+        self._steps = 0
 
     def _embed(self, ids: tuple[int, ...]) -> np.ndarray:
         return np.asarray(self.embed_table[np.asarray(ids, dtype=np.int64)], dtype=self.float_type)
@@ -174,21 +221,24 @@ class OnnxPolicy:
         seq = self.assembler.assemble(self._prompt, selection)
         timings["assemble"] = _ms(t0)
         self._encode_missing(seq, timings)
-        prefix = self._reusable_prefix(seq)
+        plan = self._plan(seq)
         t0 = time.perf_counter()
-        logits = self._decode(seq, prefix)
-        timings["decoder"] = _ms(t0)
+        logits = self._decode(seq, plan, timings)
+        timings["decoder"] = _ms(t0) - timings.get("rerotate", 0.0)
         if not np.all(np.isfinite(logits)):
             self._prev, self._kv = None, None
             raise PolicyFault("non-finite action logits (NaN or inf) from the decoder")
         self._prev = seq
+        self._exact = plan.exact_after
+        self._steps += 1
         timings["total"] = _ms(t_total)
         return StepOutput(
             action_id=argmax_action(logits),
             logits=logits.astype(np.float32),
             latency_ms=timings,
-            tokens_recomputed=len(seq) - prefix,
-            tokens_reused=prefix,
+            tokens_recomputed=plan.recomputed,
+            tokens_reused=plan.reused,
+            tokens_rerotated=plan.rerotated,
         )
 
     def _encode_missing(self, seq: Sequence, timings: dict[str, float]) -> None:
@@ -228,27 +278,41 @@ class OnnxPolicy:
             self.counters.vision_calls += 1
             self.counters.vision_frames += len(entries)
 
-    def _reusable_prefix(self, seq: Sequence) -> int:
-        if not self.reuse or self._kv is None:
-            return 0
-        # At least the last token must run: its logits are the decision.
-        return min(seq.common_prefix(self._prev), len(seq) - 1)
+    def _plan(self, seq: Sequence) -> ReusePlan:
+        """What this step takes from the previous KV (reuse_plan.plan_step). Under approximate
+        reuse, steps 0, refresh, 2 * refresh, ... are exact (refresh 0: none is forced)."""
+        cached = self._prev if self.reuse and self._kv is not None else None
+        approximate = (
+            self.reuse_mode == "approximate"
+            and cached is not None
+            and not (self.refresh and self._steps % self.refresh == 0)
+        )
+        # Exact reuse keeps an all-exact KV; approximate steps track how much of it is exact,
+        # so that a refresh step recomputes everything after the first approximate token.
+        exact = self._exact if self.reuse_mode == "approximate" else len(cached or ())
+        plan = plan_step(seq, cached, exact, approximate)
+        if approximate:
+            self.counters.approximate_steps += 1
+        else:
+            self.counters.exact_steps += 1
+        return plan
 
-    def _suffix_inputs(
-        self, seq: Sequence, prefix: int
+    def _range_inputs(
+        self, seq: Sequence, start: int, end: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """inputs_embeds [1, L-P, H], visual_mask [1, L-P], deepstack [n_ds, V, H] after prefix."""
+        """inputs_embeds [1, n, H], visual_mask [1, n], deepstack [n_ds, V, H] of the tokens
+        [start, end) (spans are atomic for reuse, but a prefix capped at L-1 may cut into the
+        last span)."""
         pieces, ds = [], []
         frames = iter(seq.frames)
         for span in seq.spans:
-            if span.end <= prefix:
-                if span.key[0] == "frame":
-                    next(frames)
+            slot = next(frames) if span.key[0] == "frame" else None
+            if span.end <= start or span.start >= end:
                 continue
-            if span.key[0] == "text":
+            lo, hi = max(start, span.start) - span.start, min(end, span.end) - span.start
+            if slot is None:
                 block = self._text_embeds[span.key[1]]
             else:
-                slot = next(frames)
                 entry: FrameEntry = self.memory[slot.frame]
                 block = np.concatenate(
                     [
@@ -257,9 +321,11 @@ class OnnxPolicy:
                         self._text_embeds["vision_end"],
                     ]
                 )
-                ds.append(entry.deepstack[slot.resolution])
-            # Spans are atomic for reuse, but a prefix capped at L-1 may cut into the last span.
-            pieces.append(block[max(0, prefix - span.start) :])
+                # The frame's visual tokens sit at block rows 1 .. n (after <vision_start>).
+                v_lo = min(max(lo - 1, 0), slot.end - slot.start)
+                v_hi = min(max(hi - 1, 0), slot.end - slot.start)
+                ds.append(entry.deepstack[slot.resolution][:, v_lo:v_hi])
+            pieces.append(block[lo:hi])
         embeds = np.concatenate(pieces)[None]
         n_ds, hidden = self.dims.num_deepstack, self.dims.hidden_size
         deepstack = (
@@ -267,62 +333,103 @@ class OnnxPolicy:
             if ds
             else np.zeros((n_ds, 0, hidden), self.float_type)
         )
-        visual = seq.visual_mask[prefix:][None]
-        # A cut into a frame span keeps only that frame's visual tokens after the cut.
-        if deepstack.shape[1] != int(visual.sum()):
-            deepstack = deepstack[:, deepstack.shape[1] - int(visual.sum()) :]
-        return embeds, visual, deepstack
+        return embeds, seq.visual_mask[start:end][None], deepstack
 
-    def _decode(self, seq: Sequence, prefix: int) -> np.ndarray:
-        embeds, visual, deepstack = self._suffix_inputs(seq, prefix)
-        n = embeds.shape[1]
-        calls = 1 if self.decoder_chunk <= 0 else -(-n // self.decoder_chunk)
-        # Equal chunks (no short last call); the last one ends at the decision token.
-        bounds = [round(i * n / calls) for i in range(calls + 1)]
-        past = self._past(prefix)
-        v0 = 0
+    def _decode(self, seq: Sequence, plan: ReusePlan, timings: dict[str, float]) -> np.ndarray:
+        """Run the plan's compute segments in sequence order, each attending to the KV of every
+        token before it: cached segments are appended (re-rotated if moved) to the KV the
+        previous call returned."""
+        past: list[tuple[Any, Any]] | None = None
+        pending = []
         try:
-            for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-                vis = visual[:, a:b]
-                v1 = v0 + int(vis.sum())
-                feeds: dict[str, Any] = {
-                    "inputs_embeds": embeds[:, a:b],
-                    "position_ids": np.ascontiguousarray(
-                        seq.position_ids[:, None, prefix + a : prefix + b]
-                    ),
-                    "attention_mask": np.ones((1, prefix + b), dtype=np.int64),
-                    "visual_mask": np.ascontiguousarray(vis),
-                    "deepstack_embeds": np.ascontiguousarray(deepstack[:, v0:v1]),
-                }
-                feeds.update(past)
-                logits, presents = self._run_decoder(feeds)
-                past = {
-                    f"past_key_values.{i}.{kind}": presents[i][j]
-                    for i in range(self.dims.num_layers)
-                    for j, kind in enumerate(("key", "value"))
-                }
-                v0 = v1
-                self.counters.decoder_runs += 1
+            for seg in plan.segments:
+                if not seg.compute:
+                    pending.append(seg)
+                    continue
+                past = self._extend(past, pending, seq, timings)
+                pending = []
+                logits, past = self._compute(seq, seg.start, seg.end, past)
         except Exception as exc:
             self._prev, self._kv = None, None
             raise PolicyFault(f"decoder failed: {str(exc).splitlines()[0]}") from exc
-        self._kv = presents
+        self._kv = past
         self.counters.decoder_calls += 1
-        self.counters.decoder_tokens += len(seq) - prefix
+        self.counters.decoder_tokens += plan.recomputed
+        self.counters.reused_tokens += plan.reused
+        self.counters.rerotated_tokens += plan.rerotated
         return logits[0]
 
-    def _past(self, prefix: int) -> dict[str, Any]:
+    def _compute(
+        self, seq: Sequence, start: int, end: int, past: list[tuple[Any, Any]]
+    ) -> tuple[np.ndarray, list[tuple[Any, Any]]]:
+        """Tokens [start, end) after the KV ``past`` of tokens [0, start), in decoder_chunk
+        calls; returns the last call's logits and the KV of tokens [0, end)."""
+        embeds, visual, deepstack = self._range_inputs(seq, start, end)
+        n = end - start
+        calls = 1 if self.decoder_chunk <= 0 else -(-n // self.decoder_chunk)
+        # Equal chunks (no short last call); the last one ends at the segment's last token.
+        bounds = [round(i * n / calls) for i in range(calls + 1)]
+        v0 = 0
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            vis = visual[:, a:b]
+            v1 = v0 + int(vis.sum())
+            feeds: dict[str, Any] = {
+                "inputs_embeds": embeds[:, a:b],
+                "position_ids": np.ascontiguousarray(
+                    seq.position_ids[:, None, start + a : start + b]
+                ),
+                "attention_mask": np.ones((1, start + b), dtype=np.int64),
+                "visual_mask": np.ascontiguousarray(vis),
+                "deepstack_embeds": np.ascontiguousarray(deepstack[:, v0:v1]),
+            }
+            for i, (k, v) in enumerate(past):
+                feeds[f"past_key_values.{i}.key"], feeds[f"past_key_values.{i}.value"] = k, v
+            logits, past = self._run_decoder(feeds)
+            v0 = v1
+            self.counters.decoder_runs += 1
+        return logits, past
+
+    def _extend(
+        self,
+        past: list[tuple[Any, Any]] | None,
+        cached: list,
+        seq: Sequence,
+        timings: dict[str, float],
+    ) -> list[tuple[Any, Any]]:
+        """``past`` (None: no tokens yet) followed by the cached segments' KV from the previous
+        step, keys of moved segments re-rotated to their new positions."""
         d = self.dims
-        feeds = {}
-        for i in range(d.num_layers):
-            for j, kind in enumerate(("key", "value")):
-                if prefix == 0 or self._kv is None:
-                    feeds[f"past_key_values.{i}.{kind}"] = np.zeros(
-                        (1, d.num_kv_heads, 0, d.head_dim), self.float_type
-                    )
-                else:
-                    feeds[f"past_key_values.{i}.{kind}"] = self._kv[i][j][:, :, :prefix]
-        return feeds
+        if not cached:
+            if past is not None:
+                return past
+            empty = np.zeros((1, d.num_kv_heads, 0, d.head_dim), self.float_type)
+            return [(empty, empty)] * d.num_layers
+        if past is None and len(cached) == 1 and not cached[0].moved:
+            s = cached[0]  # the exact path: views of the previous KV, no copy
+            return [(k[:, :, s.src : s.src + len(s)], v[:, :, s.src : s.src + len(s)])
+                    for k, v in self._kv]  # fmt: skip
+        t0 = time.perf_counter()
+        turns = {}
+        for s in cached:
+            if s.moved:
+                delta = (
+                    seq.position_ids[:, s.start : s.end]
+                    - self._prev.position_ids[:, s.src : s.src + len(s)]
+                )
+                turns[s.start] = self.rerotator.tables(delta)
+        out = []
+        for i, (k_old, v_old) in enumerate(self._kv):
+            keys = [] if past is None else [past[i][0]]
+            values = [] if past is None else [past[i][1]]
+            for s in cached:
+                k = k_old[:, :, s.src : s.src + len(s)]
+                if s.moved:
+                    k = self.rerotator.apply(k, *turns[s.start])
+                keys.append(k)
+                values.append(v_old[:, :, s.src : s.src + len(s)])
+            out.append((np.concatenate(keys, axis=2), np.concatenate(values, axis=2)))
+        timings["rerotate"] = timings.get("rerotate", 0.0) + _ms(t0)
+        return out
 
     def _run_decoder(self, feeds: dict[str, Any]) -> tuple[np.ndarray, list[tuple[Any, Any]]]:
         n = self.dims.num_layers
