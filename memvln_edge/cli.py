@@ -78,6 +78,21 @@ def _add_run(sub: Any) -> None:
         "--no-reuse", action="store_true", help="bundle: recompute everything every step"
     )
     p.add_argument(
+        "--reuse",
+        choices=("exact", "approximate"),
+        default=None,
+        help="bundle: KV reuse across steps, exact (the unchanged prefix) or approximate (every "
+        "frame still held, keys re-rotated; docs/reuse.md). Default: the profile's (exact)",
+    )
+    p.add_argument(
+        "--refresh",
+        type=int,
+        default=None,
+        metavar="N",
+        help="--reuse approximate: an exact step every N steps (1 = all exact, 0 = never; "
+        "default: the profile's refresh)",
+    )
+    p.add_argument(
         "--text-action", action="store_true", help="reference: autoregressive text actions"
     )
     p.add_argument(
@@ -157,6 +172,11 @@ def make_policy(args: Any, profile: Any) -> Any:
     if profile.pyramid is not None and args.reference is None:
         pyramid = profile.pyramid
     if args.reference:
+        if getattr(args, "reuse", None) or getattr(args, "refresh", None) is not None:
+            raise MemVLNError(
+                "--reuse/--refresh are bundle options; expected them with --bundle DIR (the "
+                "reference recomputes every step)"
+            )
         from memvln_edge.reference import ReferencePolicy
 
         return ReferencePolicy(
@@ -172,6 +192,7 @@ def make_policy(args: Any, profile: Any) -> Any:
     from memvln_edge.runtime.onnx_policy import OnnxPolicy
     from memvln_edge.runtime.sessions import SessionConfig
 
+    reuse_mode, refresh = reuse_options(args, profile)
     bundle = args.bundle
     if bundle is None:
         from memvln_edge.defaults import default_bundle
@@ -191,6 +212,8 @@ def make_policy(args: Any, profile: Any) -> Any:
         reuse=not args.no_reuse,
         io_binding=profile.io_binding or None,
         decoder_chunk=profile.decoder_chunk,
+        reuse_mode=reuse_mode,
+        refresh=refresh,
     )
     if pyramid is not None:
         merged = PyramidConfig(
@@ -206,8 +229,34 @@ def make_policy(args: Any, profile: Any) -> Any:
             pyramid=merged,
             io_binding=profile.io_binding or None,
             decoder_chunk=profile.decoder_chunk,
+            reuse_mode=reuse_mode,
+            refresh=refresh,
         )
     return policy
+
+
+def reuse_options(args: Any, profile: Any) -> tuple[str, int | None]:
+    """(reuse mode, refresh) from --reuse/--refresh over the profile's reuse/refresh; raises
+    MemVLNError (one line) for a combination that means nothing."""
+    mode = getattr(args, "reuse", None) or profile.reuse
+    refresh = getattr(args, "refresh", None)
+    if refresh is not None and refresh < 0:
+        raise MemVLNError(
+            f"--refresh {refresh} is not valid; expected N >= 0 (an exact step every N steps; "
+            "0 = never)"
+        )
+    if refresh is not None and mode != "approximate":
+        raise MemVLNError(
+            f"--refresh {refresh} is an approximate-reuse option; expected it with --reuse "
+            'approximate (or a profile with reuse = "approximate")'
+        )
+    if mode == "approximate" and getattr(args, "no_reuse", False):
+        raise MemVLNError(
+            "--no-reuse and approximate reuse contradict each other; expected one of them"
+        )
+    if mode != "approximate":
+        return mode, None
+    return mode, profile.refresh if refresh is None else refresh
 
 
 def check_memory(bundle: Any, profile: Any) -> None:

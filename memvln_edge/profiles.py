@@ -27,6 +27,7 @@ from memvln_edge.executor import ExecutorConfig
 Precision = Literal["fp32", "fp16", "int8", "int4"]
 GraphOptimization = Literal["disable", "basic", "extended", "all"]
 PyramidVariant = Literal["ascending", "descending", "u_shaped"]
+ReuseMode = Literal["exact", "approximate"]
 
 # onnxruntime's provider names (onnxruntime.get_all_providers(), 1.20+), so a typo fails when
 # the profile is read rather than as a silent CPU fallback when the session is built.
@@ -179,6 +180,11 @@ class DeviceProfile:
     graph_optimization: GraphOptimization = "all"
     io_binding: bool = False
     decoder_chunk: int = 0
+    # KV reuse across steps (docs/reuse.md): "exact" (the unchanged prefix only) or
+    # "approximate" (every frame still held, re-rotated); refresh: under approximate reuse an
+    # exact step every this many steps (1 = all exact, 0 = never).
+    reuse: ReuseMode = "exact"
+    refresh: int = 8
     # MiB the model may hold on this device (weights, KV, activations, arenas); `run` refuses a
     # bundle whose memory plan exceeds it. None: this host's available memory.
     memory_mb: float | None = None
@@ -200,6 +206,11 @@ class DeviceProfile:
             raise MemVLNError(
                 f"decoder_chunk {self.decoder_chunk} is not valid; expected >= 0 "
                 "(tokens per decoder call when prefilling; 0 = one call)"
+            )
+        if self.refresh < 0:
+            raise MemVLNError(
+                f"refresh {self.refresh} is not valid; expected >= 0 (an exact step every N "
+                "steps under approximate reuse; 0 = never)"
             )
         if self.memory_mb is not None and not (
             math.isfinite(self.memory_mb) and self.memory_mb > 0

@@ -44,6 +44,19 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resolution", type=int, default=128, help="simulator frame side (default 128)")
     p.add_argument("--profile", default="cpu", help="device profile for bundles (default: cpu)")
     p.add_argument(
+        "--reuse",
+        choices=("exact", "approximate"),
+        default=None,
+        help="bundles: KV reuse across steps (default: the profile's; docs/reuse.md)",
+    )
+    p.add_argument(
+        "--refresh",
+        type=int,
+        default=None,
+        metavar="N",
+        help="bundles, --reuse approximate: an exact step every N steps (0 = never)",
+    )
+    p.add_argument(
         "--dtype",
         default="fp32",
         choices=("auto", "fp32", "bf16", "fp16"),
@@ -213,12 +226,16 @@ def _bundle_entry(path: str, label: str, profile: Any) -> Any:
             session=session,
             io_binding=profile.io_binding or None,
             decoder_chunk=profile.decoder_chunk,
+            reuse_mode=profile.reuse,
+            refresh=profile.refresh if profile.reuse == "approximate" else None,
         )
 
     info = {"precision": manifest.precision, "bundle_size_bytes": directory_size(root)}
     identity: dict[str, Any] = {"manifest": digest}
     if profile.decoder_chunk:  # chunked int8 logits differ in the last bits: not the same run
         identity["decoder_chunk"] = profile.decoder_chunk
+    if profile.reuse == "approximate":  # other logits: not the same run either
+        identity["reuse"] = {"mode": profile.reuse, "refresh": profile.refresh}
     return ModelEntry(label, "bundle", identity, factory, str(root), info), tokens
 
 
@@ -245,7 +262,19 @@ def _settings(args: argparse.Namespace) -> Any:
         raise MemVLNError(f"--bootstrap {args.bootstrap!r} is not valid; expected an integer >= 1")
     if not args.out:
         raise MemVLNError("--out is required; expected an output directory")
-    return settings, load_profile(args.profile)
+    return settings, _with_reuse(load_profile(args.profile), args)
+
+
+def _with_reuse(profile: Any, args: argparse.Namespace) -> Any:
+    """The profile with --reuse/--refresh applied (memvln_edge.cli.reuse_options checks them)."""
+    import dataclasses
+
+    from memvln_edge.cli import reuse_options
+
+    mode, refresh = reuse_options(args, profile)
+    return dataclasses.replace(
+        profile, reuse=mode, refresh=profile.refresh if refresh is None else refresh
+    )
 
 
 def _run(
