@@ -76,13 +76,54 @@ def make_session(path: Path, config: SessionConfig):
     }[config.graph_optimization]
     opts.log_severity_level = 3
     providers = resolve_providers(config.providers, config.strict)
+    if any(p in GPU_PROVIDERS for p in providers):
+        _preload_gpu_libraries(ort)
     try:
-        return ort.InferenceSession(str(path), sess_options=opts, providers=providers)
+        session = ort.InferenceSession(str(path), sess_options=opts, providers=providers)
     except Exception as exc:  # onnxruntime raises its own exception types for bad graphs
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise MemVLNError(
             f"{path}: cannot be loaded by onnxruntime ({first}); expected a valid ONNX graph"
         ) from None
+    check_session_providers(session, providers, config.strict, path)
+    return session
+
+
+GPU_PROVIDERS = ("CUDAExecutionProvider", "TensorrtExecutionProvider")
+
+
+def _preload_gpu_libraries(ort) -> None:
+    """onnxruntime-gpu >= 1.21 can load the CUDA and cuDNN libraries of the nvidia-* pip wheels
+    itself (`preload_dlls`); without that, a machine whose CUDA comes from pip (no system CUDA
+    on the loader path) gets a session that silently runs on the CPU. Once per process."""
+    if "preload" in _warned or not hasattr(ort, "preload_dlls"):
+        return
+    _warned.add("preload")
+    try:
+        ort.preload_dlls()
+    except Exception as exc:  # best effort: the provider check below reports what it caused
+        print(f"memvln-edge: onnxruntime.preload_dlls() failed ({exc})", file=sys.stderr)
+
+
+def check_session_providers(session, requested: list[str], strict: bool, path: Path) -> None:
+    """A provider that this build has can still fail to initialise (missing CUDA or cuDNN
+    libraries, no device): onnxruntime then drops it from the session without an error. Refuse
+    that with strict, report it once otherwise."""
+    got = list(session.get_providers())
+    dropped = [p for p in requested if p not in got]
+    if not dropped:
+        return
+    message = (
+        f"{path.name}: provider(s) {dropped} are in this onnxruntime build but the session could "
+        f"not use them and runs on {got}; expected their libraries (CUDA, cuDNN, TensorRT) and a "
+        "device to be present (docs/install.md)"
+    )
+    if strict:
+        raise MemVLNError(message + ", or drop --strict-provider to fall back")
+    key = "dropped:" + ",".join(dropped)
+    if key not in _warned:
+        _warned.add(key)
+        print(f"memvln-edge: {message}; falling back", file=sys.stderr)
 
 
 def _warn_if_telemetry_is_on() -> None:
