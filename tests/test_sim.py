@@ -89,7 +89,7 @@ def test_rooms_instruction_names_the_target():
 def test_rooms_twins_change_only_the_target(env):
     """retarget: the same scene and start with another object as the goal, valid by the rooms
     family's own layout rules, deterministic, and solvable by the expert."""
-    from memvln_edge.sim.episodes import retarget
+    from memvln_edge.sim.scenes import retarget
 
     twins = []
     for e in make_episodes("rooms", range(1000, 1030)):

@@ -41,7 +41,7 @@ from memvln_edge.metrics import aggregate, run_episode
 from memvln_edge.preprocess import preprocess_frame
 from memvln_edge.reference import ReferencePolicy
 from memvln_edge.sim import expert_mid_level_action, make_env, make_episodes
-from memvln_edge.sim.episodes import retarget
+from memvln_edge.sim.scenes import retarget
 from memvln_edge.spec import MemVLNSpec, PyramidConfig
 from memvln_export import tiny
 

@@ -22,19 +22,6 @@ from memvln_edge.sim.base import (
     SceneObject,
     StepResult,
 )
-from memvln_edge.sim.episodes import (
-    DEFAULT_FAMILY,
-    FAMILIES,
-    MINIWORLD_SUCCESS_DISTANCE,
-    EnvSpec,
-    Family,
-    geodesic_distance,
-    list_families,
-    make_episode,
-    make_episodes,
-    parse_env_spec,
-    shortest_path,
-)
 from memvln_edge.sim.expert import (
     compress_low_level,
     expert_act_fn,
@@ -43,6 +30,17 @@ from memvln_edge.sim.expert import (
     mid_level_from_pose,
 )
 from memvln_edge.sim.habitat_env import HABITAT_SUCCESS_DISTANCE, load_vlnce_episodes
+from memvln_edge.sim.planner import geodesic_distance, shortest_path
+from memvln_edge.sim.scenes import (
+    DEFAULT_FAMILY,
+    FAMILIES,
+    MINIWORLD_SUCCESS_DISTANCE,
+    Family,
+    list_families,
+    make_episode,
+    make_episodes,
+)
+from memvln_edge.sim.specs import EnvSpec, parse_env_spec
 
 
 def _miniworld(resolution: int) -> NavEnv:

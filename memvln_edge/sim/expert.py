@@ -23,7 +23,7 @@ import numpy as np
 
 from memvln_edge.actions import FORWARD_STEP_M, TURN_STEP_DEG, LowLevel
 from memvln_edge.sim.base import Episode, NavEnv, Pose
-from memvln_edge.sim.episodes import planner_for
+from memvln_edge.sim.planner import planner_for
 
 STOP_FRACTION = 0.5
 # Half a turn step (7.5 deg) plus 2.5 deg of hysteresis: at exactly 7.5, a target bearing halfway

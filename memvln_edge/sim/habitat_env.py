@@ -26,7 +26,7 @@ import numpy as np
 from memvln_edge.actions import FORWARD_STEP_M, TURN_STEP_DEG, LowLevel
 from memvln_edge.errors import MemVLNError, where
 from memvln_edge.sim.base import Episode, NavEnv, Point, Pose, StepResult
-from memvln_edge.sim.episodes import densify
+from memvln_edge.sim.planner import densify
 
 HABITAT_SUCCESS_DISTANCE = 3.0  # VLN-CE's SUCCESS_DISTANCE
 _REQUIRED = ("episode_id", "scene_id", "start_position", "start_rotation", "goals", "instruction")

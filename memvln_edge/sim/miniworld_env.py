@@ -4,7 +4,7 @@ Rendering is headless (pyglet's EGL path, Mesa on machines without a GPU). Domai
 off and MiniWorld's step noise is replaced by exact VLN-CE steps: FORWARD 0.25 m, turns 15 deg, no
 drift. A FORWARD into a wall or an object does not move the agent (MiniWorld's collision rule;
 Habitat would slide along the wall instead). ``distance_to_goal`` is geodesic (see
-``memvln_edge.sim.episodes``).
+``memvln_edge.sim.planner``).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 from memvln_edge.actions import FORWARD_STEP_M, TURN_STEP_DEG, LowLevel
 from memvln_edge.errors import MemVLNError
 from memvln_edge.sim.base import Episode, NavEnv, Pose, StepResult
-from memvln_edge.sim.episodes import geodesic_distance
+from memvln_edge.sim.planner import geodesic_distance
 
 DEFAULT_RESOLUTION = 128
 
