@@ -1,0 +1,199 @@
+"""Approximate KV reuse benchmark: steps/s of the reference, exact reuse and approximate reuse.
+
+    python tools/bench_reuse.py [--work DIR] [--precision int8] [--steps 48] [--fill 44]
+                                [--refresh 4,8,16,0] [--decoder-chunk 512]
+
+On the "bench" checkpoint (29.5 M parameters, 4/8/32 frames at 512/256/128, tools/bench_runtime.py
+builds the same one): exports one bundle (cached in --work; without validation: this measures
+speed), then on the SAME frames measures, in one run, the transformers reference (fp32, full
+recompute every step), the bundle with exact reuse, and the bundle with approximate reuse at
+each --refresh interval (0 = never). Every bundle first steps through --fill untimed frames (the
+pyramid fills and the refresh schedule runs from the episode's first step), then --steps timed
+steps; the models take turns on each frame (tools/bench_reuse.py, interleaved), so that the
+load of a shared machine weighs on all of them alike. Reports steps/s, the ratio to the reference and to exact reuse, tokens recomputed /
+reused / re-rotated, per-stage latency, and, against exact reuse on the same timed frames, top-1
+agreement, mean KL(exact || approximate) and the largest logit difference (random weights: a
+measure of the drift, not of navigation; docs/reuse.md has the MiniWorld fidelity). Ends with one
+JSON line on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_runtime as br  # noqa: E402
+
+
+def _refresh_list(text: str) -> list[int] | None:
+    try:
+        values = [int(v) for v in text.split(",")]
+    except ValueError:
+        return None
+    return values if values and min(values) >= 0 else None
+
+
+def _kl(p_logits: np.ndarray, q_logits: np.ndarray) -> float:
+    from memvln_edge.evaluation.fidelity import kl_divergence
+
+    return kl_divergence(p_logits, q_logits)
+
+
+def interleaved(policies: dict, stream: list[np.ndarray], fill: int) -> dict[str, list]:
+    """Every policy on the same frames, one step each per frame in turn (the order rotating),
+    so that a machine whose load changes during the run slows every model alike. The
+    reference's fill only pushes frames (its one state is its frame memory)."""
+    for policy in policies.values():
+        policy.reset("go down the hallway and stop at the red box")
+    for f in stream[:fill]:
+        for name, policy in policies.items():
+            if name.startswith("reference"):
+                policy.memory.push(f)
+            else:
+                policy.step(f)
+    names = list(policies)
+    rows: dict[str, list] = {n: [] for n in names}
+    for i, f in enumerate(stream[fill:]):
+        for name in names[i % len(names) :] + names[: i % len(names)]:
+            rows[name].append(policies[name].step(f))
+    return rows
+
+
+def stats(rows: list) -> dict:
+    """Steps/s, per-stage latency and token counts of one model's timed steps (as
+    bench_runtime.measure reports them)."""
+    stages: dict[str, list[float]] = {}
+    for r in rows:
+        for k, v in r.latency_ms.items():
+            stages.setdefault(k, []).append(v)
+    total = float(np.mean(stages["total"]))
+    return {
+        "steps_per_s": 1000.0 / total,
+        "latency_ms_p50": {k: float(np.median(v)) for k, v in stages.items()},
+        "latency_ms_mean": {k: float(np.sum(v)) / len(rows) for k, v in stages.items()},
+        "tokens_recomputed": float(np.mean([r.tokens_recomputed for r in rows])),
+        "tokens_reused": float(np.mean([r.tokens_reused for r in rows])),
+        "actions": [r.action_id for r in rows],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--work", default="runs/bench_reuse")
+    parser.add_argument("--precision", default="int8", choices=("fp32", "fp16", "int8", "int4"))
+    parser.add_argument("--steps", type=int, default=48)
+    parser.add_argument(
+        "--fill", type=int, default=44, help="untimed frames first (44 fills 4/8/32)"
+    )
+    parser.add_argument(
+        "--refresh", default="4,8,16,0", help="comma list of refresh intervals (0 = never)"
+    )
+    parser.add_argument(
+        "--decoder-chunk",
+        type=int,
+        default=512,
+        help="decoder_chunk for every bundle run (512: the cpu profile's)",
+    )
+    parser.add_argument("--no-reference", action="store_true", help="skip the transformers run")
+    args = parser.parse_args(argv)
+    refreshes = _refresh_list(args.refresh)
+    if refreshes is None:
+        print(f"error: --refresh {args.refresh!r}; expected integers >= 0", file=sys.stderr)
+        return 2
+    if args.steps < 1 or args.fill < 0 or args.decoder_chunk < 0:
+        print("error: expected --steps >= 1, --fill >= 0, --decoder-chunk >= 0", file=sys.stderr)
+        return 2
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    ckpt = work / "bench-ckpt"
+    if not (ckpt / "memvln.json").is_file():
+        from memvln_export.tiny import make_checkpoint
+
+        make_checkpoint(ckpt, "bench", seed=0, overwrite=True)
+    bundle = work / f"bundle-{args.precision}"
+    if not (bundle / "manifest.json").is_file():
+        print(f"exporting {args.precision} ...", file=sys.stderr)
+        subprocess.run(
+            ["memvln-export", "--ckpt", str(ckpt), "--out", str(bundle), f"--{args.precision}",
+             "--no-validate", "--overwrite"],
+            stdout=subprocess.DEVNULL,  # keep stdout for this script's one JSON line
+            check=True,
+        )  # fmt: skip
+
+    from memvln_edge.runtime.onnx_policy import OnnxPolicy
+
+    stream = br.frames(args.fill + args.steps)
+    policies: dict[str, object] = {}
+    if not args.no_reference:
+        from memvln_edge.reference import ReferencePolicy
+
+        policies["reference-fp32"] = ReferencePolicy(ckpt, dtype="fp32", device="cpu")
+    for mode, refresh in [("exact", 1)] + [("approximate", r) for r in refreshes]:
+        policy = OnnxPolicy(
+            bundle, reuse_mode=mode, refresh=refresh, decoder_chunk=args.decoder_chunk
+        )
+        policies[policy.name] = policy
+    print(f"measuring {', '.join(policies)}, interleaved ...", file=sys.stderr)
+    rows = interleaved(policies, stream, args.fill)
+    results: dict[str, dict] = {}
+    logits: dict[str, np.ndarray] = {}
+    for name, policy in policies.items():
+        res = stats(rows[name])
+        if name != "reference-fp32":
+            res["tokens_rerotated"] = float(np.mean([r.tokens_rerotated for r in rows[name]]))
+            res["counters"] = dict(vars(policy.counters))  # fill and timed steps together
+        logits[name] = np.stack([r.logits for r in rows[name]])
+        results[name] = res
+    exact_name = next(n for n in results if n.startswith("onnx") and "approx" not in n)
+    ex = logits[exact_name]
+    base = {
+        "reference": results.get("reference-fp32", {}).get("steps_per_s"),
+        "exact": results[exact_name]["steps_per_s"],
+    }
+    for name, res in results.items():
+        for key, sps in base.items():
+            res[f"speedup_vs_{key}"] = res["steps_per_s"] / sps if sps else None
+        if name in logits:
+            lg = logits[name]
+            res["agreement_with_exact"] = float(np.mean(lg.argmax(1) == ex.argmax(1)))
+            res["kl_vs_exact_mean"] = float(
+                np.mean([_kl(a, b) for a, b in zip(ex, lg, strict=True)])
+            )
+            res["logit_max_abs_diff_vs_exact"] = float(np.abs(lg - ex).max())
+        print(
+            f"{name:32s} {res['steps_per_s']:6.2f} steps/s  "
+            f"x{res['speedup_vs_reference'] or float('nan'):5.2f} ref  "
+            f"x{res['speedup_vs_exact']:5.2f} exact  recomputed {res['tokens_recomputed']:7.1f} "
+            f"reused {res['tokens_reused']:7.1f} rerotated {res.get('tokens_rerotated', 0):7.1f}",
+            file=sys.stderr,
+        )
+    from memvln_edge.hostinfo import host_description
+
+    print(
+        json.dumps(
+            {
+                "bench": "reuse",
+                "machine": host_description(),
+                "provider": "CPUExecutionProvider",
+                "checkpoint": "bench (29.5M params, pyramid 4/8/32 at 512/256/128)",
+                "precision": args.precision,
+                "decoder_chunk": args.decoder_chunk,
+                "fill": args.fill,
+                "timed_steps": args.steps,
+                "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+                "models": results,
+            }
+        )
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
