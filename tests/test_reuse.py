@@ -432,3 +432,48 @@ def test_profiler_entry_builds_the_approximate_policy(fp32_bundle):
     assert entry.identity["reuse"] == {"mode": "approximate", "refresh": 2}
     exact, _ = _bundle_entry(str(fp32_bundle), "b", load_profile("cpu"))
     assert "reuse" not in exact.identity and exact.factory().reuse_mode == "exact"
+
+
+def test_bench_reuse_interleaves_the_models_on_the_same_frames():
+    """Each model steps once per timed frame, in a rotating order, after the same fill; the
+    reference's fill only pushes frames. Stats are those of the timed steps."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import bench_reuse
+
+    from memvln_edge.policy import StepOutput
+
+    order = []
+
+    class Fake:
+        def __init__(self, name, ms):
+            self.name, self.ms, self.pushed, self.seen = name, ms, [], []
+            self.memory = type(
+                "M", (), {"push": lambda _, f: self.pushed.append(int(f[0, 0, 0]))}
+            )()
+
+        def reset(self, instruction):
+            self.seen.clear()
+
+        def step(self, frame):
+            order.append(self.name)
+            self.seen.append(int(frame[0, 0, 0]))
+            return StepOutput(0, np.zeros(10, np.float32), {"total": self.ms}, 5, 7)
+
+    stream = [np.full((2, 2, 3), i, np.uint8) for i in range(7)]
+    models = {n: Fake(n, ms) for n, ms in (("reference-fp32", 40.0), ("a", 10.0), ("b", 20.0))}
+    rows = bench_reuse.interleaved(models, stream, fill=3)
+    assert models["reference-fp32"].pushed == [0, 1, 2] and models["reference-fp32"].seen == [
+        3,
+        4,
+        5,
+        6,
+    ]
+    assert models["a"].seen == models["b"].seen == list(range(7))
+    timed = order[6:]  # after a's and b's three fill steps
+    assert [timed[3 * i] for i in range(4)] == ["reference-fp32", "a", "b", "reference-fp32"]
+    assert all(len(r) == 4 for r in rows.values())
+    s = bench_reuse.stats(rows["b"])
+    assert s["steps_per_s"] == 50.0 and s["tokens_recomputed"] == 5 and s["tokens_reused"] == 7
