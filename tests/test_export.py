@@ -189,17 +189,15 @@ def test_int8_quantises_matmuls_with_sqnr_above_20db(exports):
 
 
 def test_bench_runtime_counts_the_int8_bundles_weight_matmuls(exports, ckpt):
-    """tools/bench_runtime.py's speed bound counts the weight MatMuls an int8 export really has."""
+    """The speed bound (memvln_export.speedbound, tools/bench_runtime.py) counts the weight
+    MatMuls an int8 export really has."""
     import collections
-    import importlib.util
     import json
 
     import onnx
 
-    path = Path(__file__).resolve().parents[1] / "tools" / "bench_runtime.py"
-    spec = importlib.util.spec_from_file_location("bench_runtime", path)
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    from memvln_export import speedbound as tool
+
     out = exports("int8")
     manifest = B.load_manifest(out)
     config = json.loads((ckpt / "config.json").read_text())

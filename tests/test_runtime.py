@@ -12,6 +12,7 @@ import pytest
 from memvln_edge.memory import select_frames
 from memvln_edge.policy import PolicyFault
 from memvln_edge.runtime.onnx_policy import OnnxPolicy
+from memvln_export import speedbound
 
 # Relative to the largest |logit| of the reference at that step: the fp32 export tolerance.
 LOGIT_RTOL = 1e-4
@@ -478,27 +479,15 @@ def test_profile_decoder_tool_reports_per_operator_time(fp32_bundle):
     assert abs(sum(op["share"] for op in report["ops"].values()) - 1.0) < 1e-6
 
 
-def _bench_runtime_tool():
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "tools" / "bench_runtime.py"
-    spec = importlib.util.spec_from_file_location("bench_runtime", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_bench_runtime_speed_bound_arithmetic():
     from types import SimpleNamespace
 
-    tool = _bench_runtime_tool()
     dims = SimpleNamespace(
         hidden_size=8, num_heads=2, num_kv_heads=1, head_dim=4, num_layers=3, num_deepstack=1
     )
     # Query i of 3 new tokens after 2 past ones sees 2 + i + 1 keys: 3 + 4 + 5 = 12 in all.
-    assert tool.causal_attention_flops(dims, 3, 2) == 2 * 2 * 12 * 2 * 4
-    groups = tool.decoder_groups(dims, 16)
+    assert speedbound.causal_attention_flops(dims, 3, 2) == 2 * 2 * 12 * 2 * 4
+    groups = speedbound.decoder_groups(dims, 16)
     assert groups == {
         "qkv": (8, (8, 4, 4)),
         "o": (8, (8,)),
@@ -508,20 +497,19 @@ def test_bench_runtime_speed_bound_arithmetic():
     rates = {"qkv": 2.0, "o": 2.0, "gate_up": 2.0, "down": 4.0}  # GFLOP/s
     new, past = 3, 2
     weights_s = 2 * new * (64 + 32 + 32 + 64 + 128 + 128) / 1e9 / 2.0 + 2 * new * 128 / 1e9 / 4.0
-    attn_s = tool.causal_attention_flops(dims, new, past) / 1e9 / 0.5
+    attn_s = speedbound.causal_attention_flops(dims, new, past) / 1e9 / 0.5
     kv_s = 2 * new * (32 + 32) / 1e9 / 2.0
     expected_ms = 1e3 * (2 * (weights_s + attn_s) + kv_s)  # last layer: K/V only
-    floor = tool.decoder_floor_ms(dims, 16, new, past, rates, 0.5)
+    floor = speedbound.decoder_floor_ms(dims, 16, new, past, rates, 0.5)
     assert abs(floor - expected_ms) < 1e-9 * expected_ms
     # A model whose last layer keeps DeepStack (num_deepstack == num_layers) pays it in full.
     full = SimpleNamespace(**{**vars(dims), "num_deepstack": 3})
-    assert tool.decoder_floor_ms(full, 16, new, past, rates, 0.5) > floor
+    assert speedbound.decoder_floor_ms(full, 16, new, past, rates, 0.5) > floor
 
 
 def test_bench_runtime_vision_frame_work_counts_the_tower():
     from types import SimpleNamespace
 
-    tool = _bench_runtime_tool()
     dims = SimpleNamespace(patch_size=16, merge_size=2, patch_dim=1536)
     config = {
         "hidden_size": 8,
@@ -530,7 +518,7 @@ def test_bench_runtime_vision_frame_work_counts_the_tower():
         "depth": 2,
         "deepstack_visual_indexes": [0],
     }
-    matmuls, attention = tool.vision_frame_work(dims, config, 64)  # 4x4 patches, 2x2 merged
+    matmuls, attention = speedbound.vision_frame_work(dims, config, 64)  # 4x4 patches, 2x2 merged
     block = [(16, 8, 24), (16, 8, 8), (16, 8, 32), (16, 32, 8)]
     merger = [(4, 32, 32), (4, 32, 12)]
     assert matmuls == [(16, 1536, 8), *block, *block, *merger, *merger]
@@ -544,8 +532,7 @@ def test_bench_runtime_kernel_graphs_compute_what_they_time():
     import onnxruntime as ort
     from onnx import helper, numpy_helper
 
-    tool = _bench_runtime_tool()
-    graph = tool.int8_group_graph(6, 16, (8, 4))
+    graph = speedbound.int8_group_graph(6, 16, (8, 4))
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
     sess = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
     a = np.random.default_rng(3).standard_normal((6, 16), dtype=np.float32)
@@ -560,9 +547,9 @@ def test_bench_runtime_kernel_graphs_compute_what_they_time():
         )  # activation quantised to 8 bits
     dims = SimpleNamespace(num_heads=4, num_kv_heads=2, head_dim=8)
     new, past = 5, 3
-    feeds = tool.gqa_feeds(dims, new, past)
+    feeds = speedbound.gqa_feeds(dims, new, past)
     model = helper.make_model(
-        tool.gqa_graph(dims, new, past),
+        speedbound.gqa_graph(dims, new, past),
         opset_imports=[helper.make_opsetid("", 18), helper.make_opsetid("com.microsoft", 1)],
     )
     sess = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
@@ -581,7 +568,6 @@ def test_bench_runtime_kernel_graphs_compute_what_they_time():
 def test_bench_runtime_speed_bound_averages_the_steps_floors():
     from types import SimpleNamespace
 
-    tool = _bench_runtime_tool()
     dims = SimpleNamespace(
         hidden_size=16, num_heads=2, num_kv_heads=1, head_dim=8, num_layers=2, num_deepstack=1,
         patch_size=16, merge_size=2, patch_dim=1536,
@@ -596,9 +582,9 @@ def test_bench_runtime_speed_bound_averages_the_steps_floors():
         )
         for n, p in ((20, 4), (30, 2))
     ]
-    b = tool.speed_bound(dims, 32, vision, 64, 100.0, rows, 50.0)
+    b = speedbound.speed_bound(dims, 32, vision, 64, 100.0, rows, 50.0)
     floors = [
-        tool.decoder_floor_ms(dims, 32, r.tokens_recomputed, r.tokens_reused,
+        speedbound.decoder_floor_ms(dims, 32, r.tokens_recomputed, r.tokens_reused,
                               b["int8_group_gflops"], b["gqa_gflops_full_rows"])
         for r in rows
     ]  # fmt: skip

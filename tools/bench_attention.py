@@ -17,12 +17,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
 import numpy as np
+from onnx import TensorProto, helper
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_runtime import _run_times, _session, gqa_feeds, gqa_graph  # noqa: E402
+from memvln_edge.hostinfo import host_description
+from memvln_export.speedbound import gqa_feeds, gqa_graph, run_times, session
 
 
 def reference(q, k, v, past: int, causal: bool) -> np.ndarray:
@@ -53,10 +53,6 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
-    from onnx import TensorProto, helper
-
-    from memvln_edge.hostinfo import host_description
-
     new, past, nh, kvh, hd = args.new, args.past, args.heads, args.kv_heads, args.head_dim
     dims = type("Dims", (), {"num_heads": nh, "num_kv_heads": kvh, "head_dim": hd})
     feeds = gqa_feeds(dims, new, past)
@@ -68,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def record(name, sess, inputs, to_heads, want) -> None:
         out = to_heads(sess.run(None, inputs)[0])
-        times = _run_times(sess, inputs, args.repeats)
+        times = run_times(sess, inputs, args.repeats)
         results[name] = {
             "ms": float(np.median(times)) * 1e3,
             "max_abs_error": float(np.abs(out - want).max()),
@@ -77,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     flat = lambda o: o.reshape(new, nh, hd).transpose(1, 0, 2)  # noqa: E731
     record(
         "GroupQueryAttention",
-        _session(gqa_graph(dims, new, past), {"": 18, "com.microsoft": 1}),
+        session(gqa_graph(dims, new, past), {"": 18, "com.microsoft": 1}),
         feeds,
         flat,
         causal,
@@ -106,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     record(
         "Attention (opset 23, is_causal)",
-        _session(attention, {"": 23}),
+        session(attention, {"": 23}),
         four,
         lambda o: o[0],
         causal,
@@ -136,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     record(
         "MultiHeadAttention (no mask: bidirectional)",
-        _session(mha, {"": 18, "com.microsoft": 1}),
+        session(mha, {"": 18, "com.microsoft": 1}),
         {"q": feeds["q"], "k": keys, "v": values},
         flat,
         reference(q, k, v, past, causal=False),
