@@ -27,25 +27,11 @@ import numpy as np
 from memvln_edge.actions import NUM_ACTIONS, to_low_level
 from memvln_edge.errors import MemVLNError
 from memvln_edge.metrics import aggregate, run_episode
-from memvln_edge.sim import make_env, make_episodes, parse_env_spec
+from memvln_edge.sim import make_env, make_episodes, parse_env_spec, parse_seeds
 
 POLICIES = ("trained", "random")
 REPORTED = ("sr", "spl", "ndtw", "ne", "os", "steps")
 RANDOM_RESOLUTION = 96  # frames a random policy never looks at
-
-
-def parse_seeds(text: str) -> list[int]:
-    """'0-49' or '0,3,7' or '0-9,20-29' -> sorted unique seeds; raises MemVLNError."""
-    seeds: set[int] = set()
-    try:
-        for part in str(text).split(","):
-            lo, sep, hi = part.strip().partition("-")
-            seeds.update(range(int(lo), int(hi) + 1) if sep else [int(lo)])
-    except ValueError:
-        raise MemVLNError(f"--seeds {text!r} is not valid; expected e.g. 0-49 or 0,3,7") from None
-    if not seeds:
-        raise MemVLNError(f"--seeds {text!r} selects no seeds; expected e.g. 0-49")
-    return sorted(seeds)
 
 
 def derangement(n: int, rng: np.random.Generator) -> np.ndarray:

@@ -22,14 +22,19 @@ import sys
 import tempfile
 from pathlib import Path
 
+from PIL import Image
+
+from memvln_edge.actions import to_low_level
+from memvln_edge.errors import MemVLNError
+from memvln_edge.sim import (
+    expert_mid_level_action,
+    make_env,
+    make_episodes,
+    parse_env_spec,
+    parse_seeds,
+)
+
 MAX_DECISIONS = 40
-
-
-def _parse_seeds(text: str) -> list[int]:
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from eval_policy import parse_seeds
-
-    return parse_seeds(text)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,29 +46,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--resolution", type=int, default=96, help="rendered frame side in pixels")
     args = p.parse_args(argv)
 
-    from memvln_edge.errors import MemVLNError
-
     try:
-        seeds = _parse_seeds(args.seeds)
+        seeds = parse_seeds(args.seeds)
         if args.every < 1 or args.resolution < 16:
             raise MemVLNError(
                 f"--every {args.every} / --resolution {args.resolution}; expected >= 1 / >= 16"
             )
         if args.out.exists():
             raise MemVLNError(f"{args.out}: already exists; expected a new folder")
-        from memvln_edge.sim import make_env, parse_env_spec
-
         specs = args.env or ["miniworld:rooms"]
         for spec in specs:
             parse_env_spec(spec)
     except MemVLNError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-
-    from PIL import Image
-
-    from memvln_edge.actions import to_low_level
-    from memvln_edge.sim import expert_mid_level_action, make_episodes
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{args.out.name}.", dir=args.out.parent))

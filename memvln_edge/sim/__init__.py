@@ -40,7 +40,7 @@ from memvln_edge.sim.scenes import (
     make_episode,
     make_episodes,
 )
-from memvln_edge.sim.specs import EnvSpec, parse_env_spec
+from memvln_edge.sim.specs import EnvSpec, parse_env_spec, parse_seeds
 
 
 def _miniworld(resolution: int) -> NavEnv:
@@ -88,5 +88,6 @@ __all__ = [
     "make_episodes",
     "mid_level_from_pose",
     "parse_env_spec",
+    "parse_seeds",
     "shortest_path",
 ]

@@ -1,4 +1,5 @@
-"""Env specs: the ``"miniworld"`` / ``"miniworld:FAMILY"`` strings the CLIs and tools take."""
+"""Env specs and seed lists: the ``"miniworld:FAMILY"`` and ``"0-9,20"`` strings the CLIs and
+tools take."""
 
 from __future__ import annotations
 
@@ -38,3 +39,17 @@ def parse_env_spec(spec: str) -> EnvSpec:
             f"unknown {env} family {family!r} in spec {spec!r}; expected one of {', '.join(allowed)}"
         )
     return EnvSpec(env, family)
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'0-49' or '0,3,7' or '0-9,20-29' -> sorted unique seeds; raises MemVLNError."""
+    seeds: set[int] = set()
+    try:
+        for part in str(text).split(","):
+            lo, sep, hi = part.strip().partition("-")
+            seeds.update(range(int(lo), int(hi) + 1) if sep else [int(lo)])
+    except ValueError:
+        raise MemVLNError(f"seeds {text!r}: not valid; expected e.g. 0-49 or 0,3,7") from None
+    if not seeds:
+        raise MemVLNError(f"seeds {text!r}: selects no seeds; expected e.g. 0-49")
+    return sorted(seeds)
