@@ -29,6 +29,8 @@ import numpy as np
 from memvln_edge import bundle as B
 from memvln_edge.checkpoint import Checkpoint
 from memvln_edge.errors import MemVLNError
+from memvln_edge.preprocess import preprocess_frame
+from memvln_edge.sources.images import list_images
 from memvln_export.trace import TracedGraph
 from memvln_export.validate import INSTRUCTION_WORDS, _Episode, open_session
 
@@ -38,8 +40,6 @@ CALIBRATION_SEED_OFFSET = 1000
 def load_frames(directory: str | Path) -> list[np.ndarray]:
     """RGB uint8 frames of every image in `directory`; MemVLNError naming the problem."""
     from PIL import Image, UnidentifiedImageError
-
-    from memvln_edge.sources.images import list_images
 
     path = Path(directory)
     if not path.is_dir():
@@ -71,7 +71,6 @@ def calibration_feeds(
 
     A resolution that only a profile adds (not a tier of the checkpoint's pyramid, so the
     episode never feeds it) gets `steps` extra frames, two per feed."""
-    from memvln_edge.preprocess import preprocess_frame
     from memvln_export.streamref import streamed_hf_model
 
     seed = seed + CALIBRATION_SEED_OFFSET

@@ -15,9 +15,13 @@ import argparse
 import json
 import signal
 import sys
+import threading
 from pathlib import Path
 
 from memvln_edge.errors import MemVLNError
+from memvln_edge.profiles import load_profile
+from memvln_edge.runtime.info import GPU_PROVIDERS
+from memvln_export.calibrate import load_frames
 from memvln_export.modules import ATTENTION_KINDS
 from memvln_export.quantize import (
     BLOCK_SIZES,
@@ -25,6 +29,7 @@ from memvln_export.quantize import (
     INT4_ALGORITHMS,
     QuantConfig,
 )
+from memvln_export.writer import ExportOptions, export_bundle
 
 
 class _Parser(argparse.ArgumentParser):
@@ -143,13 +148,9 @@ INT8_RECIPES = ("smooth", "dynamic", "blockwise")
 
 
 def _options(args: argparse.Namespace):
-    from memvln_export.writer import ExportOptions
-
     keep = frozenset(k.strip() for k in args.keep_fp.split(",") if k.strip())
     profile = None
     if args.profile is not None:
-        from memvln_edge.profiles import load_profile
-
         profile = load_profile(args.profile)
     qdq = args.qdq if args.qdq is not None else default_qdq(args.precision, profile)
     args.int8_recipe_given = args.int8_recipe is not None or args.smooth_alpha is not None
@@ -196,8 +197,6 @@ def _options(args: argparse.Namespace):
     extra = _extra_resolutions(args, profile)
     images = None
     if args.frames is not None:  # last of the checks: it decodes every image
-        from memvln_export.calibrate import load_frames
-
         images = load_frames(args.frames)
         if qdq and len(images) < 2:
             raise MemVLNError(
@@ -266,8 +265,6 @@ def precision_args(token: str) -> list[str]:
 def default_qdq(precision: str, profile) -> bool:
     """Static int8 for an --int8 export to a profile whose providers include CUDA/TensorRT: their
     kernel registries have QuantizeLinear/DequantizeLinear but nothing for dynamic int8."""
-    from memvln_edge.runtime.info import GPU_PROVIDERS
-
     on_gpu = profile is not None and any(p in GPU_PROVIDERS for p in profile.providers)
     return on_gpu and precision == "int8"
 
@@ -276,8 +273,6 @@ def default_attention(precision: str, profile) -> str:
     """fused, except for a profile whose providers include CUDA/TensorRT and a precision whose
     attention would be float32 there (onnxruntime's CUDA GroupQueryAttention is float16/bfloat16
     only, so a fused fp32/int8/int4 decoder would run its attention on the CPU provider)."""
-    from memvln_edge.runtime.info import GPU_PROVIDERS
-
     on_gpu = profile is not None and any(p in GPU_PROVIDERS for p in profile.providers)
     return "eager" if on_gpu and precision != "fp16" else "fused"
 
@@ -318,7 +313,6 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     previous = signal.signal(signal.SIGTERM, _terminate) if _main_thread() else None
     try:
-        from memvln_export.writer import export_bundle
 
         def stage(msg: str) -> None:
             if not args.quiet:
@@ -356,8 +350,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main_thread() -> bool:
-    import threading
-
     return threading.current_thread() is threading.main_thread()
 
 

@@ -25,6 +25,7 @@ from typing import Any
 from memvln_edge.errors import MemVLNError
 from memvln_edge.sizes import RELEASED
 from memvln_edge.spec import DEFAULT_ACTION_TOKENS, PyramidConfig
+from memvln_export.tiny import checkpoint_dir, instruction_corpus, write_json, write_side_files
 
 _SPECIAL_IDS = {
     "<|endoftext|>": 151643,
@@ -107,8 +108,6 @@ def real_tokenizer(seed: int) -> Any:
     """The project's BPE padded to Qwen's special-token ids, plus the ten action tokens."""
     from tokenizers import AddedToken, Tokenizer, decoders, models, pre_tokenizers, trainers
 
-    from memvln_export.tiny import instruction_corpus
-
     base = Tokenizer(models.BPE())
     base.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
     trainer = trainers.BpeTrainer(
@@ -150,8 +149,6 @@ def make_real_checkpoint(
     """Write the checkpoint atomically (temp dir, then rename), one shard in memory at a time."""
     import torch
     from safetensors.torch import save_file
-
-    from memvln_export.tiny import checkpoint_dir, write_json, write_side_files
 
     out = Path(out)
     if out.exists() and not overwrite:

@@ -30,6 +30,7 @@ import numpy as np
 
 from memvln_edge import bundle as B
 from memvln_edge.checkpoint import Checkpoint
+from memvln_edge.preprocess import preprocess_frame
 from memvln_export.trace import TracedGraph
 
 INSTRUCTION_WORDS = (
@@ -424,8 +425,6 @@ def _tier_index(seq) -> dict[int, list[int]]:
 def _reference_phase(ep: _Episode, steps: int, graphs: list[TracedGraph], instruction: str):
     """The whole episode through transformers, before any onnxruntime session exists: the
     validation peak is the larger of the two phases, not their sum (memvln_export.budget)."""
-    from memvln_edge.preprocess import preprocess_frame
-
     torch, model = ep.torch, ep.model
     ep.policy.reset(instruction)
     out: list[_RefStep] = []

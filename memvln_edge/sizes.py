@@ -12,6 +12,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from memvln_edge.checkpoint import expected_tensors
+
 
 def _released(
     hidden: int,
@@ -91,8 +93,6 @@ RELEASED: dict[str, dict[str, Any]] = {
 def parameter_counts(config: dict[str, Any]) -> dict[str, int]:
     """{"decoder": text layers + final norm, "vision": the vision tower, "embeddings": the text
     table, "lm_head": an untied head (0 when tied)} for a Qwen3-VL config."""
-    from memvln_edge.checkpoint import expected_tensors
-
     counts = {"decoder": 0, "vision": 0, "embeddings": 0, "lm_head": 0}
     tied = bool(
         config.get("tie_word_embeddings", config["text_config"].get("tie_word_embeddings", False))

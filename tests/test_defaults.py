@@ -76,7 +76,7 @@ def export_bundle(opts, on_stage=None):
         FAIL
         raise AssertionError("the failure did not unwind the export")
 
-writer.export_bundle = export_bundle
+cli.export_bundle = export_bundle
 sys.exit(cli.main(sys.argv[1:]))
 """
 

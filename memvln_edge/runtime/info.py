@@ -5,11 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from memvln_edge.bundle import Bundle
 from memvln_edge.memory import tokens_per_frame, visual_token_budget
 from memvln_edge.profiles import load_profile
 from memvln_edge.runtime import memplan
 from memvln_edge.runtime.install_hint import install_hint
 from memvln_edge.runtime.sessions import available_providers, resolve_providers
+from memvln_edge.sizes import RELEASED
 from memvln_edge.spec import PyramidConfig
 
 
@@ -67,8 +69,6 @@ def bundle_info(bundle_dir: str | Path, profile_name: str = "cpu") -> dict[str, 
     and chunking; `fits` plans each released size (2B/4B/8B) at each precision against the
     profile's `memory_mb` (or this host's available memory).
     """
-    from memvln_edge.bundle import Bundle
-
     bundle = Bundle.open(bundle_dir)
     profile = load_profile(profile_name)
     spec = bundle.spec
@@ -173,8 +173,6 @@ def available_mb(profile) -> float | None:
 
 def size_fits(profile, pyramid) -> dict[str, dict[str, Any]]:
     """For each released size and precision: the planned MiB and whether it fits the profile."""
-    from memvln_edge.sizes import RELEASED
-
     avail = available_mb(profile)
     out: dict[str, dict[str, Any]] = {}
     for size, config in RELEASED.items():

@@ -21,6 +21,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from memvln_edge.sizes import parameter_counts
+
 BASE_MB = 300.0
 ARENA_FACTOR = 2.0
 # Resident bytes per byte on disk, by quantisation method, on the CPU provider.
@@ -142,8 +144,6 @@ def bundle_weights_mb(bundle) -> dict[str, float]:
 
 def size_plan(config: dict[str, Any], precision: str, pyramid, decoder_chunk: int = 0) -> dict:
     """The plan of a hypothetical bundle of a released config (memvln_edge.sizes.RELEASED)."""
-    from memvln_edge.sizes import parameter_counts
-
     tc, vc = config["text_config"], config["vision_config"]
     counts = parameter_counts(config)
     factor = WEIGHT_FACTOR[METHOD_OF[precision]] * BYTES_PER_PARAM[precision] / 2**20

@@ -14,6 +14,7 @@ from typing import Any
 
 from memvln_edge.actions import LowLevel, to_low_level
 from memvln_edge.metrics import VLNCE_MAX_STEPS, episode_metrics
+from memvln_edge.sim import make_env, make_episode
 from memvln_edge.sources.base import Frame, FrameSource, SourceEnded
 
 
@@ -36,8 +37,6 @@ class SimSource(FrameSource):
     @classmethod
     def from_spec(cls, spec: str, seed: int = 0, resolution: int | None = None) -> SimSource:
         """`miniworld` or `miniworld:FAMILY`; the episode is the family's episode for `seed`."""
-        from memvln_edge.sim import make_env, make_episode
-
         env, family = make_env(spec, resolution=resolution or 128)
         return cls(env, make_episode(family, seed))
 
