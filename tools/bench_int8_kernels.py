@@ -1,0 +1,127 @@
+"""One decoder-sized MatMul under each weight format, interleaved: time and SQNR.
+
+    python tools/bench_int8_kernels.py [--m 512 --k 2048 --n 6144] [--repeats 6] [--outliers]
+
+The 2B geometry's MLP up-projection by default (a 512-token prefill chunk, hidden 2048, MLP
+6144), random N(0, 0.02) weights and N(0, 1) activations; --outliers scales 4 input channels by
+60 and the first 100 rows by 8 (the activation outliers of LLM.int8 / SmoothQuant, and a
+prefill's mixed visual and text token scales). Formats, as the export writes them
+(memvln_export.quantize): fp32; dynamic int8 (quantize_dynamic, per-channel 7-bit weights,
+per-tensor uint8 activations); MatMulNBits 4 and 8 bits, blocks of 32 and 128, accuracy_level 0
+(float compute) and 4 (int8 activations per block). The runs take turns (every format once per
+round), so a shared machine's load weighs on all alike; the median of the rounds after the first
+is reported, as a ratio to fp32 and to dynamic int8. SQNR is against a float64 product. Ends
+with one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _matmul(w: np.ndarray):
+    from onnx import TensorProto, helper, numpy_helper
+
+    k, n = w.shape
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["x", "w"], ["y"])],
+        "matmul",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["m", k])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["m", n])],
+        [numpy_helper.from_array(w, "w")],
+    )
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+
+
+def formats(w: np.ndarray, work: Path) -> dict:
+    import onnx
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+    from onnxruntime.quantization import matmul_nbits_quantizer as nbits
+
+    models = {"fp32": _matmul(w)}
+    onnx.save(models["fp32"], str(work / "fp32.onnx"))
+    quantize_dynamic(
+        str(work / "fp32.onnx"),
+        str(work / "dynamic.onnx"),
+        per_channel=True,
+        reduce_range=True,
+        weight_type=QuantType.QInt8,
+        extra_options={"MatMulConstBOnly": True},
+    )
+    models["dynamic_int8"] = onnx.load(str(work / "dynamic.onnx"))
+    for bits in (4, 8):
+        for block in (32, 128):
+            for level in (0, 4):
+                config = nbits.DefaultWeightOnlyQuantConfig(
+                    block_size=block, is_symmetric=True, bits=bits, accuracy_level=level or None
+                )
+                q = nbits.MatMulNBitsQuantizer(_matmul(w), algo_config=config)
+                q.process()
+                models[f"nbits{bits}_b{block}_acc{level}"] = q.model.model
+    return models
+
+
+def main(argv: list[str] | None = None) -> int:
+    import logging
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--m", type=int, default=512)
+    p.add_argument("--k", type=int, default=2048)
+    p.add_argument("--n", type=int, default=6144)
+    p.add_argument("--repeats", type=int, default=6)
+    p.add_argument("--outliers", action="store_true")
+    args = p.parse_args(argv)
+    logging.disable(logging.INFO)  # the quantisers log a line per node
+    import onnxruntime as ort
+
+    from memvln_edge.hostinfo import host_description
+
+    rng = np.random.default_rng(0)
+    w = (rng.standard_normal((args.k, args.n)) * 0.02).astype(np.float32)
+    x = rng.standard_normal((args.m, args.k)).astype(np.float32)
+    if args.outliers:
+        x[:, :4] *= 60
+        x[:100] *= 8
+    ref = x.astype(np.float64) @ w.astype(np.float64)
+    with tempfile.TemporaryDirectory() as tmp:
+        models = formats(w, Path(tmp))
+    sessions = {
+        name: ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
+        for name, m in models.items()
+    }
+    times: dict[str, list[float]] = {name: [] for name in sessions}
+    for _ in range(args.repeats + 1):
+        for name, s in sessions.items():
+            t0 = time.perf_counter()
+            s.run(None, {"x": x})
+            times[name].append(time.perf_counter() - t0)
+    median = {name: float(np.median(t[1:])) for name, t in times.items()}
+    rows = {}
+    for name, s in sessions.items():
+        y = s.run(None, {"x": x})[0].astype(np.float64)
+        rows[name] = {
+            "ms": round(1e3 * median[name], 2),
+            "vs_fp32": round(median[name] / median["fp32"], 3),
+            "vs_dynamic_int8": round(median[name] / median["dynamic_int8"], 3),
+            "sqnr_db": round(float(10 * np.log10((ref**2).sum() / ((ref - y) ** 2).sum())), 1),
+        }
+    summary = {
+        "bench": "int8_kernels",
+        "shape": [args.m, args.k, args.n],
+        "outliers": args.outliers,
+        "rounds": args.repeats,
+        "machine": host_description(),
+        "formats": rows,
+    }
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
