@@ -279,8 +279,6 @@ class PatchMerger(nn.Module):
 
 # ------------------------------------------------------------------------------------ decoder
 
-ATTENTION_KINDS = ("eager", "fused")
-
 
 def causal_bias(attention_mask: torch.Tensor, n: int, p: int) -> torch.Tensor:
     """[B, 1, L, P+L] additive mask: query i (at position P+i) sees keys <= P+i that the
@@ -292,6 +290,25 @@ def causal_bias(attention_mask: torch.Tensor, n: int, p: int) -> torch.Tensor:
         :, None, None, :
     ].bool()
     return torch.where(allowed, 0.0, torch.finfo(torch.float32).min)
+
+
+def attend(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    bias: torch.Tensor,
+    kv_heads: int,
+    scale: float,
+) -> torch.Tensor:
+    """Eager grouped-query attention, the one in this file: q [B, heads, Lq, D] over k, v
+    [B, kv_heads, T, D] plus the additive ``bias`` (broadcast to [B, heads, Lq, T]) ->
+    [B, Lq, heads * D]. Query head i reads key/value head i // (heads / kv_heads)."""
+    b, heads, lq, d = q.shape
+    t, rep = k.shape[2], heads // kv_heads
+    kr = k[:, :, None].expand(b, kv_heads, rep, t, d).reshape(b, heads, t, d)
+    vr = v[:, :, None].expand(b, kv_heads, rep, t, d).reshape(b, heads, t, d)
+    scores = torch.matmul(q, kr.transpose(-1, -2)) * scale + bias
+    return torch.matmul(torch.softmax(scores, dim=-1), vr).transpose(1, 2).reshape(b, lq, -1)
 
 
 def gqa(
@@ -314,7 +331,7 @@ def gqa(
     attention_mask.shape[1], both int32: with an all-ones mask the new tokens sit at P..P+L-1 and
     attend causally to the P past ones. GQA reads seqlens_k as right padding, so a B > 1 batch
     with left padding (or holes) in attention_mask is not what the eager path computes.
-    Outside export it is the eager reference below."""
+    Outside export it is ``attend`` with the causal bias."""
     b, n, _ = query.shape
     kv, p, d = past_key.shape[1], past_key.shape[2], past_key.shape[3]
     if torch.onnx.is_in_onnx_export():
@@ -332,19 +349,17 @@ def gqa(
     q = query.reshape(b, n, num_heads, d).transpose(1, 2)
     k = torch.cat([past_key, key.reshape(b, n, kv_num_heads, d).transpose(1, 2)], dim=2)
     v = torch.cat([past_value, value.reshape(b, n, kv_num_heads, d).transpose(1, 2)], dim=2)
-    rep = num_heads // kv_num_heads
-    kr, vr = k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
-    scores = q @ kr.transpose(-1, -2) * scale + causal_bias(attention_mask, n, p)
-    out = (torch.softmax(scores, dim=-1) @ vr).transpose(1, 2).reshape(b, n, -1)
-    return out, k, v
+    return attend(q, k, v, causal_bias(attention_mask, n, p), kv_num_heads, scale), k, v
 
 
 class RMSNorm(nn.Module):
-    def __init__(self, weight: torch.Tensor, eps: float) -> None:
+    """RMSNorm over the last axis; ``fused``: one SimplifiedLayerNormalization node in ONNX."""
+
+    def __init__(self, weight: torch.Tensor, eps: float, fused: bool = False) -> None:
         super().__init__()
         self.weight = nn.Parameter(weight, requires_grad=False)
         self.eps = eps
-        self.fused = False
+        self.fused = fused
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.fused and torch.onnx.is_in_onnx_export():
@@ -362,96 +377,112 @@ class RMSNorm(nn.Module):
         return self.weight * (x * torch.rsqrt(variance + self.eps))
 
 
+# A layer's attention: (q [B, Lq, heads, D] and k [B, L, kv_heads, D], both normed; v
+# [B, L, kv_heads * D]; cos, sin [B, 1, L, D]; mask; past K/V [B, kv_heads, P, D]) ->
+# (out [B, Lq, heads * D], present K/V [B, kv_heads, P + L, D]). M-RoPE is applied inside, in
+# the layout each implementation computes in.
+
+
+class EagerAttention:
+    """MatMul/Softmax ops in [B, heads, L, D] layout (``attend``). ``mask`` is the prologue's
+    additive causal bias [B, 1, L, P+L]; with ``last_only`` (one query, the last position: its
+    causal window is every key, so only padding applies) it is the [B, P+L] attention mask."""
+
+    def __init__(self, dims: TextDims, last_only: bool = False) -> None:
+        self.kv_heads, self.head_dim = dims.num_kv_heads, dims.head_dim
+        self.scale = dims.head_dim**-0.5
+        self.last_only = last_only
+
+    def __call__(self, q, k, v, cos, sin, mask, past_k, past_v):
+        b, n = k.shape[0], k.shape[1]
+        q, k = q.transpose(1, 2), k.transpose(1, 2)
+        v = v.reshape(b, n, self.kv_heads, self.head_dim).transpose(1, 2)
+        q_cos, q_sin = (cos[:, :, -1:], sin[:, :, -1:]) if self.last_only else (cos, sin)
+        q = q * q_cos + rotate_half(q) * q_sin
+        k = torch.cat([past_k, k * cos + rotate_half(k) * sin], dim=2)
+        v = torch.cat([past_v, v], dim=2)
+        if self.last_only:
+            mask = torch.where(mask[:, None, None, :] > 0, 0.0, torch.finfo(q.dtype).min)
+            mask = mask.to(q.dtype)
+        return attend(q, k, v, mask, self.kv_heads, self.scale), k, v
+
+
+class FusedAttention:
+    """One ``gqa`` call (com.microsoft.GroupQueryAttention in ONNX) in [B, L, heads, D] layout,
+    the one GQA takes; ``mask`` is the [B, P+L] attention mask. GQA takes as many queries as new
+    keys, so it has no last-position-only form."""
+
+    def __init__(self, dims: TextDims, last_only: bool = False) -> None:
+        if last_only:
+            raise ValueError("fused attention has no last-position-only form; expected eager")
+        self.heads, self.kv_heads = dims.num_heads, dims.num_kv_heads
+        self.scale = dims.head_dim**-0.5
+
+    def __call__(self, q, k, v, cos, sin, mask, past_k, past_v):
+        b, n = k.shape[0], k.shape[1]
+        cos, sin = cos.transpose(1, 2), sin.transpose(1, 2)  # [B, L, 1, hd]
+        q = q * cos + rotate_half(q) * sin
+        k = k * cos + rotate_half(k) * sin
+        return gqa(
+            q.reshape(b, n, -1), k.reshape(b, n, -1), v.reshape(b, n, -1), past_k, past_v, mask,
+            self.heads, self.kv_heads, self.scale,
+        )  # fmt: skip
+
+
+ATTENTION = {"eager": EagerAttention, "fused": FusedAttention}
+ATTENTION_KINDS = tuple(ATTENTION)
+
+
 class DecoderLayer(nn.Module):
-    def __init__(self, state: dict[str, torch.Tensor], prefix: str, dims: TextDims) -> None:
+    """One text decoder layer: h, cos, sin, mask, past K/V -> h, present K/V.
+
+    Chosen here, once: ``attention`` (ATTENTION: "eager" or "fused"), ``last_only`` (the last
+    layer: K/V, the present, for every new token, but attention, o_proj and the MLP for the last
+    position only, the one the action head reads; eager attention) and ``fused_norms`` (each
+    RMSNorm one SimplifiedLayerNormalization node).
+    """
+
+    def __init__(
+        self,
+        state: dict[str, torch.Tensor],
+        prefix: str,
+        dims: TextDims,
+        attention: str = "eager",
+        last_only: bool = False,
+        fused_norms: bool = False,
+    ) -> None:
         super().__init__()
         eps, bias = dims.rms_norm_eps, dims.attention_bias
-        self.input_norm = RMSNorm(_take(state, prefix + "input_layernorm.weight"), eps)
-        self.post_norm = RMSNorm(_take(state, prefix + "post_attention_layernorm.weight"), eps)
+
+        def norm(name: str) -> RMSNorm:
+            return RMSNorm(_take(state, prefix + name), eps, fused_norms)
+
+        self.input_norm = norm("input_layernorm.weight")
+        self.post_norm = norm("post_attention_layernorm.weight")
         a = prefix + "self_attn."
         self.q_proj = _linear(state, a + "q_proj", bias)
         self.k_proj = _linear(state, a + "k_proj", bias)
         self.v_proj = _linear(state, a + "v_proj", bias)
         self.o_proj = _linear(state, a + "o_proj", bias)
-        self.q_norm = RMSNorm(_take(state, a + "q_norm.weight"), eps)
-        self.k_norm = RMSNorm(_take(state, a + "k_norm.weight"), eps)
+        self.q_norm = norm("self_attn.q_norm.weight")
+        self.k_norm = norm("self_attn.k_norm.weight")
         m = prefix + "mlp."
         self.gate_proj = _linear(state, m + "gate_proj", False)
         self.up_proj = _linear(state, m + "up_proj", False)
         self.down_proj = _linear(state, m + "down_proj", False)
         self.heads, self.kv_heads, self.head_dim = dims.num_heads, dims.num_kv_heads, dims.head_dim
-        self.scale = dims.head_dim**-0.5
-        self.fused = False
+        self.attention = ATTENTION[attention](dims, last_only)
+        self.last_only = last_only
 
-    def forward(self, h, cos, sin, bias, past_k, past_v):
-        if self.fused:
-            return self.forward_fused(h, cos, sin, bias, past_k, past_v)
+    def forward(self, h, cos, sin, mask, past_k, past_v):
         b, n, _ = h.shape
         x = self.input_norm(h)
-        q = self.q_norm(self.q_proj(x).reshape(b, n, self.heads, self.head_dim)).transpose(1, 2)
-        k = self.k_norm(self.k_proj(x).reshape(b, n, self.kv_heads, self.head_dim)).transpose(1, 2)
-        v = self.v_proj(x).reshape(b, n, self.kv_heads, self.head_dim).transpose(1, 2)
-        q = q * cos + rotate_half(q) * sin
-        k = k * cos + rotate_half(k) * sin
-        k = torch.cat([past_k, k], dim=2)
-        v = torch.cat([past_v, v], dim=2)
-        return self.mlp(h + self.o_proj(self.attend(q, k, v, bias))), k, v
-
-    def attend(self, q, k, v, bias):
-        """Eager GQA: q [B, heads, Lq, D] over k, v [B, kv_heads, T, D] -> [B, Lq, heads * D]."""
-        b, _, lq, _ = q.shape
-        t, rep = k.shape[2], self.heads // self.kv_heads
-        kr = (
-            k[:, :, None]
-            .expand(b, self.kv_heads, rep, t, self.head_dim)
-            .reshape(b, self.heads, t, self.head_dim)
-        )
-        vr = (
-            v[:, :, None]
-            .expand(b, self.kv_heads, rep, t, self.head_dim)
-            .reshape(b, self.heads, t, self.head_dim)
-        )
-        scores = torch.matmul(q, kr.transpose(-1, -2)) * self.scale + bias
-        return torch.matmul(torch.softmax(scores, dim=-1), vr).transpose(1, 2).reshape(b, lq, -1)
-
-    def forward_fused(self, h, cos, sin, attention_mask, past_k, past_v):
-        """The same layer through one gqa() call (com.microsoft.GroupQueryAttention in
-        ONNX): q/k RMS norm and M-RoPE stay here, in BSNH layout, which is what GQA takes."""
-        b, n, _ = h.shape
-        x = self.input_norm(h)
-        q = self.q_norm(self.q_proj(x).reshape(b, n, self.heads, self.head_dim))
+        xq = x[:, -1:] if self.last_only else x
+        q = self.q_norm(self.q_proj(xq).reshape(b, xq.shape[1], self.heads, self.head_dim))
         k = self.k_norm(self.k_proj(x).reshape(b, n, self.kv_heads, self.head_dim))
-        v = self.v_proj(x).reshape(b, n, -1)
-        cos, sin = cos.transpose(1, 2), sin.transpose(1, 2)  # [B, L, 1, hd]
-        q = q * cos + rotate_half(q) * sin
-        k = k * cos + rotate_half(k) * sin
-        out, k, v = gqa(
-            q.reshape(b, n, -1), k.reshape(b, n, -1), v, past_k, past_v, attention_mask,
-            self.heads, self.kv_heads, self.scale,
-        )  # fmt: skip
-        return self.mlp(h + self.o_proj(out)), k, v
-
-    def forward_last(self, h, cos, sin, attention_mask, past_k, past_v):
-        """The last layer: K/V (the present) for every new token, but attention, o_proj and the
-        MLP for the last position only, the one the action head reads. Exact: the last token's
-        causal window is every token, so only the attention mask's padding applies."""
-        b, n, _ = h.shape
-        # cos, sin: [B, 1, L, hd] (DecoderStep.rotary)
-        x = self.input_norm(h)
-        k = self.k_norm(self.k_proj(x).reshape(b, n, self.kv_heads, self.head_dim)).transpose(1, 2)
-        v = self.v_proj(x).reshape(b, n, self.kv_heads, self.head_dim).transpose(1, 2)
-        k = torch.cat([past_k, k * cos + rotate_half(k) * sin], dim=2)
-        v = torch.cat([past_v, v], dim=2)
-        x_last = x[:, -1:]
-        q = self.q_norm(self.q_proj(x_last).reshape(b, 1, self.heads, self.head_dim)).transpose(
-            1, 2
-        )
-        q = q * cos[:, :, -1:] + rotate_half(q) * sin[:, :, -1:]
-        pad = torch.where(attention_mask[:, None, None, :] > 0, 0.0, torch.finfo(h.dtype).min).to(
-            h.dtype
-        )
-        out = self.attend(q, k, v, pad)
-        return self.mlp(h[:, -1:] + self.o_proj(out)), k, v
+        out, k, v = self.attention(q, k, self.v_proj(x), cos, sin, mask, past_k, past_v)
+        residual = h[:, -1:] if self.last_only else h
+        return self.mlp(residual + self.o_proj(out)), k, v
 
     def mlp(self, h: torch.Tensor) -> torch.Tensor:
         x = self.post_norm(h)

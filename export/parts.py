@@ -33,6 +33,7 @@ from memvln_edge.checkpoint import Checkpoint, TensorInfo
 from memvln_edge.errors import CheckpointError
 from memvln_export import modules as M
 from memvln_export import trace
+from memvln_export.smooth import SmoothedLayer
 from memvln_export.stitch import DataFile, Part, stack_nodes, stitch
 
 _TORCH_DTYPES = {"BF16": torch.bfloat16, "F16": torch.float16, "F32": torch.float32}
@@ -143,14 +144,17 @@ class DecoderPrologue(nn.Module):
 class DecoderLayerPart(nn.Module):
     """One decoder layer (plus its DeepStack addend): h, cos, sin, mask, past -> h, present."""
 
-    def __init__(self, layer: M.DecoderLayer, index: int, last: bool) -> None:
+    def __init__(self, layer: M.DecoderLayer, index: int) -> None:
         super().__init__()
         self.layers = nn.ModuleDict({str(index): layer})  # node names /layers.{i}/...
-        self.index, self.last = str(index), last
+        self.index = str(index)
 
     def forward(self, h, cos, sin, mask, past_k, past_v, deepstack=None):
         layer = self.layers[self.index]
-        step = layer.forward_last if self.last else layer
+        # The last layer's own ops (M-RoPE, attention, residuals) are traced at the graph root, as
+        # they always have been: calling forward skips the module scope, and the fp16 pass keeps
+        # root nodes fp32 (quantize._fp16), so the attention the action head reads stays fp32.
+        step = layer.forward if layer.last_only else layer
         h, k, v = step(h, cos, sin, mask, past_k, past_v)
         if deepstack is not None:
             h = h + deepstack
@@ -259,7 +263,7 @@ def _layer_inputs(plan: PartsPlan, i: int, last: bool) -> dict[str, tuple[torch.
         "cos": (torch.randn(b, 1, n, t.head_dim), {0: _DYN, 2: _DYN}),
         "sin": (torch.randn(b, 1, n, t.head_dim), {0: _DYN, 2: _DYN}),
     }
-    # The fused layers and the last layer (forward_last: its one query sees every key) take the
+    # The fused layers and the last layer (last_only: its one query sees every key) take the
     # [B, P+L] attention mask; the other eager layers take the prologue's causal bias.
     if plan.attention == "fused" or last:
         x["mask"] = (torch.ones(b, p + n, dtype=torch.int64), {0: _DYN, 1: _DYN})
@@ -312,15 +316,13 @@ def decoder_parts(
         prefix = f"{M.TEXT_PREFIX}layers.{i}."
         tensors: Mapping[str, torch.Tensor] = _LayerState(state, prefix)
         if smoothing is not None:
-            from memvln_export.smooth import SmoothedLayer
-
             stats, alpha = smoothing
             tensors = SmoothedLayer(tensors, prefix, stats, i, alpha, t.num_heads,
                                     t.num_kv_heads, t.head_dim)  # fmt: skip
-        layer = M.DecoderLayer(tensors, prefix, t)
-        _set_fused(layer, fused)
         is_last = i == last and i >= n_ds
-        part = DecoderLayerPart(layer, i, last=is_last)
+        attention = "eager" if is_last else plan.attention
+        layer = M.DecoderLayer(tensors, prefix, t, attention, last_only=is_last, fused_norms=fused)
+        part = DecoderLayerPart(layer, i)
         ins = _layer_inputs(plan, i, is_last)
         file = trace_part(part, ins, ["h_out", "present_key", "present_value"],
                           work / f"layers.{i}.onnx")  # fmt: skip
@@ -335,8 +337,7 @@ def decoder_parts(
         parts.append(Part(on_part(f"layers.{i}", file), f"layers.{i}", wiring,
                           {"h_out": h, "present_key": pkey, "present_value": pvalue}))  # fmt: skip
 
-    norm = M.RMSNorm(state[M.TEXT_PREFIX + "norm.weight"], t.rms_norm_eps)
-    norm.fused = fused
+    norm = M.RMSNorm(state[M.TEXT_PREFIX + "norm.weight"], t.rms_norm_eps, fused)
     epi = DecoderEpilogue(norm, action_rows(state, plan))
     file = trace_part(epi, {"h": (torch.randn(2, 5, t.hidden_size), {0: _DYN, 1: _DYN})},
                       ["action_logits", "last_hidden_state"], work / "epilogue.onnx")  # fmt: skip
@@ -362,12 +363,6 @@ class _LayerState(Mapping[str, torch.Tensor]):
 
     def __len__(self) -> int:
         return sum(1 for _ in self)
-
-
-def _set_fused(module: nn.Module, fused: bool) -> None:
-    for m in module.modules():
-        if isinstance(m, M.DecoderLayer | M.RMSNorm):
-            m.fused = fused
 
 
 def vision_parts(state: LazyState, plan: PartsPlan, work: Path, on_part) -> list[Part]:
