@@ -64,7 +64,7 @@ def gemm_gflops(repeats: int = 10, best: bool = False) -> float:
 def decoder_flops(dims, new_tokens: int, total_tokens: int, intermediate: int) -> float:
     """Dense FLOPs of one decoder call: projections + MLP per new token, attention over total.
 
-    The last layer (export/modules.py, DecoderLayer.forward_last) computes K/V for every new
+    The last layer (export/modules.py, DecoderLayer with last_only) computes K/V for every new
     token but its q/o projections, attention and MLP for the last position only.
     """
     kv = 2 * dims.hidden_size * 2 * dims.num_kv_heads * dims.head_dim
@@ -209,7 +209,7 @@ def decoder_floor_ms(
 
     Only the int8 weight MatMul groups (decoder_groups, each at `group_gflops[name]`) and causal
     attention (the masked half skipped, at `attn_gflops`) cost anything; norms, RoPE, DeepStack
-    adds, activations and the head are free; the last layer, like DecoderLayer.forward_last,
+    adds, activations and the head are free; the last layer, like DecoderLayer(last_only=True),
     pays K/V for every new token and nothing else (at the qkv group's rate).
     """
     groups = decoder_groups(dims, intermediate)

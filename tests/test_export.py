@@ -150,7 +150,7 @@ def test_fused_attention_keeps_the_decoder_contract_and_parity(exports):
         assert [(v.name, str(v.type)) for v in a] == [(v.name, str(v.type)) for v in b]
     ops = [n.op_type for n in gf.node]
     # Every layer but the last is one GQA node; the last attends from its last position only
-    # (DecoderLayer.forward_last), one small Softmax over [B, heads, 1, P+L].
+    # (DecoderLayer with last_only), one small Softmax over [B, heads, 1, P+L].
     assert ops.count("GroupQueryAttention") == mf.dims.num_layers - 1 and ops.count("Softmax") == 1
     assert "Softmax" in _op_types(eager / B.DECODER_FILE)
     # RMSNorm: one onnxruntime SimplifiedLayerNormalization node per norm when fused (input,
