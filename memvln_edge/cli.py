@@ -155,8 +155,16 @@ COMMANDS: list[Callable[[Any], None]] = [
 ]
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a bad command line as one line (exit 2), not usage plus error; its
+    subcommand parsers are of the same class. `--help` still prints the usage."""
+
+    def error(self, message: str) -> None:
+        self.exit(2, f"error: {self.prog}: {message}; expected `{self.prog} --help`'s usage\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="memvln-edge", description=__doc__.split("\n\n")[0])
+    parser = _Parser(prog="memvln-edge", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     for adder in COMMANDS:
         adder(sub)

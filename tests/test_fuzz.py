@@ -7,8 +7,8 @@ decoder), then, for inputs they accept, `memvln_edge.cli.main` (and `memvln_expo
 checkpoints the loader refuses, or every checkpoint in a long run). The property, per case:
 
 - exit 0 with valid output: JSON records on stdout and in every file sink, a `summary:` line;
-- or exit 2 with one `error: ...` line last on stderr (argparse's own errors print their usage
-  lines before it) and no record anywhere;
+- or exit 2 with one `error: ...` line last on stderr (a bad command line included: both CLIs'
+  argparse report it as that one line, without the usage) and no record anywhere;
 - or exit 1 (a fault) with STOP first: a STOP record (action 0 with a reason) on the outputs, or
   as `stop: {...}` on stderr when an output failed, before the `fault at step` line, and as the
   last record of every sink that still works;

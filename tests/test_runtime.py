@@ -278,6 +278,8 @@ def test_sim_run_writes_only_json_records_on_stdout(fp32_bundle):
         (["--bundle", "BUNDLE", "--images", "IMAGES", "--sink", "udp:localhost:notaport"], "port"),
         (["--bundle", "BUNDLE", "--images", "IMAGES", "--text-action"], "--text-action"),
         (["--bundle", "BUNDLE", "--images", "IMAGES", "--max-steps", "0"], "max-steps"),
+        (["--bundle", "BUNDLE", "--images", "IMAGES", "--deadline-ms", "soon"], "soon"),
+        (["--bundle", "BUNDLE", "--no-such-flag"], "--no-such-flag"),
     ],
 )
 def test_bad_arguments_are_one_line_and_exit_2(fp32_bundle, tmp_path, args, needle):
@@ -291,6 +293,7 @@ def test_bad_arguments_are_one_line_and_exit_2(fp32_bundle, tmp_path, args, need
     assert proc.returncode == 2, proc.stderr
     err = proc.stderr.strip().splitlines()
     assert err[-1].startswith("error: ") and needle in err[-1] and "Traceback" not in proc.stderr
+    assert not [line for line in err if line.startswith("usage:")]  # argparse's too: one line
     assert proc.stdout == ""
 
 
