@@ -297,12 +297,22 @@ def _vision_geometry(root: Path, config: dict[str, Any]) -> VisionGeometry:
     vc = config["vision_config"]
     pre = _read_json(root / "preprocessor_config.json", required=False) or {}
     where = root / "preprocessor_config.json"
-    mean = tuple(pre.get("image_mean", DEFAULT_IMAGE_MEAN))
-    std = tuple(pre.get("image_std", DEFAULT_IMAGE_STD))
-    if len(mean) != 3 or len(std) != 3 or any(s <= 0 for s in std):
-        raise CheckpointError(
-            f"{where}: image_mean/image_std = {list(mean)}/{list(std)}; expected three numbers each, std > 0"
+    mean, std = pre.get("image_mean", DEFAULT_IMAGE_MEAN), pre.get("image_std", DEFAULT_IMAGE_STD)
+
+    def numbers(v: Any) -> bool:
+        return (
+            isinstance(v, (list, tuple))
+            and len(v) == 3
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+            and all(math.isfinite(x) for x in v)
         )
+
+    if not (numbers(mean) and numbers(std) and all(s > 0 for s in std)):
+        raise CheckpointError(
+            f"{where}: image_mean/image_std = {mean!r:.80}/{std!r:.80}; expected three finite "
+            "numbers each, std > 0"
+        )
+    mean, std = tuple(mean), tuple(std)
     geometry = VisionGeometry(
         patch_size=vc["patch_size"],
         merge_size=vc["spatial_merge_size"],

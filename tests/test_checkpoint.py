@@ -510,3 +510,25 @@ def test_run_reference_cli_refuses_a_bad_shard(sharded_copy, video, capsys, kind
     damage(sharded_copy)
     argv = ["run", "--reference", str(sharded_copy), "--video", str(video), "--instruction", "go"]
     assert needle in one_error_line(cli.main(argv), capsys)
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("image_std", [[0.5], [0.5], [0.5]]),  # found by the fuzz harness: a TypeError traceback
+        ("image_std", 0.5),
+        ("image_mean", ["a", "b", "c"]),
+        ("image_std", [0.5, 0.5, float("nan")]),
+        ("image_std", [0.5, 0.5, True]),
+    ],
+)
+def test_bad_preprocessor_normalisation_is_one_checkpoint_error(tiny_ckpt, tmp_path, field, value):
+    ck = tmp_path / "ck"
+    shutil.copytree(tiny_ckpt, ck)
+    pre = ck / "preprocessor_config.json"
+    data = json.loads(pre.read_text()) if pre.exists() else {}
+    data[field] = value
+    pre.write_text(json.dumps(data))
+    with pytest.raises(CheckpointError) as err:
+        load_checkpoint(ck)
+    assert "image_mean/image_std" in str(err.value) and "\n" not in str(err.value)

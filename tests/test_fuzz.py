@@ -26,7 +26,8 @@ default bundle (run with no --bundle) resolves to the test bundle instead of bei
 the address space is capped (MEMVLN_FUZZ_MEMORY_GB, default 6) so an input that makes the tools
 allocate without bound fails the case instead of the machine.
 
-Budget: MEMVLN_FUZZ_SECONDS in total (default 60, the CI run), shared by the targets in SHARES.
+Budget: MEMVLN_FUZZ_SECONDS in total (default 60, the CI run, which replays fixed seeds),
+shared by the targets in SHARES.
 Hypothesis runs sessions back to back until a target's share is spent. A longer run:
 
     MEMVLN_FUZZ_SECONDS=600 python -m pytest -q -s tests/test_fuzz.py
@@ -58,10 +59,13 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given, seed, settings
 from hypothesis import strategies as st
 
 BUDGET_S = float(os.environ.get("MEMVLN_FUZZ_SECONDS", "60"))
+# The CI run (no MEMVLN_FUZZ_SECONDS) replays fixed seeds, so a red CI is reproducible and the
+# same commit gives the same cases; a longer run explores new ones every time.
+FIXED_SEEDS = "MEMVLN_FUZZ_SECONDS" not in os.environ
 CASE_LIMIT_S = float(os.environ.get("MEMVLN_FUZZ_CASE_SECONDS", "60"))
 MEMORY_GB = float(os.environ.get("MEMVLN_FUZZ_MEMORY_GB", "6"))
 EXPORT_LOADABLE = os.environ.get("MEMVLN_FUZZ_EXPORTS", "1" if BUDGET_S >= 300 else "0") == "1"
@@ -374,16 +378,20 @@ def fuzz(name: str, strategy: st.SearchStrategy, check) -> None:
         outcome = check(case)
         counts[outcome] = counts.get(outcome, 0) + 1
 
-    examples = 3
+    examples, round_ = 3, 0
     while True:
         t0, before = time.monotonic(), sum(counts.values())
+        run = given(strategy)(one)
+        if FIXED_SEEDS:
+            run = seed(round_)(run)
+        round_ += 1
         settings(
             max_examples=examples,
             deadline=None,
             database=None,
             suppress_health_check=list(HealthCheck),
             print_blob=True,
-        )(given(strategy)(one))()
+        )(run)()
         left = end - time.monotonic()
         done = sum(counts.values()) - before
         if left <= 0 or done == 0:
