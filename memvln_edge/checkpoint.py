@@ -188,11 +188,14 @@ def _read_json(path: Path, required: bool) -> Any:
             )
         return None
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CheckpointError(f"{path}: invalid JSON ({exc}); expected a JSON object") from None
     except RecursionError:  # deeper than the json module's own limit (about 1000 levels)
         raise CheckpointError(f"{path}: nested too deeply; expected a JSON object") from None
+    if not isinstance(data, dict):  # every checkpoint JSON file is an object
+        raise CheckpointError(f"{path}: a JSON {type(data).__name__}; expected a JSON object")
+    return data
 
 
 # Keys that fix a tensor shape must be written out: where transformers' default and the

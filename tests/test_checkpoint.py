@@ -532,3 +532,13 @@ def test_bad_preprocessor_normalisation_is_one_checkpoint_error(tiny_ckpt, tmp_p
     with pytest.raises(CheckpointError) as err:
         load_checkpoint(ck)
     assert "image_mean/image_std" in str(err.value) and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("name", ["preprocessor_config.json", "memvln.json", "config.json"])
+def test_checkpoint_json_that_is_not_an_object_is_one_error(tiny_ckpt, tmp_path, name):
+    ck = tmp_path / "ck"
+    shutil.copytree(tiny_ckpt, ck)
+    (ck / name).write_text("[1, 2, 3]")  # found by the fuzz harness (preprocessor_config.json)
+    with pytest.raises(CheckpointError) as err:
+        load_checkpoint(ck)
+    assert name in str(err.value) and "expected a JSON object" in str(err.value)
