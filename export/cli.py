@@ -169,7 +169,7 @@ def _options(args: argparse.Namespace):
         keep,
         static=qdq,
         smooth_alpha=_smooth_alpha(args, qdq),
-        blockwise=args.int8_recipe == "blockwise" and args.int8_recipe_given,
+        blockwise=args.int8_recipe == "blockwise",
     ).validate()
     if not qdq and args.calibration_steps is not None:
         raise MemVLNError("--calibration-steps applies to --int8 --qdq only")

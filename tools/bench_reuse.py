@@ -67,21 +67,8 @@ def interleaved(policies: dict, stream: list[np.ndarray], fill: int) -> dict[str
 
 
 def stats(rows: list) -> dict:
-    """Steps/s, per-stage latency and token counts of one model's timed steps (as
-    bench_runtime.measure reports them)."""
-    stages: dict[str, list[float]] = {}
-    for r in rows:
-        for k, v in r.latency_ms.items():
-            stages.setdefault(k, []).append(v)
-    total = float(np.mean(stages["total"]))
-    return {
-        "steps_per_s": 1000.0 / total,
-        "latency_ms_p50": {k: float(np.median(v)) for k, v in stages.items()},
-        "latency_ms_mean": {k: float(np.sum(v)) / len(rows) for k, v in stages.items()},
-        "tokens_recomputed": float(np.mean([r.tokens_recomputed for r in rows])),
-        "tokens_reused": float(np.mean([r.tokens_reused for r in rows])),
-        "actions": [r.action_id for r in rows],
-    }
+    """Steps/s, per-stage latency and token counts of one model's timed steps."""
+    return br.stats(rows)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -54,6 +54,11 @@ def measure(policy, stream: list[np.ndarray], fill: int, fill_push_only: bool = 
         else:
             policy.step(f)
     rows = [policy.step(f) for f in stream[fill:]]
+    return {**stats(rows), "_rows": rows}
+
+
+def stats(rows: list) -> dict:
+    """Steps/s, per-stage latency and token counts of a model's timed steps (StepOutputs)."""
     stages: dict[str, list[float]] = {}
     for r in rows:
         for k, v in r.latency_ms.items():
@@ -68,7 +73,6 @@ def measure(policy, stream: list[np.ndarray], fill: int, fill_push_only: bool = 
         "tokens_recomputed": float(np.mean([r.tokens_recomputed for r in rows])),
         "tokens_reused": float(np.mean([r.tokens_reused for r in rows])),
         "actions": [r.action_id for r in rows],
-        "_rows": rows,
     }
 
 
