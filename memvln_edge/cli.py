@@ -17,9 +17,24 @@ import argparse
 import json
 import sys
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
+from memvln_edge import sources
+from memvln_edge.assembler import check_instruction
+from memvln_edge.bundle import Bundle
+from memvln_edge.defaults import ExportInterrupted, default_bundle
 from memvln_edge.errors import MemVLNError
+from memvln_edge.factory import onnx_policy
+from memvln_edge.profiles import DeviceProfile, load_profile
+from memvln_edge.runtime import memplan
+from memvln_edge.runtime.info import available_mb, bundle_info, profile_pyramid
+from memvln_edge.runtime.loop import ControlLoop, LoopConfig, describe
+from memvln_edge.serve.cli import add_run_options, add_serve
+from memvln_edge.serve.client import remote_policy
+from memvln_edge.serve.ros2 import add_ros2  # rclpy is imported when it runs
+from memvln_edge.sinks import make_sinks
+from memvln_edge.sources.rosbag import RosbagSource
 
 SOURCE_FLAGS = ("camera", "video", "images", "sim", "rosbag")
 DEFAULT_INSTRUCTION = "go down the hallway and stop at the red box"
@@ -110,7 +125,7 @@ def _add_run(sub: Any) -> None:
         help="--video: replay at the file's frame rate, like a camera (and with its deadline)",
     )
     p.add_argument("--seed", type=int, default=0, help="--sim: episode seed")
-    _add_serve_client(p)
+    add_run_options(p)  # run --server (no grpc import here)
     p.set_defaults(func=cmd_run)
 
 
@@ -122,37 +137,13 @@ def _add_info(sub: Any) -> None:
 
 
 def _add_evaluation(sub: Any) -> None:
-    from memvln_edge.evaluation.commands import add_eval, add_profile
+    from memvln_edge.evaluation import commands  # it imports this module (with_reuse)
 
-    add_eval(sub)
-    add_profile(sub)
-
-
-def _add_serve_client(p: Any) -> None:
-    from memvln_edge.serve.cli import add_run_options  # run --server (no grpc import here)
-
-    add_run_options(p)
+    commands.add_eval(sub)
+    commands.add_profile(sub)
 
 
-def _add_serve(sub: Any) -> None:
-    from memvln_edge.serve.cli import add_serve
-
-    add_serve(sub)
-
-
-def _add_ros2(sub: Any) -> None:
-    from memvln_edge.serve.ros2 import add_ros2  # rclpy is imported when it runs
-
-    add_ros2(sub)
-
-
-COMMANDS: list[Callable[[Any], None]] = [
-    _add_run,
-    _add_info,
-    _add_evaluation,
-    _add_serve,
-    _add_ros2,
-]
+COMMANDS: list[Callable[[Any], None]] = [_add_run, _add_info, _add_evaluation, add_serve, add_ros2]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -172,20 +163,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # -- run -------------------------------------------------------------------------------------
-def make_policy(args: Any, profile: Any) -> Any:
+def make_policy(args: Any, profile: DeviceProfile) -> Any:
     """The policy named on the command line (or the embedded default bundle)."""
-    from memvln_edge.spec import PyramidConfig
-
-    pyramid = None
-    if profile.pyramid is not None and args.reference is None:
-        pyramid = profile.pyramid
     if args.reference:
         if getattr(args, "reuse", None) or getattr(args, "refresh", None) is not None:
             raise MemVLNError(
                 "--reuse/--refresh are bundle options; expected them with --bundle DIR (the "
                 "reference recomputes every step)"
             )
-        from memvln_edge.reference import ReferencePolicy
+        from memvln_edge.reference import ReferencePolicy  # torch: never on the runtime path
 
         return ReferencePolicy(
             args.reference,
@@ -197,55 +183,15 @@ def make_policy(args: Any, profile: Any) -> Any:
         raise MemVLNError(
             "--text-action is a reference-policy mode; expected it with --reference CKPT"
         )
-    from memvln_edge.runtime.onnx_policy import OnnxPolicy
-    from memvln_edge.runtime.sessions import SessionConfig
-
-    reuse_mode, refresh = reuse_options(args, profile)
-    bundle = args.bundle
-    if bundle is None:
-        from memvln_edge.defaults import default_bundle
-
-        bundle = default_bundle()
-    session = SessionConfig(
-        providers=tuple(profile.providers),
-        intra_op_threads=profile.threads.intra_op,
-        inter_op_threads=profile.threads.inter_op,
-        graph_optimization=profile.graph_optimization,
-        strict=args.strict_provider,
-    )
+    profile = with_reuse(args, profile)
+    bundle = args.bundle if args.bundle is not None else default_bundle()
     check_memory(bundle, profile)  # before any session loads a weight
-    policy = OnnxPolicy(
-        bundle,
-        session=session,
-        reuse=not args.no_reuse,
-        io_binding=profile.io_binding or None,
-        decoder_chunk=profile.decoder_chunk,
-        reuse_mode=reuse_mode,
-        refresh=refresh,
-    )
-    if pyramid is not None:
-        merged = PyramidConfig(
-            counts=pyramid.counts or policy.pyramid.counts,
-            resolutions=pyramid.resolutions or policy.pyramid.resolutions,
-            variant=pyramid.variant or policy.pyramid.variant,
-            long_term_sampling=policy.pyramid.long_term_sampling,
-        )
-        policy = OnnxPolicy(
-            policy.bundle,
-            session=session,
-            reuse=not args.no_reuse,
-            pyramid=merged,
-            io_binding=profile.io_binding or None,
-            decoder_chunk=profile.decoder_chunk,
-            reuse_mode=reuse_mode,
-            refresh=refresh,
-        )
-    return policy
+    return onnx_policy(bundle, profile, strict=args.strict_provider, reuse=not args.no_reuse)
 
 
-def reuse_options(args: Any, profile: Any) -> tuple[str, int | None]:
-    """(reuse mode, refresh) from --reuse/--refresh over the profile's reuse/refresh; raises
-    MemVLNError (one line) for a combination that means nothing."""
+def with_reuse(args: Any, profile: DeviceProfile) -> DeviceProfile:
+    """The profile with --reuse/--refresh over its reuse/refresh (run, eval and profile take
+    both); raises MemVLNError (one line) for a combination that means nothing."""
     mode = getattr(args, "reuse", None) or profile.reuse
     refresh = getattr(args, "refresh", None)
     if refresh is not None and refresh < 0:
@@ -262,18 +208,12 @@ def reuse_options(args: Any, profile: Any) -> tuple[str, int | None]:
         raise MemVLNError(
             "--no-reuse and approximate reuse contradict each other; expected one of them"
         )
-    if mode != "approximate":
-        return mode, None
-    return mode, profile.refresh if refresh is None else refresh
+    return replace(profile, reuse=mode, refresh=profile.refresh if refresh is None else refresh)
 
 
 def check_memory(bundle: Any, profile: Any) -> None:
     """Refuse (one line) a bundle whose memory plan on the profile's pyramid exceeds the
     profile's memory_mb (or, without one, this host's available memory)."""
-    from memvln_edge.bundle import Bundle
-    from memvln_edge.runtime import memplan
-    from memvln_edge.runtime.info import available_mb, profile_pyramid
-
     b = Bundle.open(bundle, verify=False)
     plan = memplan.plan(
         memplan.bundle_shapes(b),
@@ -294,8 +234,7 @@ def check_memory(bundle: Any, profile: Any) -> None:
 
 
 def make_source(args: Any, profile: Any, resolution: int | None = None) -> Any:
-    from memvln_edge.sources import make_source as make
-
+    make = sources.make_source
     if args.camera is not None:
         device: Any = int(args.camera) if args.camera.isdigit() else args.camera
         cam = profile.camera
@@ -305,8 +244,6 @@ def make_source(args: Any, profile: Any, resolution: int | None = None) -> Any:
     if args.images is not None:
         return make("images", args.images)
     if args.rosbag is not None:
-        from memvln_edge.sources.rosbag import RosbagSource
-
         return RosbagSource(args.rosbag, topic=args.topic)
     # Frames rendered at the policy's largest tier: the resolution a sim-trained policy saw.
     return make("sim", args.sim or "miniworld", seed=args.seed, resolution=resolution)
@@ -322,13 +259,6 @@ def deadline_for(source: Any, profile: Any, override: float | None) -> float | N
 
 
 def cmd_run(args: Any) -> int:
-    from dataclasses import replace
-
-    from memvln_edge.assembler import check_instruction
-    from memvln_edge.profiles import load_profile
-    from memvln_edge.runtime.loop import ControlLoop, LoopConfig
-    from memvln_edge.sinks import make_sinks
-
     if args.instruction is not None:
         check_instruction(args.instruction, "--instruction")
     if args.realtime and args.video is None:
@@ -347,12 +277,8 @@ def cmd_run(args: Any) -> int:
     )
     profile = load_profile(args.profile)
     instruction = args.instruction
-    if args.server is not None:  # the policy runs on a memvln-edge serve
-        from memvln_edge.serve.client import remote_policy
-
-        policy = remote_policy(args, profile)
-    else:
-        policy = make_policy(args, profile)
+    remote = args.server is not None  # the policy runs on a memvln-edge serve
+    policy = remote_policy(args, profile) if remote else make_policy(args, profile)
     source = make_source(args, profile, resolution=max(policy.pyramid.resolutions))
     if instruction is None:
         instruction = getattr(source, "instruction", None) if no_source or args.sim else None
@@ -395,8 +321,6 @@ def cmd_run(args: Any) -> int:
 def _close(sink: Any) -> str | None:
     """Close the sinks; a failure is returned as one line (a sink that already failed during
     the run does not fail again here)."""
-    from memvln_edge.runtime.loop import describe
-
     try:
         sink.close()
     except Exception as exc:
@@ -406,15 +330,11 @@ def _close(sink: Any) -> str | None:
 
 # -- info ------------------------------------------------------------------------------------
 def cmd_info(args: Any) -> int:
-    from memvln_edge.runtime.info import bundle_info
-
     print(json.dumps(bundle_info(args.bundle, args.profile), indent=2))
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    from memvln_edge.defaults import ExportInterrupted
-
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

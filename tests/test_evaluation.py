@@ -11,13 +11,9 @@ import pytest
 from memvln_edge.actions import NUM_ACTIONS, to_low_level
 from memvln_edge.errors import MemVLNError
 from memvln_edge.evaluation import commands, fidelity, report, stats
-from memvln_edge.evaluation.episodes_runner import (
-    RESULTS_FILE,
-    EvalSettings,
-    ModelEntry,
-    run_models,
-    run_policy_episode,
-)
+from memvln_edge.evaluation.records import EvalSettings, ModelEntry
+from memvln_edge.evaluation.runner import run_models, run_policy_episode
+from memvln_edge.evaluation.store import RESULTS_FILE
 from memvln_edge.metrics import episode_metrics
 from memvln_edge.policy import PolicyFault, StepOutput
 from memvln_edge.sim import geodesic_distance, list_families, make_env, make_episodes
@@ -371,12 +367,10 @@ def test_latency_summary_counts_absent_stages_as_zero():
 
 
 def test_cli_interrupt_keeps_results_and_exits_130(tiny_ckpt, tmp_path, capsys, monkeypatch):
-    from memvln_edge.evaluation import episodes_runner
-
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(episodes_runner, "run_models", interrupted)
+    monkeypatch.setattr(commands, "run_models", interrupted)
     argv = ["eval", "--reference", str(tiny_ckpt), "--out", str(tmp_path), *SMALL]
     assert commands.main(argv) == commands.EXIT_INTERRUPTED
     err = capsys.readouterr().err.strip().splitlines()

@@ -421,16 +421,17 @@ def test_profiler_entry_builds_the_approximate_policy(fp32_bundle):
     and the identity its resumable results are keyed on."""
     from types import SimpleNamespace
 
-    from memvln_edge.evaluation.commands import _bundle_entry, _with_reuse
+    from memvln_edge.cli import with_reuse
+    from memvln_edge.evaluation.commands import bundle_entry
     from memvln_edge.profiles import load_profile
 
     args = SimpleNamespace(reuse="approximate", refresh=2, no_reuse=False)
-    profile = _with_reuse(load_profile("cpu"), args)
-    entry, _ = _bundle_entry(str(fp32_bundle), "b", profile)
+    profile = with_reuse(args, load_profile("cpu"))
+    entry, _ = bundle_entry(str(fp32_bundle), "b", profile)
     policy = entry.factory()
     assert (policy.reuse_mode, policy.refresh) == ("approximate", 2)
     assert entry.identity["reuse"] == {"mode": "approximate", "refresh": 2}
-    exact, _ = _bundle_entry(str(fp32_bundle), "b", load_profile("cpu"))
+    exact, _ = bundle_entry(str(fp32_bundle), "b", load_profile("cpu"))
     assert "reuse" not in exact.identity and exact.factory().reuse_mode == "exact"
 
 

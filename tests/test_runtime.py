@@ -445,7 +445,7 @@ def test_profile_decoder_chunk_reaches_the_policy(fp32_bundle, tmp_path):
     from types import SimpleNamespace
 
     from memvln_edge.cli import make_policy
-    from memvln_edge.evaluation.commands import _bundle_entry
+    from memvln_edge.evaluation.commands import bundle_entry
     from memvln_edge.profiles import load_profile
 
     path = tmp_path / "chunked.toml"
@@ -461,10 +461,36 @@ def test_profile_decoder_chunk_reaches_the_policy(fp32_bundle, tmp_path):
     )  # fmt: skip
     policy = make_policy(args, profile)
     assert policy.decoder_chunk == 16 and policy.name.endswith("-chunk16")
-    entry, _ = _bundle_entry(str(fp32_bundle), "b", profile)
+    entry, _ = bundle_entry(str(fp32_bundle), "b", profile)
     assert entry.factory().decoder_chunk == 16 and entry.identity["decoder_chunk"] == 16
     with pytest.raises(ValueError, match="decoder_chunk"):
         OnnxPolicy(fp32_bundle, decoder_chunk=1.5)
+
+
+def test_a_profile_pyramid_opens_every_session_once(fp32_bundle, tmp_path, monkeypatch):
+    """run's make_policy merges the profile's [pyramid] before it builds the policy
+    (memvln_edge.factory): one session per graph, and --strict-provider reaches them."""
+    from types import SimpleNamespace
+
+    import onnxruntime as ort
+
+    from memvln_edge.cli import make_policy
+    from memvln_edge.profiles import load_profile
+
+    opened, real = [], ort.InferenceSession
+    monkeypatch.setattr(ort, "InferenceSession", lambda p, **kw: opened.append(p) or real(p, **kw))
+    path = tmp_path / "small.toml"
+    path.write_text(
+        'providers = ["CPUExecutionProvider"]\nprecision = "fp32"\ndeadline_ms = 500\n'
+        "[pyramid]\ncounts = [1, 1, 1]\n"
+    )
+    args = SimpleNamespace(
+        reference=None, text_action=False, bundle=str(fp32_bundle), strict_provider=True,
+        no_reuse=False,
+    )  # fmt: skip
+    policy = make_policy(args, load_profile(path))
+    assert policy.pyramid.counts == (1, 1, 1) and policy.session_config.strict
+    assert len(opened) == len(set(opened)) == len(set(policy.pyramid.resolutions)) + 1
 
 
 def test_profile_decoder_tool_reports_per_operator_time(fp32_bundle):

@@ -1,6 +1,8 @@
 """Evaluation and profiling: `memvln-edge eval` and `memvln-edge profile` (docs/evaluation.md).
 
-- ``episodes_runner``: drive policies on an episode set, resumable (``run_models``);
+- ``records``: settings, model entries and per-episode records (every other module reads them);
+- ``store``: results.jsonl and config.json, so a run resumes;
+- ``runner``: drive policies on an episode set (``run_models``);
 - ``fidelity``: open-loop comparison on the reference's replayed trajectories;
 - ``stats``: percentiles, paired bootstrap CIs, exact McNemar;
 - ``report``: report.json (docs/report-schema.md), report.md, latency.png, sr.png;

@@ -6,24 +6,36 @@
     memvln-edge eval    (--bundle DIR | --reference CKPT) --env ... --episodes N --seed S --out DIR
     memvln-edge eval    --list-envs
 
-The CLI wires these in with ``register_command(add_eval)`` and ``register_command(add_profile)``;
-each subcommand's ``func`` returns the exit status. Bad input raises MemVLNError (the CLI prints
-``error: ...`` and exits 2) before any model is loaded. ``main(argv)`` runs them standalone.
+``memvln_edge.cli`` adds them to its parser with ``add_eval`` and ``add_profile``; each
+subcommand's ``func`` returns the exit status. Bad input raises MemVLNError (the CLI prints
+``error: ...`` and exits 2) before any model is loaded; the library's SettingError, which names
+settings by field, is raised again naming their flags. ``main(argv)`` runs them standalone.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from memvln_edge import cli
+from memvln_edge.bundle import MANIFEST, load_manifest
+from memvln_edge.checkpoint import load_checkpoint, sha256_file
 from memvln_edge.errors import MemVLNError
+from memvln_edge.evaluation.records import EvalSettings, ModelEntry, SettingError
+from memvln_edge.evaluation.report import build_report, write_report
+from memvln_edge.evaluation.runner import run_models
+from memvln_edge.evaluation.store import RESULTS_FILE
+from memvln_edge.factory import onnx_policy
 from memvln_edge.metrics import VLNCE_MAX_STEPS
+from memvln_edge.profiles import DeviceProfile, load_profile
+from memvln_edge.sim import list_families
 
 EXIT_INTERRUPTED = 130
-MANIFEST = "manifest.json"
 
 
 # --------------------------------------------------------------------------------------------
@@ -43,6 +55,9 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--resolution", type=int, default=128, help="simulator frame side (default 128)")
     p.add_argument("--profile", default="cpu", help="device profile for bundles (default: cpu)")
+    p.add_argument(
+        "--strict-provider", action="store_true", help="bundles: refuse to fall back to CPU"
+    )
     p.add_argument(
         "--reuse",
         choices=("exact", "approximate"),
@@ -132,17 +147,10 @@ def directory_size(path: str | Path) -> int:
     return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
 
 
-def _load_manifest(bundle: Path) -> Any:
-    """The bundle's manifest through the bundle contract's own reader (one-line errors)."""
-    from memvln_edge.bundle import load_manifest
-
-    return load_manifest(bundle, verify=False)
-
-
 def bundle_action_tokens(bundle: str | Path) -> tuple[str, ...]:
     """The ten action tokens of a bundle, in table order, as its manifest records them.
     Raises BundleError (a MemVLNError) for a bundle whose manifest does not parse."""
-    return tuple(_load_manifest(Path(bundle)).spec.action_tokens)
+    return tuple(load_manifest(bundle, verify=False).spec.action_tokens)
 
 
 def check_vocabulary(
@@ -174,17 +182,17 @@ def _unique(label: str, taken: set[str]) -> str:
     return out
 
 
-def _reference_entry(path: str, flag: str, dtype: str, label: str, cache: dict) -> Any:
-    """A ModelEntry for a checkpoint; policies of the same (checkpoint, dtype) share weights."""
-    from memvln_edge.checkpoint import load_checkpoint
-    from memvln_edge.evaluation.episodes_runner import ModelEntry
-
+def reference_entry(
+    path: str, flag: str, dtype: str, label: str, cache: dict
+) -> tuple[ModelEntry, tuple[str, ...]]:
+    """A ModelEntry for a checkpoint, and its action tokens; policies of the same (checkpoint,
+    dtype) share weights through ``cache``."""
     root = _require_dir(path, flag, "a MemVLN checkpoint directory")
     ckpt = load_checkpoint(root)
     key = (str(root.resolve()), dtype)
 
     def factory():
-        from memvln_edge.reference import ReferencePolicy
+        from memvln_edge.reference import ReferencePolicy  # torch, only when a reference runs
 
         policy = ReferencePolicy(ckpt, dtype=dtype, model=cache.get(key))
         cache[key] = policy.model
@@ -201,42 +209,26 @@ def _reference_entry(path: str, flag: str, dtype: str, label: str, cache: dict) 
     return entry, tuple(ckpt.spec.action_tokens)
 
 
-def _bundle_entry(path: str, label: str, profile: Any) -> Any:
-    import hashlib
-
-    from memvln_edge.evaluation.episodes_runner import ModelEntry
-
+def bundle_entry(
+    path: str, label: str, profile: DeviceProfile, strict: bool = False
+) -> tuple[ModelEntry, tuple[str, ...]]:
+    """A ModelEntry for a bundle run with ``profile`` (memvln_edge.factory), and its action
+    tokens; ``strict`` refuses a provider the onnxruntime build lacks. The profile's ``[pyramid]``
+    is not applied: the bundle keeps its own, the reference's, so the comparison is like for like.
+    """
+    profile = dataclasses.replace(profile, pyramid=None)
     root = _require_dir(path, "--bundle", "an exported bundle directory")
-    manifest = _load_manifest(root)
-    tokens = tuple(manifest.spec.action_tokens)
-    digest = hashlib.sha256((root / MANIFEST).read_bytes()).hexdigest()
-
-    def factory():
-        from memvln_edge.runtime.onnx_policy import OnnxPolicy
-        from memvln_edge.runtime.sessions import SessionConfig
-
-        session = SessionConfig(
-            providers=tuple(profile.providers),
-            intra_op_threads=profile.threads.intra_op,
-            inter_op_threads=profile.threads.inter_op,
-            graph_optimization=profile.graph_optimization,
-        )
-        return OnnxPolicy(
-            root,
-            session=session,
-            io_binding=profile.io_binding or None,
-            decoder_chunk=profile.decoder_chunk,
-            reuse_mode=profile.reuse,
-            refresh=profile.refresh if profile.reuse == "approximate" else None,
-        )
-
+    manifest = load_manifest(root, verify=False)
     info = {"precision": manifest.precision, "bundle_size_bytes": directory_size(root)}
-    identity: dict[str, Any] = {"manifest": digest}
+    identity: dict[str, Any] = {"manifest": sha256_file(root / MANIFEST)}
     if profile.decoder_chunk:  # chunked int8 logits differ in the last bits: not the same run
         identity["decoder_chunk"] = profile.decoder_chunk
     if profile.reuse == "approximate":  # other logits: not the same run either
         identity["reuse"] = {"mode": profile.reuse, "refresh": profile.refresh}
-    return ModelEntry(label, "bundle", identity, factory, str(root), info), tokens
+    entry = ModelEntry(
+        label, "bundle", identity, lambda: onnx_policy(root, profile, strict), str(root), info
+    )
+    return entry, tuple(manifest.spec.action_tokens)
 
 
 # --------------------------------------------------------------------------------------------
@@ -244,10 +236,7 @@ def _bundle_entry(path: str, label: str, profile: Any) -> Any:
 # --------------------------------------------------------------------------------------------
 
 
-def _settings(args: argparse.Namespace) -> Any:
-    from memvln_edge.evaluation.episodes_runner import EvalSettings
-    from memvln_edge.profiles import load_profile
-
+def _settings(args: argparse.Namespace) -> tuple[EvalSettings, DeviceProfile]:
     settings = EvalSettings(
         env=args.env,
         episodes=args.episodes,
@@ -262,27 +251,12 @@ def _settings(args: argparse.Namespace) -> Any:
         raise MemVLNError(f"--bootstrap {args.bootstrap!r} is not valid; expected an integer >= 1")
     if not args.out:
         raise MemVLNError("--out is required; expected an output directory")
-    return settings, _with_reuse(load_profile(args.profile), args)
-
-
-def _with_reuse(profile: Any, args: argparse.Namespace) -> Any:
-    """The profile with --reuse/--refresh applied (memvln_edge.cli.reuse_options checks them)."""
-    import dataclasses
-
-    from memvln_edge.cli import reuse_options
-
-    mode, refresh = reuse_options(args, profile)
-    return dataclasses.replace(
-        profile, reuse=mode, refresh=profile.refresh if refresh is None else refresh
-    )
+    return settings, cli.with_reuse(args, load_profile(args.profile))
 
 
 def _run(
     args: argparse.Namespace, kind: str, settings: Any, models: list, reference: str | None
 ) -> int:
-    from memvln_edge.evaluation.episodes_runner import RESULTS_FILE, run_models
-    from memvln_edge.evaluation.report import build_report, write_report
-
     try:
         run = run_models(
             settings,
@@ -305,23 +279,37 @@ def _run(
     return 0
 
 
+def _flags(command: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """``command`` with the library's SettingError raised again naming flags, not fields."""
+
+    @functools.wraps(command)
+    def run(args: argparse.Namespace) -> int:
+        try:
+            return command(args)
+        except SettingError as err:
+            raise err.flagged() from None
+
+    return run
+
+
+@_flags
 def cmd_eval(args: argparse.Namespace) -> int:
     """One model alone: closed-loop metrics, latency, memory, fast-action timing."""
     if args.list_envs:
-        from memvln_edge.sim import list_families
-
         print("\n".join(list_families()))
         return 0
     if not (args.bundle or args.reference):
         raise MemVLNError("eval needs a model; expected --bundle DIR or --reference CKPT")
     settings, profile = _settings(args)
     if args.reference:
-        entry, _ = _reference_entry(args.reference, "--reference", args.dtype, "reference", {})
+        entry, _ = reference_entry(args.reference, "--reference", args.dtype, "reference", {})
     else:
-        entry, _ = _bundle_entry(args.bundle, Path(args.bundle).resolve().name, profile)
+        label = Path(args.bundle).resolve().name
+        entry, _ = bundle_entry(args.bundle, label, profile, args.strict_provider)
     return _run(args, "eval", settings, [entry], None)
 
 
+@_flags
 def cmd_profile(args: argparse.Namespace) -> int:
     """The reference, then each compared model, on the same episodes, with deltas and fidelity."""
     if not args.reference:
@@ -331,12 +319,10 @@ def cmd_profile(args: argparse.Namespace) -> int:
     settings, profile = _settings(args)
     cache: dict = {}
     taken = {"reference"}
-    ref, ref_tokens = _reference_entry(
-        args.reference, "--reference", args.dtype, "reference", cache
-    )
+    ref, ref_tokens = reference_entry(args.reference, "--reference", args.dtype, "reference", cache)
     models = [ref]
     for path in args.compare_reference:
-        entry, tokens = _reference_entry(
+        entry, tokens = reference_entry(
             path, "--compare-reference", args.dtype, _unique("reference-compare", taken), cache
         )
         check_vocabulary(
@@ -344,27 +330,16 @@ def cmd_profile(args: argparse.Namespace) -> int:
         )
         models.append(entry)
     for path in args.bundle:
-        entry, tokens = _bundle_entry(path, _unique(Path(path).resolve().name, taken), profile)
+        label = _unique(Path(path).resolve().name, taken)
+        entry, tokens = bundle_entry(path, label, profile, args.strict_provider)
         check_vocabulary(Path(path), tokens, Path(args.reference), ref_tokens)
         models.append(entry)
     return _run(args, "profile", settings, models, ref.label)
 
 
-ADDERS: tuple[Callable[[Any], None], ...] = (add_eval, add_profile)
-
-
 def main(argv: list[str] | None = None) -> int:
-    """Standalone entry point (``python -m memvln_edge.evaluation.commands``), as the CLI does."""
-    parser = argparse.ArgumentParser(prog="memvln-edge")
-    sub = parser.add_subparsers(dest="command", required=True)
-    for adder in ADDERS:
-        adder(sub)
-    args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except MemVLNError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    """Standalone entry point (``python -m memvln_edge.evaluation.commands``): memvln-edge's."""
+    return cli.main(argv)
 
 
 if __name__ == "__main__":

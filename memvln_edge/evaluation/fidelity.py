@@ -19,18 +19,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from memvln_edge.actions import LowLevel
-from memvln_edge.policy import PolicyFault
-
-if TYPE_CHECKING:
-    from memvln_edge.evaluation.episodes_runner import EpisodeResult
-    from memvln_edge.policy import Policy
-    from memvln_edge.sim import Episode, NavEnv
+from memvln_edge.evaluation.records import EpisodeFidelity, EpisodeResult
+from memvln_edge.policy import Policy, PolicyFault
+from memvln_edge.sim import Episode, NavEnv
 
 
 def log_softmax(logits: Sequence[float]) -> np.ndarray:
@@ -52,27 +48,6 @@ def sqnr_db(signal_energy: float, noise_energy: float) -> float:
     if signal_energy == 0:
         return -math.inf
     return 10.0 * math.log10(signal_energy / noise_energy)
-
-
-@dataclass
-class EpisodeFidelity:
-    """Per-episode sums (so episodes pool exactly) and the per-step KL values."""
-
-    episode_id: str
-    steps: int = 0  # decisions compared (reference decisions whose logits were recorded)
-    agree: int = 0
-    faults: int = 0  # steps where the compared policy raised PolicyFault (counted as STOP)
-    kl: list[float] = field(default_factory=list)
-    signal_energy: float = 0.0
-    noise_energy: float = 0.0
-    pose_error_max_m: float = 0.0  # replay drift from the reference's recorded poses
-
-    def to_json(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_json(cls, data: dict[str, Any]) -> EpisodeFidelity:
-        return cls(**data)
 
 
 def compare_step(

@@ -20,11 +20,12 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from memvln_edge.evaluation import fidelity as fidelity_mod
+from memvln_edge.evaluation.records import EpisodeResult, EvalRun, ModelRun
 from memvln_edge.evaluation.stats import (
     DEFAULT_RESAMPLES,
     bootstrap_ci,
@@ -34,9 +35,6 @@ from memvln_edge.evaluation.stats import (
 )
 from memvln_edge.hostinfo import host_description, host_line
 from memvln_edge.metrics import METRIC_KEYS, aggregate
-
-if TYPE_CHECKING:
-    from memvln_edge.evaluation.episodes_runner import EpisodeResult, EvalRun, ModelRun
 
 SCHEMA_VERSION = 1
 REPORT_JSON, REPORT_MD, LATENCY_PNG, SR_PNG = "report.json", "report.md", "latency.png", "sr.png"

@@ -27,6 +27,7 @@ import grpc
 from memvln_edge.actions import ACTIONS
 from memvln_edge.errors import MemVLNError
 from memvln_edge.executor import Executor, ExecutorConfig
+from memvln_edge.factory import with_pyramid
 from memvln_edge.policy import PolicyFault
 from memvln_edge.serve import memvln_pb2 as pb
 from memvln_edge.serve import memvln_pb2_grpc as pb_grpc
@@ -40,6 +41,7 @@ from memvln_edge.serve.sessions import (
     Superseded,
     TooManySessions,
 )
+from memvln_edge.spec import PyramidConfig
 
 SERVICE_NAME = "memvln.v1.Policy"
 SESSION_METADATA = "x-session-id"  # what a load balancer hashes on (docs/deployment.md)
@@ -159,8 +161,6 @@ class PolicyService(pb_grpc.PolicyServicer):
     def _base_for(self, request_pyramid: Any) -> Any:
         """The loaded policy for a session's pyramid: the server's, or one loaded for it
         (sessions asking the same pyramid share it). Raises MemVLNError, TooManySessions."""
-        from memvln_edge.spec import PyramidConfig
-
         base = self.base
         if not request_pyramid.ListFields():
             return base
@@ -186,17 +186,7 @@ class PolicyService(pb_grpc.PolicyServicer):
                     f"{len(self._bases)} pyramids are loaded (at most {MAX_PYRAMIDS}); expected "
                     "one of theirs, or the server's own (leave pyramid unset)"
                 )
-            import inspect
-
-            from memvln_edge.runtime.onnx_policy import OnnxPolicy
-
-            # Every other constructor setting as the base has it (reuse, io_binding, ...).
-            same = {
-                name: getattr(base, name)
-                for name in inspect.signature(OnnxPolicy).parameters
-                if name not in ("bundle", "session", "pyramid") and hasattr(base, name)
-            }
-            variant = OnnxPolicy(base.bundle, session=base.session_config, pyramid=merged, **same)
+            variant = with_pyramid(base, merged)
             self._bases[key] = variant
             return variant
 

@@ -12,86 +12,45 @@ deployed control loop turns into STOP, and so does the runner (the step is marke
 
 Several models (``run_models``) run in a fixed order on the same episodes: the reference first,
 then each compared model, whose open-loop fidelity is measured by replaying the reference's
-recorded trajectories (``memvln_edge.evaluation.fidelity``). Every finished (model, episode) is one
-JSON line in ``OUT/results.jsonl`` keyed by the model label, the episode id and a config hash, so an
-interrupted run keeps what finished and a rerun skips it.
+recorded trajectories (``memvln_edge.evaluation.fidelity``). Every finished (model, episode) is kept
+in ``OUT/results.jsonl`` as it finishes (``memvln_edge.evaluation.store``), so an interrupted run
+keeps what finished and a rerun skips it.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
-import os
 import resource
 import sys
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from statistics import median
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from memvln_edge.actions import STOP_ID, LowLevel, to_low_level
 from memvln_edge.errors import MemVLNError
+from memvln_edge.evaluation.fidelity import replay_episode
+from memvln_edge.evaluation.records import (
+    EpisodeFidelity,
+    EpisodeResult,
+    EvalRun,
+    EvalSettings,
+    ModelEntry,
+    ModelRun,
+    StepRecord,
+)
+from memvln_edge.evaluation.store import ResultStore
 from memvln_edge.metrics import VLNCE_MAX_STEPS, run_episode
-from memvln_edge.policy import PolicyFault
-from memvln_edge.sim import Episode, NavEnv, Pose, StepResult, make_env, make_episodes
-from memvln_edge.sim.episodes import parse_env_spec
+from memvln_edge.policy import Policy, PolicyFault
+from memvln_edge.sim import Episode, NavEnv, Pose, StepResult, make_env
 
-if TYPE_CHECKING:
-    from memvln_edge.evaluation.fidelity import EpisodeFidelity
-    from memvln_edge.policy import Policy
-
-# Bumped when the layout of a results.jsonl line changes: old lines then no longer match.
-RESULTS_VERSION = 1
-RESULTS_FILE = "results.jsonl"
-CONFIG_FILE = "config.json"
 FAST_ACTION_TOKENS = (1, 5, 10)
 
 
 # --------------------------------------------------------------------------------------------
 # One episode
 # --------------------------------------------------------------------------------------------
-
-
-@dataclass
-class StepRecord:
-    """One decision: what the policy returned and the low-level steps actually executed."""
-
-    action_id: int
-    logits: list[float] | None  # None when the step faulted
-    latency_ms: dict[str, float]
-    tokens_recomputed: int
-    tokens_reused: int
-    low_level: list[int]  # executed (the tail of the last decision is cut at max_steps)
-    pose: tuple[float, float, float]  # (x, z, yaw_deg) where the decision was taken
-    fault: bool = False
-
-
-@dataclass
-class EpisodeResult:
-    """A closed-loop episode of one model; ``to_json`` / ``from_json`` round-trip exactly."""
-
-    model: str
-    policy: str
-    episode_id: str
-    seed: int
-    metrics: dict[str, float]
-    stop_called: bool
-    steps: list[StepRecord]
-    trajectory: list[tuple[float, float, float]]  # start pose, then after every low-level step
-    distances: list[float]  # distance to the goal after every low-level step
-
-    def to_json(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_json(cls, data: dict[str, Any]) -> EpisodeResult:
-        fields = dict(data)
-        fields["steps"] = [StepRecord(**{**s, "pose": tuple(s["pose"])}) for s in data["steps"]]
-        fields["trajectory"] = [tuple(p) for p in data["trajectory"]]
-        return cls(**fields)
 
 
 def _pose(p: Pose) -> tuple[float, float, float]:
@@ -192,178 +151,6 @@ def run_policy_episode(
 
 
 # --------------------------------------------------------------------------------------------
-# Settings, models and the results store
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class EvalSettings:
-    """What decides per-episode results (hashed), plus the episode set (not hashed).
-
-    The episode set is ``make_episodes(family, range(seed, seed + episodes))``; it is left out of
-    the hash because results are keyed per episode id, so a rerun with more episodes extends the
-    same results instead of redoing them.
-    """
-
-    env: str = "miniworld"
-    episodes: int = 10
-    seed: int = 0
-    max_steps: int = VLNCE_MAX_STEPS
-    resolution: int = 128
-    profile: str = "cpu"
-    fast_action_frames: int = 3
-    fast_action_repeats: int = 3
-
-    def validate(self) -> EvalSettings:
-        """Raises MemVLNError naming the bad value; returns self."""
-        parse_env_spec(self.env)
-        for name, low in (("episodes", 1), ("max_steps", 1), ("resolution", 8)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                flag = "--" + name.replace("_", "-")
-                raise MemVLNError(f"{flag} {value!r} is not valid; expected an integer >= {low}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise MemVLNError(f"--seed {self.seed!r} is not valid; expected an integer >= 0")
-        if not isinstance(self.fast_action_frames, int) or self.fast_action_frames < 0:
-            raise MemVLNError(
-                f"--fast-action-frames {self.fast_action_frames!r} is not valid; "
-                "expected an integer >= 0"
-            )
-        if not isinstance(self.fast_action_repeats, int) or self.fast_action_repeats < 1:
-            raise MemVLNError(
-                f"--fast-action-repeats {self.fast_action_repeats!r} is not valid; "
-                "expected an integer >= 1"
-            )
-        return self
-
-    @property
-    def env_spec(self) -> str:
-        spec = parse_env_spec(self.env)
-        return f"{spec.env}:{spec.family}"
-
-    def hashed(self) -> dict[str, Any]:
-        return {
-            "results_version": RESULTS_VERSION,
-            "env": self.env_spec,
-            "max_steps": self.max_steps,
-            "resolution": self.resolution,
-            "profile": self.profile,
-        }
-
-    def episode_set(self) -> list[Episode]:
-        family = parse_env_spec(self.env).family
-        return make_episodes(family, range(self.seed, self.seed + self.episodes))
-
-
-@dataclass
-class ModelEntry:
-    """One model to evaluate; ``factory`` builds its policy only when something must run.
-
-    ``identity`` is what makes its results its own (checkpoint digest and dtype, bundle manifest
-    digest): it goes into the config hash. ``info`` is reported as is (precision, size on disk).
-    """
-
-    label: str
-    kind: str  # "reference" or "bundle"
-    identity: dict[str, Any]
-    factory: Callable[[], Policy]
-    path: str | None = None
-    info: dict[str, Any] = field(default_factory=dict)
-
-
-def _digest(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
-
-
-class ResultStore:
-    """``OUT/results.jsonl`` (one finished item a line) and ``OUT/config.json`` (what it holds).
-
-    Opening refuses, as one line, an OUT whose results came from different settings or from a
-    different model under the same label, unless ``overwrite`` (which discards all results).
-    A line cut short by a kill is ignored; lines are flushed and fsynced as they are written.
-    """
-
-    def __init__(
-        self, out: Path, settings: EvalSettings, models: Sequence[ModelEntry], overwrite: bool
-    ) -> None:
-        self.out = Path(out)
-        if self.out.exists() and not self.out.is_dir():
-            raise MemVLNError(f"--out {self.out}: exists and is not a directory")
-        self.out.mkdir(parents=True, exist_ok=True)
-        self.path = self.out / RESULTS_FILE
-        hashed = settings.hashed()
-        self.settings_hash = _digest(hashed)
-        identities = {m.label: {"kind": m.kind, "identity": m.identity} for m in models}
-        self.model_hash = {
-            label: _digest([self.settings_hash, label, ident])
-            for label, ident in identities.items()
-        }
-        config = {"settings": hashed, "settings_hash": self.settings_hash, "models": {}}
-        config_path = self.out / CONFIG_FILE
-        if config_path.is_file() and not overwrite:
-            stored = json.loads(config_path.read_text())
-            self._check_compatible(stored, hashed, identities)
-            config["models"] = dict(stored.get("models", {}))
-        elif overwrite and self.path.exists():
-            self.path.unlink()
-        config["models"].update(identities)
-        tmp = config_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
-        os.replace(tmp, config_path)
-        self._items = self._load()
-
-    def _check_compatible(
-        self, stored: dict[str, Any], hashed: dict[str, Any], identities: dict[str, Any]
-    ) -> None:
-        old = stored.get("settings", {})
-        changed = [f"{k} {old.get(k)!r} -> {v!r}" for k, v in hashed.items() if old.get(k) != v]
-        changed += [
-            f"model {label!r} is a different {ident['kind']} now"
-            for label, ident in identities.items()
-            if stored.get("models", {}).get(label, ident) != ident
-        ]
-        if changed:
-            raise MemVLNError(
-                f"--out {self.out} holds results of different settings ({'; '.join(changed)}); "
-                "expected the same settings to resume, or --overwrite to discard them"
-            )
-
-    def _load(self) -> dict[tuple[str, str, str, str], dict[str, Any]]:
-        items: dict[tuple[str, str, str, str], dict[str, Any]] = {}
-        if not self.path.is_file():
-            return items
-        for line in self.path.read_text().splitlines():
-            try:
-                rec = json.loads(line)
-                items[(rec["kind"], rec["model"], rec["episode_id"], rec["config"])] = rec["data"]
-            except (json.JSONDecodeError, KeyError, TypeError):
-                continue  # a line cut short by an interruption
-        return items
-
-    def key_hash(self, label: str, reference: str | None = None) -> str:
-        if reference is None:
-            return self.model_hash[label]
-        return _digest([self.model_hash[label], self.model_hash[reference]])
-
-    def get(self, kind: str, label: str, episode_id: str, config: str) -> dict[str, Any] | None:
-        return self._items.get((kind, label, episode_id, config))
-
-    def put(self, kind: str, label: str, episode_id: str, config: str, data: dict) -> None:
-        line = {"kind": kind, "model": label, "episode_id": episode_id, "config": config}
-        line["data"] = data
-        with open(self.path, "a+b") as fh:
-            fh.seek(0, os.SEEK_END)
-            if fh.tell() > 0:
-                fh.seek(-1, os.SEEK_END)
-                if fh.read(1) != b"\n":  # a partial line from a kill: never extend it
-                    fh.write(b"\n")
-            fh.write((json.dumps(line, allow_nan=False) + "\n").encode())
-            fh.flush()
-            os.fsync(fh.fileno())
-        self._items[(kind, label, episode_id, config)] = data
-
-
-# --------------------------------------------------------------------------------------------
 # Fast action vs autoregressive decoding
 # --------------------------------------------------------------------------------------------
 
@@ -411,28 +198,6 @@ def measure_fast_action(
 # --------------------------------------------------------------------------------------------
 # Several models on one episode set
 # --------------------------------------------------------------------------------------------
-
-
-@dataclass
-class ModelRun:
-    """Everything measured for one model (the report is computed from these)."""
-
-    entry: ModelEntry
-    policy_name: str
-    episodes: list[EpisodeResult]
-    fidelity: list[EpisodeFidelity] | None = None
-    fast_action: dict[str, Any] | None = None
-    peak_rss_bytes: int | None = None
-    gpu_memory_bytes: int | None = None
-    resumed_episodes: int = 0
-
-
-@dataclass
-class EvalRun:
-    settings: EvalSettings
-    episodes: list[Episode]
-    reference: str | None
-    models: dict[str, ModelRun] = field(default_factory=dict)
 
 
 class _Lazy:
@@ -563,8 +328,6 @@ def _fidelity(
     run: EvalRun,
     progress: bool,
 ) -> list[EpisodeFidelity]:
-    from memvln_edge.evaluation.fidelity import EpisodeFidelity, replay_episode
-
     ref_runs = {r.episode_id: r for r in run.models[run.reference].episodes}
     key = store.key_hash(entry.label, run.reference)
     out = []
