@@ -15,7 +15,7 @@ step (which encodes every kept frame and prefills the whole sequence), then `--s
 on the next frames: per-stage mean latency, steps/s, the ratio to the reference in this run,
 tokens recomputed/reused, peak RSS and, for bundles, the runtime memory plan
 (memvln_edge.runtime.memplan) beside it. `--fast-action` adds the profiler's fast-action table
-(evaluation.episodes_runner.measure_fast_action: one fast-action step against 1/5/10 decoded
+(evaluation.runner.measure_fast_action: one fast-action step against 1/5/10 decoded
 tokens on the same frames) for each bundle. Last line: one JSON object.
 """
 
@@ -112,7 +112,7 @@ def child_main(args: argparse.Namespace) -> int:
         )
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if args.fast_action and args.kind == "bundle":
-        from memvln_edge.evaluation.episodes_runner import measure_fast_action
+        from memvln_edge.evaluation.runner import measure_fast_action
 
         out["fast_action"] = measure_fast_action(policy, list(frames[-3:]), INSTRUCTION)
     print(json.dumps(out))

@@ -26,10 +26,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import bench_runtime as br  # tools/, this script's directory (on sys.path when it runs)
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_runtime as br  # noqa: E402
+from memvln_edge.cli import DEFAULT_INSTRUCTION
+from memvln_edge.evaluation.fidelity import kl_divergence
+from memvln_edge.hostinfo import host_description
+from memvln_edge.runtime.onnx_policy import OnnxPolicy
 
 
 def _refresh_list(text: str) -> list[int] | None:
@@ -40,18 +43,12 @@ def _refresh_list(text: str) -> list[int] | None:
     return values if values and min(values) >= 0 else None
 
 
-def _kl(p_logits: np.ndarray, q_logits: np.ndarray) -> float:
-    from memvln_edge.evaluation.fidelity import kl_divergence
-
-    return kl_divergence(p_logits, q_logits)
-
-
 def interleaved(policies: dict, stream: list[np.ndarray], fill: int) -> dict[str, list]:
     """Every policy on the same frames, one step each per frame in turn (the order rotating),
     so that a machine whose load changes during the run slows every model alike. The
     reference's fill only pushes frames (its one state is its frame memory)."""
     for policy in policies.values():
-        policy.reset("go down the hallway and stop at the red box")
+        policy.reset(DEFAULT_INSTRUCTION)
     for f in stream[:fill]:
         for name, policy in policies.items():
             if name.startswith("reference"):
@@ -114,8 +111,6 @@ def main(argv: list[str] | None = None) -> int:
             check=True,
         )  # fmt: skip
 
-    from memvln_edge.runtime.onnx_policy import OnnxPolicy
-
     stream = br.frames(args.fill + args.steps)
     policies: dict[str, object] = {}
     if not args.no_reference:
@@ -151,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
             lg = logits[name]
             res["agreement_with_exact"] = float(np.mean(lg.argmax(1) == ex.argmax(1)))
             res["kl_vs_exact_mean"] = float(
-                np.mean([_kl(a, b) for a, b in zip(ex, lg, strict=True)])
+                np.mean([kl_divergence(a, b) for a, b in zip(ex, lg, strict=True)])
             )
             res["logit_max_abs_diff_vs_exact"] = float(np.abs(lg - ex).max())
         print(
@@ -161,8 +156,6 @@ def main(argv: list[str] | None = None) -> int:
             f"reused {res['tokens_reused']:7.1f} rerotated {res.get('tokens_rerotated', 0):7.1f}",
             file=sys.stderr,
         )
-    from memvln_edge.hostinfo import host_description
-
     print(
         json.dumps(
             {

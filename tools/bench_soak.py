@@ -44,11 +44,17 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from bench_realsize import write_video  # tools/, this script's directory (on sys.path when it runs)
+
+from memvln_edge import cli
+from memvln_edge.cli import DEFAULT_INSTRUCTION
+from memvln_edge.hostinfo import host_description
+from memvln_edge.profiles import PyramidOverride, load_profile
+from memvln_edge.runtime.loop import ControlLoop, LoopConfig
+from memvln_edge.sinks import JsonlSink
+from memvln_edge.sources import make_source
 
 TOOLS = Path(__file__).resolve().parent
-sys.path.insert(0, str(TOOLS))
-
-from bench_realsize import INSTRUCTION, write_video  # noqa: E402
 
 RSS_GROWTH_LIMIT = 0.05
 P99_RATIO_LIMIT = 1.20
@@ -191,13 +197,6 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 2
 
-    from memvln_edge import cli
-    from memvln_edge.hostinfo import host_description
-    from memvln_edge.profiles import PyramidOverride, load_profile
-    from memvln_edge.runtime.loop import ControlLoop, LoopConfig
-    from memvln_edge.sinks import JsonlSink
-    from memvln_edge.sources import make_source
-
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     _, bundle = build(work, args.precision)
@@ -234,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
         JsonlSink(work / "records.jsonl"), args.sample_every, sys.stderr, args.warmup, args.window
     )
     config = LoopConfig(
-        instruction=INSTRUCTION,
+        instruction=DEFAULT_INSTRUCTION,
         max_steps=args.steps,
         ignore_stop=True,
         deadline_ms=None,

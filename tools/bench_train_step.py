@@ -23,6 +23,10 @@ import sys
 import time
 from pathlib import Path
 
+from memvln_edge.checkpoint import load_checkpoint
+from memvln_edge.errors import MemVLNError
+from memvln_edge.hostinfo import host_description
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -31,8 +35,7 @@ def child(ckpt: str, threads: int, embed: str, attention: str, steps: int) -> di
     import torch
 
     torch.set_num_threads(threads)
-    sys.path.insert(0, str(ROOT / "tools"))
-    import train_miniworld as tm
+    import train_miniworld as tm  # tools/, this script's directory (on sys.path when it runs)
 
     from memvln_edge.reference import ReferencePolicy
 
@@ -104,9 +107,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.steps < 3 or args.repeats < 1:
         print("error: --steps must be >= 3 and --repeats >= 1", file=sys.stderr)
         return 2
-    from memvln_edge.checkpoint import load_checkpoint
-    from memvln_edge.errors import MemVLNError
-
     try:
         load_checkpoint(args.ckpt)
     except MemVLNError as exc:
@@ -128,8 +128,6 @@ def main(argv: list[str] | None = None) -> int:
             result = json.loads(proc.stdout.strip().splitlines()[-1])
             runs[config].append(result["step_s"])
             print(f"{config:18s} {result['step_s']:.3f} s/step", file=sys.stderr)
-    from memvln_edge.hostinfo import host_description
-
     base = min(runs[configs[0]])
     summary = {
         "bench": "train_step",

@@ -21,8 +21,17 @@ import argparse
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
+
+from memvln_edge.defaults import SHIPPED_CHECKPOINT
+from memvln_edge.errors import MemVLNError
+from memvln_edge.evaluation.commands import bundle_entry
+from memvln_edge.evaluation.records import EvalSettings
+from memvln_edge.evaluation.report import build_report, write_report
+from memvln_edge.evaluation.runner import run_models
+from memvln_edge.profiles import load_profile
 
 
 def _refreshes(text: str) -> list[int] | None:
@@ -35,17 +44,13 @@ def _refreshes(text: str) -> list[int] | None:
 
 def entries(bundle: Path, profile: Any, refreshes: list[int]) -> list:
     """ModelEntry for exact reuse, then one per refresh interval (labels exact, approx-r4, ...)."""
-    import dataclasses
-
-    from memvln_edge.evaluation.commands import _bundle_entry
-
     out = []
     for mode, refresh in [("exact", 1)] + [("approximate", r) for r in refreshes]:
         label = (
             "exact" if mode == "exact" else f"approx-{'r' + str(refresh) if refresh else 'never'}"
         )
-        prof = dataclasses.replace(profile, reuse=mode, refresh=refresh)
-        entry, _ = _bundle_entry(str(bundle), label, prof)
+        prof = replace(profile, reuse=mode, refresh=refresh)
+        entry, _ = bundle_entry(str(bundle), label, prof)
         out.append(entry)
     return out
 
@@ -94,12 +99,6 @@ def main(argv: list[str] | None = None) -> int:
     if refreshes is None:
         print(f"error: --refresh {args.refresh!r}; expected integers >= 0", file=sys.stderr)
         return 2
-
-    from memvln_edge.defaults import SHIPPED_CHECKPOINT
-    from memvln_edge.errors import MemVLNError
-    from memvln_edge.evaluation.episodes_runner import EvalSettings, run_models
-    from memvln_edge.evaluation.report import build_report, write_report
-    from memvln_edge.profiles import load_profile
 
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)

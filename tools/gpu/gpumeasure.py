@@ -24,6 +24,7 @@ import json
 import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -47,17 +48,12 @@ def session_config(provider: str):
     """The device profile's session settings with the providers this check asks for: TensorRT
     (first in the h100 profile) is not in the wheel's image, and a CUDA that does not load must
     fail here instead of falling back to the CPU."""
+    from memvln_edge.factory import session_config as profile_sessions
     from memvln_edge.profiles import load_profile
-    from memvln_edge.runtime.sessions import SessionConfig
 
-    prof = load_profile(PROFILE[provider])
-    return prof, SessionConfig(
-        providers=CUDA if provider == "cuda" else CPU,
-        intra_op_threads=prof.threads.intra_op,
-        inter_op_threads=prof.threads.inter_op,
-        graph_optimization=prof.graph_optimization,
-        strict=provider == "cuda",
-    )
+    cuda = provider == "cuda"
+    profile = replace(load_profile(PROFILE[provider]), providers=CUDA if cuda else CPU)
+    return profile_sessions(profile, strict=cuda)
 
 
 def _record(out) -> None:
@@ -105,7 +101,7 @@ def patch_bundle(provider: str) -> None:
     import memvln_edge.runtime.onnx_policy as op
 
     base = op.OnnxPolicy
-    _, config = session_config(provider)
+    config = session_config(provider)
 
     class DeviceBundle(base):  # type: ignore[misc, valid-type]
         def __init__(self, bundle, **kw):
@@ -158,7 +154,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         out["dtype"] = policy.dtype
         out["device"] = policy.device
         if args.fast_action:
-            from memvln_edge.evaluation.episodes_runner import measure_fast_action
+            from memvln_edge.evaluation.runner import measure_fast_action
 
             frames = __import__("numpy").load(args.frames_file)
             out["fast_action"] = measure_fast_action(
@@ -187,7 +183,7 @@ def placement_run(args: argparse.Namespace) -> dict[str, Any]:
 
     from memvln_edge.runtime.onnx_policy import FrameEntry, OnnxPolicy
 
-    _, config = session_config(args.provider)
+    config = session_config(args.provider)
     frames = np.load(args.frames_file)
     with gpuprobe.ProfiledSessions(args.work / "profiles" / args.model.name) as prof:
         policy = OnnxPolicy(args.model, session=config, decoder_chunk=args.chunk)
@@ -252,7 +248,7 @@ def preflight(args: argparse.Namespace) -> dict[str, Any]:
         out["gpu"] = gpuprobe.gpu_name()
     from memvln_edge.runtime.sessions import make_session
 
-    _, config = session_config(args.provider)
+    config = session_config(args.provider)
     args.work.mkdir(parents=True, exist_ok=True)
     path = args.work / "probe.onnx"
     _tiny_graph(path)
@@ -281,7 +277,7 @@ def preflight(args: argparse.Namespace) -> dict[str, Any]:
     # picks per precision (that profile sets no pyramid resolutions, so memvln-export refuses
     # `--profile h100` itself), and the decoder chunking of the provider's own profile.
     out["export_attention"] = {p: default_attention(p, load_profile("h100")) for p in PRECISIONS}
-    out["decoder_chunk"] = session_config(args.provider)[0].decoder_chunk
+    out["decoder_chunk"] = load_profile(PROFILE[args.provider]).decoder_chunk
     if args.frames_file is not None:
         out["frames"] = write_frames(args.frames_file, args.frames)
     return out
