@@ -63,9 +63,7 @@ def interleaved(policies: dict, stream: list[np.ndarray], fill: int) -> dict[str
     return rows
 
 
-def stats(rows: list) -> dict:
-    """Steps/s, per-stage latency and token counts of one model's timed steps."""
-    return br.stats(rows)
+stats = br.stats  # steps/s, per-stage latency and token counts of one model's timed steps
 
 
 def main(argv: list[str] | None = None) -> int:

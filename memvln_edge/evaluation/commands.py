@@ -8,17 +8,16 @@
 
 ``memvln_edge.cli`` adds them to its parser with ``add_eval`` and ``add_profile``; each
 subcommand's ``func`` returns the exit status. Bad input raises MemVLNError (the CLI prints
-``error: ...`` and exits 2) before any model is loaded; the library's SettingError, which names
-settings by field, is raised again naming their flags. ``main(argv)`` runs them standalone.
+``error: ...`` and exits 2, naming flags where a SettingError names fields) before any model is
+loaded. ``main(argv)`` runs them standalone.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +25,7 @@ from memvln_edge import cli
 from memvln_edge.bundle import MANIFEST, load_manifest
 from memvln_edge.checkpoint import load_checkpoint, sha256_file
 from memvln_edge.errors import MemVLNError
-from memvln_edge.evaluation.records import EvalSettings, ModelEntry, SettingError
+from memvln_edge.evaluation.records import EvalSettings, ModelEntry
 from memvln_edge.evaluation.report import build_report, write_report
 from memvln_edge.evaluation.runner import run_models
 from memvln_edge.evaluation.store import RESULTS_FILE
@@ -279,20 +278,6 @@ def _run(
     return 0
 
 
-def _flags(command: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
-    """``command`` with the library's SettingError raised again naming flags, not fields."""
-
-    @functools.wraps(command)
-    def run(args: argparse.Namespace) -> int:
-        try:
-            return command(args)
-        except SettingError as err:
-            raise err.flagged() from None
-
-    return run
-
-
-@_flags
 def cmd_eval(args: argparse.Namespace) -> int:
     """One model alone: closed-loop metrics, latency, memory, fast-action timing."""
     if args.list_envs:
@@ -309,7 +294,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return _run(args, "eval", settings, [entry], None)
 
 
-@_flags
 def cmd_profile(args: argparse.Namespace) -> int:
     """The reference, then each compared model, on the same episodes, with deltas and fidelity."""
     if not args.reference:

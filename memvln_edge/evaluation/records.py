@@ -41,11 +41,6 @@ class SettingError(MemVLNError):
         return MemVLNError(self.template.format(*flags))
 
 
-# --------------------------------------------------------------------------------------------
-# Settings and models
-# --------------------------------------------------------------------------------------------
-
-
 @dataclass(frozen=True)
 class EvalSettings:
     """What decides per-episode results (hashed), plus the episode set (not hashed).
@@ -118,11 +113,6 @@ class ModelEntry:
     factory: Callable[[], Policy]
     path: str | None = None
     info: dict[str, Any] = field(default_factory=dict)
-
-
-# --------------------------------------------------------------------------------------------
-# Records
-# --------------------------------------------------------------------------------------------
 
 
 @dataclass

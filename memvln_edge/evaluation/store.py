@@ -1,9 +1,5 @@
-"""The results store: ``OUT/results.jsonl`` and ``OUT/config.json``, so that a run resumes.
-
-Every finished (model, episode) is one JSON line keyed by its kind (closed-loop episode or
-fidelity replay), the model label, the episode id and a config hash; an interrupted run keeps what
-finished and a rerun skips it.
-"""
+"""The results store: one JSON line per finished (kind, model, episode, config hash) in
+``OUT/results.jsonl``, so an interrupted run keeps what finished and a rerun skips it."""
 
 from __future__ import annotations
 
