@@ -24,7 +24,7 @@ whole head for an instruction without them.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -35,12 +35,32 @@ from memvln_edge.spec import MemVLNSpec
 
 
 @dataclass(frozen=True)
+class TextKey:
+    """A text span's identity: its name in the prompt ("head" or "tail") and its token ids."""
+
+    name: str
+    ids: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class FrameKey:
+    """A frame span's identity: the frame's index in the episode and the side it is shown at."""
+
+    frame: int
+    resolution: int
+
+
+@dataclass(frozen=True)
 class Span:
-    """A run of tokens with one identity: ("text", name, ids) or ("frame", frame, resolution)."""
+    """A run of tokens with one identity (equal keys: the same tokens, wherever they sit)."""
 
     start: int
     end: int
-    key: tuple
+    key: TextKey | FrameKey
+
+    @property
+    def kind(self) -> Literal["text", "frame"]:
+        return "frame" if isinstance(self.key, FrameKey) else "text"
 
 
 @dataclass(frozen=True)
@@ -55,7 +75,9 @@ class FrameSlot:
 
 
 @dataclass(frozen=True)
-class Sequence:
+class TokenSequence:
+    """One step's tokens: ids, M-RoPE positions, the visual mask and where each span sits."""
+
     input_ids: np.ndarray  # int64 [L]
     position_ids: np.ndarray  # int64 [3, L]
     visual_mask: np.ndarray  # bool [L]
@@ -70,7 +92,7 @@ class Sequence:
     def num_visual(self) -> int:
         return int(self.visual_mask.sum())
 
-    def common_prefix(self, other: Sequence | None) -> int:
+    def common_prefix(self, other: TokenSequence | None) -> int:
         """Tokens at the start that are identical in both (same spans, ids and positions)."""
         if other is None:
             return 0
@@ -178,7 +200,7 @@ class SequenceAssembler:
         head = self._head_ids + tuple(plain) + self._head_end_ids
         return EpisodePrompt(instruction, head, self._tail_ids)
 
-    def assemble(self, prompt: EpisodePrompt, selection: list[Selected]) -> Sequence:
+    def assemble(self, prompt: EpisodePrompt, selection: list[Selected]) -> TokenSequence:
         ids: list[int] = []
         pos: list[np.ndarray] = []
         spans: list[Span] = []
@@ -191,7 +213,7 @@ class SequenceAssembler:
             ids.extend(tokens)
             pos.append(np.broadcast_to(np.arange(cursor, cursor + len(tokens)), (3, len(tokens))))
             cursor += len(tokens)
-            spans.append(Span(start, len(ids), ("text", name, tokens)))
+            spans.append(Span(start, len(ids), TextKey(name, tokens)))
 
         text("head", prompt.head_ids)
         merge = self.geometry.merge_size
@@ -217,11 +239,11 @@ class SequenceAssembler:
             ids.append(self.special.vision_end)
             pos.append(np.full((3, 1), cursor))
             cursor += 1
-            spans.append(Span(start, len(ids), ("frame", sel.frame, sel.resolution)))
+            spans.append(Span(start, len(ids), FrameKey(sel.frame, sel.resolution)))
         text("tail", prompt.tail_ids)
 
         input_ids = np.asarray(ids, dtype=np.int64)
-        return Sequence(
+        return TokenSequence(
             input_ids=input_ids,
             position_ids=np.concatenate(pos, axis=1).astype(np.int64),
             visual_mask=input_ids == self.special.image,

@@ -8,6 +8,7 @@ import subprocess
 import numpy as np
 import pytest
 
+from memvln_edge import bundle as B
 from memvln_edge.errors import BundleError
 from memvln_edge.runtime.onnx_policy import FrameEntry, OnnxPolicy
 from memvln_edge.runtime.rerotate import Rerotator
@@ -79,7 +80,7 @@ def _layer0_keys(policy, embeds, positions):
     }
     empty = np.zeros((1, d.num_kv_heads, 0, d.head_dim), np.float32)
     for i in range(d.num_layers):
-        feeds[f"past_key_values.{i}.key"] = feeds[f"past_key_values.{i}.value"] = empty
+        feeds.update(dict.fromkeys(B.past_names(i), empty))
     return policy.decoder.run(["present.0.key"], feeds)[0]
 
 
@@ -129,7 +130,7 @@ def test_split_calls_are_causal(fp32_bundle):
     full = OnnxPolicy(fp32_bundle, reuse=False)
     outs = run(full, frames)
     seq, kv = full._prev, full._kv
-    frame_spans = [s for s in seq.spans if s.key[0] == "frame"]
+    frame_spans = [s for s in seq.spans if s.kind == "frame"]
     mid_a, mid_b = frame_spans[1], frame_spans[-3]  # two frames inside the sequence
     tail = seq.spans[-1]
     segs = (
@@ -156,17 +157,11 @@ def test_split_calls_are_causal(fp32_bundle):
     # ALL the other exact KV, later tokens included; their last-layer keys come out wrong.
     rest = np.r_[0 : mid_a.start, mid_a.end : len(seq)]
     past = [(k[:, :, rest], v[:, :, rest]) for k, v in kv]
-    embeds, visual, deepstack = policy._range_inputs(seq, mid_a.start, mid_a.end)
-    feeds = {
-        "inputs_embeds": embeds,
-        "position_ids": np.ascontiguousarray(seq.position_ids[:, None, mid_a.start : mid_a.end]),
-        "attention_mask": np.ones((1, len(seq)), dtype=np.int64),
-        "visual_mask": visual,
-        "deepstack_embeds": deepstack,
-    }
-    for i, (k, v) in enumerate(past):
-        feeds[f"past_key_values.{i}.key"], feeds[f"past_key_values.{i}.value"] = k, v
-    _, presents = policy._run_decoder(feeds)
+    embeds, visual, deepstack = policy.decoder_inputs(seq, mid_a.start, mid_a.end)
+    positions = seq.position_ids[:, mid_a.start : mid_a.end]
+    feeds = policy.runner.feeds(embeds, positions, visual, deepstack, past)
+    assert feeds["attention_mask"].shape == (1, len(seq))  # every other token as past
+    presents = policy.runner.run(feeds).presents
     n = mid_a.end - mid_a.start
     k_wrong = presents[-1][0][:, :, -n:]
     k_right = kv[-1][0][:, :, mid_a.start : mid_a.end]
@@ -235,13 +230,13 @@ def test_plan_keeps_moved_frames_and_recomputes_new_ones(fp32_bundle):
     prev = policy._prev
     seq = policy.assembler.assemble(policy._prompt, policy.memory.push(FrameEntry(frames[6])))
     plan = plan_step(seq, prev, len(prev), approximate=True)
-    held = {s.key for s in prev.spans if s.key[0] == "frame"}
+    held = {s.key for s in prev.spans if s.kind == "frame"}
     covered = []
     for seg in plan.segments:
         covered += range(seg.start, seg.end)
         for span in seq.spans:
             if seg.start <= span.start < seg.end:
-                new = span is seq.spans[-1] or (span.key[0] == "frame" and span.key not in held)
+                new = span is seq.spans[-1] or (span.kind == "frame" and span.key not in held)
                 assert seg.compute == new, (span.key, seg)
     assert covered == list(range(len(seq)))  # in order, no gap, no overlap
     assert plan.segments[-1].compute and plan.segments[-1].end == len(seq)

@@ -166,7 +166,7 @@ class NanDecoder:
 
 def test_nan_logits_are_a_policy_fault(fp32_bundle):
     policy = OnnxPolicy(fp32_bundle)
-    policy.decoder = NanDecoder(policy.decoder)
+    policy.runner.session = NanDecoder(policy.runner.session)
     policy.reset("go")
     with pytest.raises(PolicyFault, match="non-finite"):
         policy.step(episode_frames(1)[0])
@@ -193,7 +193,7 @@ def test_nan_and_slow_sessions_emit_stop_first_in_the_loop(fp32_bundle):
 
     for wrapper, reason in ((NanDecoder, "non-finite"), (SlowDecoder, "deadline")):
         policy = OnnxPolicy(fp32_bundle)
-        policy.decoder = wrapper(policy.decoder)
+        policy.runner.session = wrapper(policy.runner.session)
         records, log = [], io.StringIO()
 
         class Sink:

@@ -1,12 +1,12 @@
 """The ONNX policy: the same interface as the reference, with every reuse the pyramid allows.
 
-Per step (docs/architecture.md, "Performance model"):
+Per step (docs/architecture.md, "Runtime reuse"):
 
     frame ──> memory.push ──> selection ──> assembler ──> vision: only (frame, resolution) pairs
                                                           never encoded before, batched per tier
                                      ──> decoder: only the tokens after the longest prefix
                                           unchanged since the previous step; past KV truncated
-                                          to that prefix ──> argmax of the ten action logits
+                                          to that prefix (memvln_edge/runtime/decoder.py) ──> argmax of the ten action logits
 
 Text spans (the prompt head with the instruction, and the tail) are tokenised and embedded once
 per episode. Each kept frame carries its own cache of vision outputs per resolution, dropped with
@@ -29,11 +29,12 @@ from typing import Any
 
 import numpy as np
 
-from memvln_edge.assembler import EpisodePrompt, Sequence
+from memvln_edge.assembler import EpisodePrompt, TokenSequence
 from memvln_edge.errors import BundleError
 from memvln_edge.memory import TIER_NAMES, EpisodicMemory
 from memvln_edge.policy import PolicyFault, StepOutput, argmax_action
 from memvln_edge.preprocess import preprocess_frame
+from memvln_edge.runtime.decoder import KV, DecoderOutput, DecoderRunner
 from memvln_edge.runtime.reuse_plan import ReusePlan, plan_step
 from memvln_edge.runtime.sessions import SessionConfig, make_session
 from memvln_edge.spec import PyramidConfig
@@ -85,7 +86,12 @@ class OnnxPolicy:
         decoder_chunk: int = 0,
         reuse_mode: str = "exact",
         refresh: int | None = None,
+        vision: bool = True,
     ) -> None:
+        """``vision=False`` opens no vision session: every frame must then be stepped as a
+        FrameEntry that already holds its vision outputs at each resolution the episode shows it
+        at (export validation, which runs each vision graph alone in an earlier phase so that
+        one large session is resident at a time)."""
         from memvln_edge.bundle import Bundle, vision_graph_name
 
         if reuse_mode not in REUSE_MODES:
@@ -118,39 +124,32 @@ class OnnxPolicy:
         self.session_config = session or SessionConfig()
         self.reuse = reuse
         self.pyramid = (pyramid or b.spec.pyramid).validate(multiple=b.geometry.factor)
-        vision_graphs = b.vision_graphs()
-        missing = sorted(set(self.pyramid.resolutions) - set(vision_graphs))
-        if missing:
-            from memvln_edge.errors import BundleError
-
-            raise BundleError(
-                f"{b.root}: no vision graph for resolution(s) {missing}; expected one of "
-                f"{sorted(vision_graphs)} (re-export with memvln-export --profile NAME or "
-                "--resolutions to add them)"
-            )
         self.assembler = b.assembler(b.spec.with_pyramid(self.pyramid))
         self.memory = EpisodicMemory(self.pyramid)
         self.vision = {}
-        for res in sorted(set(self.pyramid.resolutions)):
-            self.vision[res] = make_session(vision_graphs[res], self.session_config)
-            b.check_session_io(vision_graph_name(res), self.vision[res])
-        self.decoder = make_session(b.graph_path("decoder"), self.session_config)
-        b.check_session_io("decoder", self.decoder)
+        if vision:
+            vision_graphs = b.vision_graphs()
+            missing = sorted(set(self.pyramid.resolutions) - set(vision_graphs))
+            if missing:
+                raise BundleError(
+                    f"{b.root}: no vision graph for resolution(s) {missing}; expected one of "
+                    f"{sorted(vision_graphs)} (re-export with memvln-export --profile NAME or "
+                    "--resolutions to add them)"
+                )
+            for res in sorted(set(self.pyramid.resolutions)):
+                self.vision[res] = make_session(vision_graphs[res], self.session_config)
+                b.check_session_io(vision_graph_name(res), self.vision[res])
+        decoder = make_session(b.graph_path("decoder"), self.session_config)
+        b.check_session_io("decoder", decoder)
+        self.runner = DecoderRunner(decoder, io_binding, decoder_chunk)
         self._lm_head = None
         self.embed_table = b.embeddings()
-        self.dims = b.dims
         self.rerotator = None
         if reuse_mode == "approximate":
             from memvln_edge.runtime.rerotate import Rerotator
 
             self.rerotator = Rerotator.for_bundle(b)
-        self.io_dtype = {i.name: i.type for i in self.decoder.get_inputs()}
-        self.float_type = np.float16 if "float16" in self.io_dtype["inputs_embeds"] else np.float32
-        providers = self.decoder.get_providers()
-        self.providers = providers
-        self.io_binding = (
-            (providers[0] != "CPUExecutionProvider") if io_binding is None else io_binding
-        )
+        self.float_type = self.runner.float_type
         self.name = (
             f"onnx-{b.precision}"
             + ("" if reuse else "-noreuse")
@@ -164,11 +163,29 @@ class OnnxPolicy:
         self.counters = Counters()
         self._prompt: EpisodePrompt | None = None
         self._text_embeds: dict[str, np.ndarray] = {}
-        self._prev: Sequence | None = None
-        self._kv: list[Any] | None = None  # present KV of the previous step, per layer (key, value)
+        self._prev: TokenSequence | None = None
+        self._kv: KV | None = None  # present KV of the previous step
         self._exact = 0  # leading tokens of _kv that a full recompute would give
         self._steps = 0  # decisions since reset (the refresh schedule)
-        self._last_hidden: np.ndarray | None = None
+        self.last_hidden: np.ndarray | None = None  # [1, H] of the last decoder call's last token
+
+    @property
+    def dims(self):
+        return self.bundle.dims
+
+    @property
+    def decoder(self):
+        """The decoder's onnxruntime session (its runner: ``self.runner``)."""
+        return self.runner.session
+
+    @property
+    def io_binding(self) -> bool:
+        return self.runner.io_binding
+
+    @property
+    def sequence(self) -> TokenSequence | None:
+        """The last decision's token sequence (None before one, after a fault or a generate)."""
+        return self._prev
 
     def fork(self) -> OnnxPolicy:
         """A policy with its own episode state (memory, vision cache, KV, counters, the refresh
@@ -186,7 +203,7 @@ class OnnxPolicy:
         other._kv = None
         other._exact = 0
         other._steps = 0
-        other._last_hidden = None
+        other.last_hidden = None
         return other
 
     # -- episode -----------------------------------------------------------------------------
@@ -211,12 +228,13 @@ class OnnxPolicy:
         return np.asarray(self.embed_table[np.asarray(ids, dtype=np.int64)], dtype=self.float_type)
 
     # -- one decision ------------------------------------------------------------------------
-    def step(self, frame: np.ndarray) -> StepOutput:
+    def step(self, frame: np.ndarray | FrameEntry) -> StepOutput:
+        """One decision on an RGB frame (or a FrameEntry carrying its vision outputs)."""
         if self._prompt is None:
             raise RuntimeError("reset(instruction) must be called before step(frame)")
         t_total = time.perf_counter()
         timings: dict[str, float] = {}
-        selection = self.memory.push(FrameEntry(frame))
+        selection = self.memory.push(frame if isinstance(frame, FrameEntry) else FrameEntry(frame))
         t0 = time.perf_counter()
         seq = self.assembler.assemble(self._prompt, selection)
         timings["assemble"] = _ms(t0)
@@ -241,7 +259,7 @@ class OnnxPolicy:
             tokens_rerotated=plan.rerotated,
         )
 
-    def _encode_missing(self, seq: Sequence, timings: dict[str, float]) -> None:
+    def _encode_missing(self, seq: TokenSequence, timings: dict[str, float]) -> None:
         """Run each tier's vision graph once on the frames that lack that resolution."""
         timings["preprocess"] = 0.0
         todo: dict[int, list[FrameEntry]] = {}
@@ -278,7 +296,7 @@ class OnnxPolicy:
             self.counters.vision_calls += 1
             self.counters.vision_frames += len(entries)
 
-    def _plan(self, seq: Sequence) -> ReusePlan:
+    def _plan(self, seq: TokenSequence) -> ReusePlan:
         """What this step takes from the previous KV (reuse_plan.plan_step). Under approximate
         reuse, steps 0, refresh, 2 * refresh, ... are exact (refresh 0: none is forced)."""
         cached = self._prev if self.reuse and self._kv is not None else None
@@ -297,21 +315,21 @@ class OnnxPolicy:
             self.counters.exact_steps += 1
         return plan
 
-    def _range_inputs(
-        self, seq: Sequence, start: int, end: int
+    def decoder_inputs(
+        self, seq: TokenSequence, start: int, end: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """inputs_embeds [1, n, H], visual_mask [1, n], deepstack [n_ds, V, H] of the tokens
-        [start, end) (spans are atomic for reuse, but a prefix capped at L-1 may cut into the
-        last span)."""
+        """inputs_embeds [n, H], visual_mask [n], deepstack [n_ds, V, H] of the tokens
+        [start, end) from the episode's text embeddings and the frames' vision outputs (spans
+        are atomic for reuse, but a prefix capped at L-1 may cut into the last span)."""
         pieces, ds = [], []
         frames = iter(seq.frames)
         for span in seq.spans:
-            slot = next(frames) if span.key[0] == "frame" else None
+            slot = next(frames) if span.kind == "frame" else None
             if span.end <= start or span.start >= end:
                 continue
             lo, hi = max(start, span.start) - span.start, min(end, span.end) - span.start
             if slot is None:
-                block = self._text_embeds[span.key[1]]
+                block = self._text_embeds[span.key.name]
             else:
                 entry: FrameEntry = self.memory[slot.frame]
                 block = np.concatenate(
@@ -326,20 +344,28 @@ class OnnxPolicy:
                 v_hi = min(max(hi - 1, 0), slot.end - slot.start)
                 ds.append(entry.deepstack[slot.resolution][:, v_lo:v_hi])
             pieces.append(block[lo:hi])
-        embeds = np.concatenate(pieces)[None]
-        n_ds, hidden = self.dims.num_deepstack, self.dims.hidden_size
         deepstack = (
-            np.concatenate(ds, axis=1).astype(self.float_type)
-            if ds
-            else np.zeros((n_ds, 0, hidden), self.float_type)
+            np.concatenate(ds, axis=1).astype(self.float_type) if ds else self.runner.no_deepstack()
         )
-        return embeds, seq.visual_mask[start:end][None], deepstack
+        return np.concatenate(pieces), seq.visual_mask[start:end], deepstack
 
-    def _decode(self, seq: Sequence, plan: ReusePlan, timings: dict[str, float]) -> np.ndarray:
+    def prefill(self) -> DecoderOutput:
+        """The last decision's whole sequence from an empty KV, as a step without reuse runs it
+        (in decoder_chunk calls); touches no episode state (export validation's prefill case)."""
+        seq = self._prev
+        if seq is None:
+            raise RuntimeError("prefill() needs a decision: call step(frame) first")
+        return self.runner.prefill(*self._inputs(seq, 0, len(seq)))
+
+    def _inputs(self, seq: TokenSequence, start: int, end: int) -> tuple:
+        embeds, visual, deepstack = self.decoder_inputs(seq, start, end)
+        return embeds, seq.position_ids[:, start:end], visual, deepstack
+
+    def _decode(self, seq: TokenSequence, plan: ReusePlan, timings: dict[str, float]) -> np.ndarray:
         """Run the plan's compute segments in sequence order, each attending to the KV of every
         token before it: cached segments are appended (re-rotated if moved) to the KV the
         previous call returned."""
-        past: list[tuple[Any, Any]] | None = None
+        past: KV | None = None
         pending = []
         try:
             for seg in plan.segments:
@@ -348,62 +374,31 @@ class OnnxPolicy:
                     continue
                 past = self._extend(past, pending, seq, timings)
                 pending = []
-                logits, past = self._compute(seq, seg.start, seg.end, past)
+                out = self.runner.prefill(*self._inputs(seq, seg.start, seg.end), past)
+                past = out.presents
+                self.counters.decoder_runs += out.runs
         except Exception as exc:
             self._prev, self._kv = None, None
             raise PolicyFault(f"decoder failed: {str(exc).splitlines()[0]}") from exc
         self._kv = past
+        self.last_hidden = out.last_hidden
         self.counters.decoder_calls += 1
         self.counters.decoder_tokens += plan.recomputed
         self.counters.reused_tokens += plan.reused
         self.counters.rerotated_tokens += plan.rerotated
-        return logits[0]
-
-    def _compute(
-        self, seq: Sequence, start: int, end: int, past: list[tuple[Any, Any]]
-    ) -> tuple[np.ndarray, list[tuple[Any, Any]]]:
-        """Tokens [start, end) after the KV ``past`` of tokens [0, start), in decoder_chunk
-        calls; returns the last call's logits and the KV of tokens [0, end)."""
-        embeds, visual, deepstack = self._range_inputs(seq, start, end)
-        n = end - start
-        calls = 1 if self.decoder_chunk <= 0 else -(-n // self.decoder_chunk)
-        # Equal chunks (no short last call); the last one ends at the segment's last token.
-        bounds = [round(i * n / calls) for i in range(calls + 1)]
-        v0 = 0
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-            vis = visual[:, a:b]
-            v1 = v0 + int(vis.sum())
-            feeds: dict[str, Any] = {
-                "inputs_embeds": embeds[:, a:b],
-                "position_ids": np.ascontiguousarray(
-                    seq.position_ids[:, None, start + a : start + b]
-                ),
-                "attention_mask": np.ones((1, start + b), dtype=np.int64),
-                "visual_mask": np.ascontiguousarray(vis),
-                "deepstack_embeds": np.ascontiguousarray(deepstack[:, v0:v1]),
-            }
-            for i, (k, v) in enumerate(past):
-                feeds[f"past_key_values.{i}.key"], feeds[f"past_key_values.{i}.value"] = k, v
-            logits, past = self._run_decoder(feeds)
-            v0 = v1
-            self.counters.decoder_runs += 1
-        return logits, past
+        return out.action_logits[0]
 
     def _extend(
         self,
-        past: list[tuple[Any, Any]] | None,
+        past: KV | None,
         cached: list,
-        seq: Sequence,
+        seq: TokenSequence,
         timings: dict[str, float],
-    ) -> list[tuple[Any, Any]]:
+    ) -> KV:
         """``past`` (None: no tokens yet) followed by the cached segments' KV from the previous
         step, keys of moved segments re-rotated to their new positions."""
-        d = self.dims
         if not cached:
-            if past is not None:
-                return past
-            empty = np.zeros((1, d.num_kv_heads, 0, d.head_dim), self.float_type)
-            return [(empty, empty)] * d.num_layers
+            return self.runner.empty_kv() if past is None else past
         if past is None and len(cached) == 1 and not cached[0].moved:
             s = cached[0]  # the exact path: views of the previous KV, no copy
             return [(k[:, :, s.src : s.src + len(s)], v[:, :, s.src : s.src + len(s)])
@@ -431,46 +426,6 @@ class OnnxPolicy:
         timings["rerotate"] = timings.get("rerotate", 0.0) + _ms(t0)
         return out
 
-    def _run_decoder(self, feeds: dict[str, Any]) -> tuple[np.ndarray, list[tuple[Any, Any]]]:
-        n = self.dims.num_layers
-        names = ["action_logits", "last_hidden_state"]
-        names += [f"present.{i}.{k}" for i in range(n) for k in ("key", "value")]
-        out = self._run_bound(names, feeds) if self.io_binding else self.decoder.run(names, feeds)
-        self._last_hidden = out[1]
-        presents = [(out[2 + 2 * i], out[3 + 2 * i]) for i in range(n)]
-        return out[0], presents
-
-    def _run_bound(self, names: list[str], feeds: dict[str, Any]) -> list[Any]:
-        """IO binding: onnxruntime allocates the outputs on the provider's device.
-
-        The present KV comes back to the host because the next step truncates it to the reused
-        prefix and onnxruntime's Python API has no device-side slice of an OrtValue; on a Jetson
-        (unified memory) that copy is cheap, on a discrete GPU it is one KV transfer per step
-        (docs/architecture.md, "Known limits").
-        """
-        import onnxruntime as ort
-
-        device = (
-            "cuda"
-            if self.providers[0] in ("CUDAExecutionProvider", "TensorrtExecutionProvider")
-            else "cpu"
-        )
-        binding = self.decoder.io_binding()
-        for name, value in feeds.items():
-            if isinstance(value, ort.OrtValue):
-                binding.bind_ortvalue_input(name, value)
-            else:
-                binding.bind_ortvalue_input(
-                    name, ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(value), device, 0)
-                )
-        binding.bind_output("action_logits", "cpu")
-        binding.bind_output("last_hidden_state", "cpu")
-        for name in names[2:]:
-            binding.bind_output(name, device)
-        self.decoder.run_with_iobinding(binding)
-        outs = binding.get_outputs()
-        return [outs[0].numpy()] + [o.numpy() for o in outs[1:]]
-
     # -- autoregressive text-action baseline (profiler) ---------------------------------------
     @property
     def can_generate(self) -> bool:
@@ -489,29 +444,13 @@ class OnnxPolicy:
             self._lm_head = make_session(self.bundle.graph_path("lm_head"), self.session_config)
         t0 = time.perf_counter()
         self.step(frame)
-        seq = self._prev
-        hidden = self._last_hidden
-        position, length = seq.next_position, len(seq)
+        seq, hidden = self._prev, self.last_hidden
+        position = seq.next_position
         for _ in range(n_tokens - 1):
             (logits,) = self._lm_head.run(["logits"], {"last_hidden_state": hidden})
             token = int(np.argmax(logits[0]))
-            feeds = {
-                "inputs_embeds": self._embed((token,))[None],
-                "position_ids": np.full((3, 1, 1), position, dtype=np.int64),
-                "attention_mask": np.ones((1, length + 1), dtype=np.int64),
-                "visual_mask": np.zeros((1, 1), dtype=bool),
-                "deepstack_embeds": np.zeros(
-                    (self.dims.num_deepstack, 0, self.dims.hidden_size), self.float_type
-                ),
-            }
-            for i, (k, v) in enumerate(self._kv):
-                feeds[f"past_key_values.{i}.key"], feeds[f"past_key_values.{i}.value"] = k, v
-            names = ["last_hidden_state"] + [
-                f"present.{i}.{k}" for i in range(self.dims.num_layers) for k in ("key", "value")
-            ]
-            out = self.decoder.run(names, feeds)
-            hidden = out[0]
-            self._kv = [(out[1 + 2 * i], out[2 + 2 * i]) for i in range(self.dims.num_layers)]
-            position, length = position + 1, length + 1
+            out = self.runner.one_token(self._embed((token,)), position, self._kv)
+            hidden, self._kv = out.last_hidden, out.presents
+            position += 1
         self._prev = None  # the KV now holds generated tokens: never reuse it as a prefix
         return _ms(t0)

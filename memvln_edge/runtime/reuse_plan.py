@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from memvln_edge.assembler import Sequence
+from memvln_edge.assembler import TokenSequence
 
 
 @dataclass(frozen=True)
@@ -61,8 +61,8 @@ class ReusePlan:
 
 
 def plan_step(
-    seq: Sequence,
-    prev: Sequence | None,
+    seq: TokenSequence,
+    prev: TokenSequence | None,
     prev_exact: int,
     approximate: bool,
 ) -> ReusePlan:
@@ -76,12 +76,12 @@ def plan_step(
     if not approximate or prev is None:
         segments.append(Segment(prefix, n, compute=True))
         return ReusePlan(tuple(segments), n)
-    held = {s.key: s for s in prev.spans if s.key[0] == "frame"}
+    held = {s.key: s for s in prev.spans if s.kind == "frame"}
     last = len(seq.spans) - 1
     for i, span in enumerate(seq.spans):
         if span.end <= prefix:
             continue
-        old = held.get(span.key) if span.key[0] == "frame" and i != last else None
+        old = held.get(span.key) if span.kind == "frame" and i != last else None
         start = max(span.start, prefix)
         if old is None or start != span.start:
             _add(segments, Segment(start, span.end, compute=True))

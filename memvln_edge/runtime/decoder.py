@@ -1,0 +1,162 @@
+"""The decoder-step protocol, in one place: what a call of decoder.onnx takes and gives back.
+
+    inputs_embeds [1, n, H]   position_ids [3, 1, n]   attention_mask [1, P + n]
+    visual_mask [1, n]        deepstack_embeds [n_ds, V, H] (V = visual tokens among the n)
+    past_key_values.N.key/value [1, kv, P, hd]  ->  action_logits [1, 10], last_hidden_state
+    [1, H], present.N.key/value [1, kv, P + n, hd]
+
+The same graph serves a full prefill (P = 0), the tokens after a reused prefix (the past KV
+truncated to it), a prefill cut into several calls (each attends to the KV of the ones before) and
+one appended token (the autoregressive text-action baseline). OnnxPolicy, export validation,
+calibration and tools/profile_decoder.py all run it through DecoderRunner, so the gate tests the
+code a robot runs. The shapes it feeds come from the session itself (the graph's static
+dimensions), so a runner needs nothing but the session. Imports numpy only (onnxruntime for IO
+binding).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from memvln_edge.bundle import past_names, present_names
+
+KV = list[tuple[Any, Any]]  # per layer (key, value), each [1, kv_heads, tokens, head_dim]
+
+
+class DecoderOutput(NamedTuple):
+    action_logits: np.ndarray  # [1, 10], the last position's
+    last_hidden: np.ndarray  # [1, H], final-norm hidden of the last position
+    presents: KV  # the KV of every token so far
+    runs: int  # decoder session runs it took
+
+
+def chunk_bounds(n: int, calls: int) -> list[int]:
+    """Token offsets of `calls` equal chunks of `n` tokens (no short last call)."""
+    return [round(i * n / calls) for i in range(calls + 1)]
+
+
+class DecoderRunner:
+    """Runs one decoder session. ``chunk``: prefill in calls of at most this many tokens (0: one
+    call). ``io_binding``: outputs allocated on the provider's device (default: off on the CPU
+    provider, on otherwise). Holds no episode state: forks of a policy share one runner."""
+
+    def __init__(self, session: Any, io_binding: bool | None = None, chunk: int = 0) -> None:
+        self.session = session
+        inputs = {i.name: i for i in session.get_inputs()}
+        self.num_layers = 0
+        while past_names(self.num_layers)[0] in inputs:
+            self.num_layers += 1
+        _, self.num_kv_heads, _, self.head_dim = inputs[past_names(0)[0]].shape
+        self.num_deepstack, _, self.hidden_size = inputs["deepstack_embeds"].shape
+        embeds_type = inputs["inputs_embeds"].type
+        self.float_type = np.float16 if "float16" in embeds_type else np.float32
+        self.providers = session.get_providers()
+        self.io_binding = (
+            (self.providers[0] != "CPUExecutionProvider") if io_binding is None else io_binding
+        )
+        self.chunk = chunk
+        self.outputs = ["action_logits", "last_hidden_state"]
+        self.outputs += [n for i in range(self.num_layers) for n in present_names(i)]
+
+    # -- feeds -------------------------------------------------------------------------------
+    def empty_kv(self) -> KV:
+        empty = np.zeros((1, self.num_kv_heads, 0, self.head_dim), self.float_type)
+        return [(empty, empty)] * self.num_layers
+
+    def no_deepstack(self) -> np.ndarray:
+        return np.zeros((self.num_deepstack, 0, self.hidden_size), self.float_type)
+
+    def feeds(
+        self,
+        embeds: np.ndarray,
+        position_ids: np.ndarray,
+        visual_mask: np.ndarray,
+        deepstack: np.ndarray,
+        past: KV | None = None,
+    ) -> dict[str, Any]:
+        """One call's feeds: `embeds` [n, H], M-RoPE `position_ids` [3, n], `visual_mask` [n],
+        `deepstack` [n_ds, V, H] of the n new tokens after the KV `past` (None: empty)."""
+        past = self.empty_kv() if past is None else past
+        n, p = embeds.shape[0], past[0][0].shape[2]
+        feeds: dict[str, Any] = {
+            "inputs_embeds": np.ascontiguousarray(embeds[None], dtype=self.float_type),
+            "position_ids": np.ascontiguousarray(position_ids[:, None], dtype=np.int64),
+            "attention_mask": np.ones((1, p + n), dtype=np.int64),
+            "visual_mask": np.ascontiguousarray(visual_mask[None], dtype=bool),
+            "deepstack_embeds": np.ascontiguousarray(deepstack, dtype=self.float_type),
+        }
+        for i, (k, v) in enumerate(past):
+            feeds.update(zip(past_names(i), (k, v), strict=True))
+        return feeds
+
+    def token_feeds(self, embed: np.ndarray, position: int, past: KV) -> dict[str, Any]:
+        """One appended text token (`embed` [1, H]) at M-RoPE position `position`."""
+        positions = np.full((3, 1), position, dtype=np.int64)
+        return self.feeds(embed, positions, np.zeros(1, bool), self.no_deepstack(), past)
+
+    # -- calls -------------------------------------------------------------------------------
+    def run(self, feeds: dict[str, Any]) -> DecoderOutput:
+        """One session run (raises what onnxruntime raises)."""
+        run = self._run_bound if self.io_binding else self._run
+        out = run(feeds)
+        presents = [(out[2 + 2 * i], out[3 + 2 * i]) for i in range(self.num_layers)]
+        return DecoderOutput(out[0], out[1], presents, 1)
+
+    def prefill(
+        self,
+        embeds: np.ndarray,
+        position_ids: np.ndarray,
+        visual_mask: np.ndarray,
+        deepstack: np.ndarray,
+        past: KV | None = None,
+        calls: int | None = None,
+    ) -> DecoderOutput:
+        """The n tokens after the KV `past` (None: a full prefill), in `calls` equal calls
+        (default: as many as `chunk` asks); the output is the last call's, with the KV of every
+        token. Each call attends to the KV of the ones before, so the result is exact."""
+        n = embeds.shape[0]
+        if calls is None:
+            calls = 1 if self.chunk <= 0 else -(-n // self.chunk)
+        bounds = chunk_bounds(n, calls)
+        v0, runs = 0, 0
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            v1 = v0 + int(visual_mask[a:b].sum())
+            out = self.run(
+                self.feeds(
+                    embeds[a:b], position_ids[:, a:b], visual_mask[a:b], deepstack[:, v0:v1], past
+                )
+            )
+            past, v0, runs = out.presents, v1, runs + 1
+        return out._replace(runs=runs)
+
+    def one_token(self, embed: np.ndarray, position: int, past: KV) -> DecoderOutput:
+        return self.run(self.token_feeds(embed, position, past))
+
+    def _run(self, feeds: dict[str, Any]) -> list[Any]:
+        return self.session.run(self.outputs, feeds)
+
+    def _run_bound(self, feeds: dict[str, Any]) -> list[Any]:
+        """IO binding: onnxruntime allocates the outputs on the provider's device.
+
+        The present KV comes back to the host because the next step truncates it to the reused
+        prefix and onnxruntime's Python API has no device-side slice of an OrtValue; on a Jetson
+        (unified memory) that copy is cheap, on a discrete GPU it is one KV transfer per step
+        (docs/architecture.md, "Known limits").
+        """
+        import onnxruntime as ort
+
+        gpu = ("CUDAExecutionProvider", "TensorrtExecutionProvider")
+        device = "cuda" if self.providers[0] in gpu else "cpu"
+        binding = self.session.io_binding()
+        for name, value in feeds.items():
+            if not isinstance(value, ort.OrtValue):
+                value = ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(value), device, 0)
+            binding.bind_ortvalue_input(name, value)
+        binding.bind_output("action_logits", "cpu")
+        binding.bind_output("last_hidden_state", "cpu")
+        for name in self.outputs[2:]:
+            binding.bind_output(name, device)
+        self.session.run_with_iobinding(binding)
+        return [o.numpy() for o in binding.get_outputs()]
