@@ -4,9 +4,9 @@
                                            [--runs 5]
 
 Feeds random inputs of the bench shapes (NEW tokens after PAST cached ones, every new token
-visual, so DeepStack runs), optionally as --chunks equal calls like OnnxPolicy's decoder_chunk,
-warms up once, then times --runs full prefills and sums onnxruntime's per-node kernel times by
-operator type. Prints a table on stderr and ends with ONE JSON line on stdout. Random inputs: the
+visual, so DeepStack runs) through the runtime's DecoderRunner, optionally as --chunks equal
+calls like OnnxPolicy's decoder_chunk, warms up once, then times --runs full prefills and sums
+onnxruntime's per-node kernel times by operator type. Prints a table on stderr and ends with ONE JSON line on stdout. Random inputs: the
 timing does not depend on the values, but nothing here says anything about accuracy.
 """
 
@@ -44,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from memvln_edge.bundle import Bundle
     from memvln_edge.errors import MemVLNError
+    from memvln_edge.runtime.decoder import DecoderRunner
 
     try:
         bundle = Bundle.open(args.bundle)
@@ -60,34 +61,21 @@ def main(argv: list[str] | None = None) -> int:
     sess = ort.InferenceSession(
         str(bundle.graph_path("decoder")), opts, providers=["CPUExecutionProvider"]
     )
-    kv_type = np.float16 if "float16" in sess.get_inputs()[5].type else np.float32
+    runner = DecoderRunner(sess)
     rng = np.random.default_rng(0)
-    embeds = rng.standard_normal((1, args.new, d.hidden_size), dtype=np.float32) * 0.1
+    embeds = rng.standard_normal((args.new, d.hidden_size), dtype=np.float32) * 0.1
     deep = rng.standard_normal((d.num_deepstack, args.new, d.hidden_size), dtype=np.float32) * 0.1
-    past = {
-        f"past_key_values.{i}.{kind}": rng.standard_normal(
-            (1, d.num_kv_heads, args.past, d.head_dim), dtype=np.float32
-        ).astype(kv_type)
-        for i in range(d.num_layers)
-        for kind in ("key", "value")
-    }
-    names = [o.name for o in sess.get_outputs()]
-    bounds = [round(i * args.new / args.chunks) for i in range(args.chunks + 1)]
+    kv_shape = (1, d.num_kv_heads, args.past, d.head_dim)
+
+    def kv() -> np.ndarray:
+        return rng.standard_normal(kv_shape, dtype=np.float32).astype(runner.float_type)
+
+    past = [(kv(), kv()) for _ in range(d.num_layers)]
+    positions = np.tile(np.arange(args.past, args.past + args.new)[None], (3, 1))
+    visual = np.ones(args.new, dtype=bool)
 
     def step() -> None:
-        kv, p = dict(past), args.past
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-            feeds = {
-                "inputs_embeds": embeds[:, a:b],
-                "position_ids": np.tile(np.arange(p, p + b - a)[None, None], (3, 1, 1)),
-                "attention_mask": np.ones((1, p + b - a), dtype=np.int64),
-                "visual_mask": np.ones((1, b - a), dtype=bool),
-                "deepstack_embeds": np.ascontiguousarray(deep[:, a:b]),
-                **kv,
-            }
-            out = dict(zip(names, sess.run(None, feeds), strict=True))
-            kv = {k: out[k.replace("past_key_values", "present")] for k in past}
-            p += b - a
+        runner.prefill(embeds, positions, visual, deep, past, calls=args.chunks)
 
     step()
     times = []
