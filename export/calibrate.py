@@ -30,9 +30,10 @@ from memvln_edge import bundle as B
 from memvln_edge.checkpoint import Checkpoint
 from memvln_edge.errors import MemVLNError
 from memvln_edge.preprocess import preprocess_frame
+from memvln_edge.runtime.decoder import DecoderRunner
 from memvln_edge.sources.images import list_images
 from memvln_export.trace import TracedGraph
-from memvln_export.validate import INSTRUCTION_WORDS, _Episode, open_session
+from memvln_export.validate import INSTRUCTION_WORDS, Episode, open_session
 
 CALIBRATION_SEED_OFFSET = 1000
 
@@ -75,10 +76,11 @@ def calibration_feeds(
 
     seed = seed + CALIBRATION_SEED_OFFSET
     sessions = {g.name: open_session(staging / g.file, threads) for g in graphs}
+    runner = DecoderRunner(sessions["decoder"])
     embed = B.export_embeddings(embed_file.parent)
     # The model is only the reference policy's carrier: build_inputs uses its memory, assembler
     # and tokenizer; every value below comes from the fp32 ONNX graphs.
-    ep = _Episode(ckpt, streamed_hf_model(ckpt), sessions, embed, seed, images)
+    ep = Episode(ckpt, streamed_hf_model(ckpt), seed, images)
     feeds: dict[str, list[dict[str, np.ndarray]]] = {g.name: [] for g in graphs}
     next_frame = ep.frame
 
@@ -86,43 +88,38 @@ def calibration_feeds(
     prev_seq, prev_present = None, None
     for _ in range(steps):
         inputs, seq = ep.policy.build_inputs(next_frame())
-        image, deep, batches = ep.vision(seq, inputs)
-        for res, batch in ep.tier_batches(seq, inputs).items():
-            feeds[B.vision_graph_name(res)].append({"pixel_values": batch})
+        image: list = [None] * len(seq.frames)
+        deep: list = [None] * len(seq.frames)
+        for res, (idx, batch) in ep.tier_batches(seq, inputs).items():
+            vision = {"pixel_values": batch}
+            feeds[B.vision_graph_name(res)].append(vision)
+            emb, ds = sessions[B.vision_graph_name(res)].run(None, vision)
+            for j, i in enumerate(idx):
+                image[i], deep[i] = emb[j], ds[j]
         embeds = embed[seq.input_ids].astype(np.float32)
         embeds[seq.visual_mask] = np.concatenate(image)
         deepstack = np.concatenate(deep, axis=1)
-        calls = [(embeds, seq.position_ids, seq.visual_mask, deepstack, None)]
+        calls = [runner.feeds(embeds, seq.position_ids, seq.visual_mask, deepstack)]
         cp = seq.common_prefix(prev_seq)
         if prev_present is not None and 0 < cp < len(seq):
             v0 = int(seq.visual_mask[:cp].sum())
-            past = [t[:, :, :cp] for t in prev_present]
-            calls.append(
-                (
-                    embeds[cp:],
-                    seq.position_ids[:, cp:],
-                    seq.visual_mask[cp:],
-                    deepstack[:, v0:],
-                    past,
-                )
+            past = [(k[:, :, :cp], v[:, :, :cp]) for k, v in prev_present]
+            suffix = (
+                embeds[cp:],
+                seq.position_ids[:, cp:],
+                seq.visual_mask[cp:],
+                deepstack[:, v0:],
             )
-        present = None
-        for call in calls:
-            f = ep.decoder_feeds(*call)
-            feeds["decoder"].append(f)
-            logits, last, out = ep.decoder(*call)
-            present = present if present is not None else out  # the full-sequence KV
-            if "lm_head" in feeds:
-                feeds["lm_head"].append({"last_hidden_state": last[None].astype(np.float32)})
-        tok = ep.action_ids[int(np.argmax(logits))]
-        one = (
-            embed[[tok]].astype(np.float32),
-            np.full((3, 1), seq.next_position, np.int64),
-            np.zeros(1, bool),
-            deepstack[:, :0],
-            present,
-        )
-        feeds["decoder"].append(ep.decoder_feeds(*one))
+            calls.append(runner.feeds(*suffix, past))
+        outs = [runner.run(f) for f in calls]
+        feeds["decoder"] += calls
+        if "lm_head" in feeds:
+            feeds["lm_head"] += [
+                {"last_hidden_state": o.last_hidden.astype(np.float32)} for o in outs
+            ]
+        present = outs[0].presents  # the full-sequence KV
+        tok = ep.action_ids[int(np.argmax(outs[-1].action_logits[0]))]
+        feeds["decoder"].append(runner.token_feeds(embed[[tok]], seq.next_position, present))
         prev_seq, prev_present = seq, present
     own = set(ckpt.spec.pyramid.resolutions)
     for g in graphs:  # tiers the short episode never reached, and profile-only resolutions

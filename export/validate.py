@@ -6,9 +6,11 @@ through the shared SequenceAssembler and preprocessing, so every pyramid tier is
 
     reference  transformers' Qwen3VLForConditionalGeneration (fp32, CPU) = ground truth
     vision     each vision_{res}.onnx on all frames of that tier, vs get_image_features
-    prefill    decoder.onnx on the whole sequence (P = 0), fed by the ONNX vision outputs
-    suffix     decoder.onnx on the tokens after the prefix unchanged since the previous step,
-               with the previous step's present KV truncated to that prefix
+    suffix     the runtime policy itself (OnnxPolicy, exact reuse, no vision sessions: fed the
+               ONNX vision outputs) stepped on the same frames, which must give the reference's
+               token sequences: decoder.onnx on the tokens after the prefix unchanged since the
+               previous step, with the previous step's present KV truncated to that prefix
+    prefill    decoder.onnx on the whole sequence (P = 0), through the same policy's runner
     one_token  decoder.onnx on one appended token (L = 1) after the full sequence, vs a full
                transformers recompute of the sequence plus that token; lm_head.onnx on its
                last_hidden_state vs the reference logits
@@ -30,7 +32,10 @@ import numpy as np
 
 from memvln_edge import bundle as B
 from memvln_edge.checkpoint import Checkpoint
+from memvln_edge.policy import PolicyFault
 from memvln_edge.preprocess import preprocess_frame
+from memvln_edge.runtime.onnx_policy import FrameEntry, OnnxPolicy
+from memvln_edge.runtime.sessions import SessionConfig
 from memvln_export.trace import TracedGraph
 
 INSTRUCTION_WORDS = (
@@ -270,15 +275,14 @@ def smooth_scene(rng: np.random.Generator) -> np.ndarray:
     return np.clip(noisy, 0, 255).astype(np.uint8)
 
 
-class _Episode:
-    """Reference and ONNX side by side over the same frames."""
+class Episode:
+    """The validation (and calibration) episode: seeded frames through the reference policy,
+    whose memory and assembler the runtime policy shares."""
 
     def __init__(
         self,
         ckpt: Checkpoint,
         model,
-        sessions: dict[str, Any],
-        embed: np.ndarray,
         seed: int,
         frames: list[np.ndarray] | None = None,
         pyramid=None,
@@ -290,14 +294,11 @@ class _Episode:
         self.torch = torch
         self.ckpt = ckpt
         self.model = model
-        self.sessions = sessions
-        self.embed = embed
         self.policy = ReferencePolicy(
             ckpt, dtype="fp32", device="cpu", model=model, pyramid=pyramid
         )
         self.rng = np.random.default_rng(seed)
         self.action_ids = list(ckpt.action_token_ids)
-        self.num_layers = ckpt.text_config["num_hidden_layers"]
         self.frames = list(frames or [])
         self._order: list[int] = []
         self.frames_drawn = 0
@@ -333,77 +334,53 @@ class _Episode:
             logits = self.model.lm_head(last)
         return last.numpy(), logits.numpy()
 
-    def tier_batches(self, seq, inputs) -> dict[int, np.ndarray]:
-        """{resolution: the step's patches of that tier's frames, stacked [frames, N, D]}."""
+    @staticmethod
+    def tier_batches(seq, inputs) -> dict[int, tuple[list[int], np.ndarray]]:
+        """{resolution: (indexes of that tier's frames in sequence order, the step's patches of
+        those frames stacked [frames, N, D])}."""
         pv = inputs["pixel_values"].numpy()
-        offsets, off = [], 0
-        for slot in seq.frames:
-            n = slot.grid_thw[1] * slot.grid_thw[2]
-            offsets.append((off, n))
-            off += n
+        spans = _slices(seq)
         return {
-            res: np.stack(
-                [
-                    pv[offsets[i][0] : offsets[i][0] + offsets[i][1]]
-                    for i, s in enumerate(seq.frames)
-                    if s.resolution == res
-                ]
-            )
-            for res in sorted({s.resolution for s in seq.frames})
+            res: (idx, np.stack([pv[spans[i][0] : spans[i][0] + spans[i][1]] for i in idx]))
+            for res, idx in _tier_index(seq).items()
         }
 
-    def vision(self, seq, inputs) -> tuple[list[np.ndarray], list[np.ndarray], dict[int, tuple]]:
-        """ONNX image/deepstack embeddings per frame (sequence order) and the per-tier batches."""
-        image: list[np.ndarray | None] = [None] * len(seq.frames)
-        deep: list[np.ndarray | None] = [None] * len(seq.frames)
-        batches = {}
-        for res, batch in self.tier_batches(seq, inputs).items():
-            idx = [i for i, s in enumerate(seq.frames) if s.resolution == res]
-            emb, ds = self.sessions[B.vision_graph_name(res)].run(None, {"pixel_values": batch})
-            for j, i in enumerate(idx):
-                image[i], deep[i] = emb[j], ds[j]
-            batches[res] = (idx, emb, ds)
-        return image, deep, batches  # type: ignore[return-value]
 
-    def decoder(self, embeds, positions, visual, deepstack, past: list[np.ndarray] | None):
-        out = self.sessions["decoder"].run(
-            None, self.decoder_feeds(embeds, positions, visual, deepstack, past)
-        )
-        return out[0][0], out[1][0], out[2:]
+class _Refused(Exception):
+    """A graph's I/O contract failed (already recorded in the report)."""
 
-    def decoder_feeds(
-        self, embeds, positions, visual, deepstack, past: list[np.ndarray] | None
-    ) -> dict[str, np.ndarray]:
-        h = self.ckpt.text_config["hidden_size"]
-        n = embeds.shape[0]
-        kv = (
-            self.ckpt.text_config.get("num_key_value_heads")
-            or self.ckpt.text_config["num_attention_heads"]
-        )
-        hd = (
-            self.ckpt.text_config.get("head_dim")
-            or h // self.ckpt.text_config["num_attention_heads"]
-        )
-        if past is None:
-            past = [np.zeros((1, kv, 0, hd), np.float32)] * (2 * self.num_layers)
-        p = past[0].shape[2]
-        feeds = {
-            "inputs_embeds": embeds[None].astype(np.float32),
-            "position_ids": positions[:, None].astype(np.int64),
-            "attention_mask": np.ones((1, p + n), np.int64),
-            "visual_mask": visual[None].astype(bool),
-            "deepstack_embeds": deepstack.astype(np.float32),
-        }
-        for i in range(self.num_layers):
-            k, v = B.past_names(i)
-            feeds[k], feeds[v] = past[2 * i], past[2 * i + 1]
-        return feeds
+
+class _Staged:
+    """The bundle being written, before its manifest exists: what OnnxPolicy reads of a
+    memvln_edge.bundle.Bundle, from the checkpoint and the staged files (the tokenizer file,
+    embedding table and graphs the manifest will vouch for). The decoder's I/O contract check
+    is validation's own (names and dynamic axes), recorded in the report."""
+
+    tokenizer = B.Bundle.tokenizer  # the runtime's own readers
+    assembler = B.Bundle.assembler
+
+    def __init__(self, ckpt: Checkpoint, root: Path, precision: str, graphs, report) -> None:
+        self.root, self.precision, self.report = root, precision, report
+        self.spec, self.geometry, self.special = ckpt.spec, ckpt.vision, ckpt.special
+        self.action_token_ids = ckpt.action_token_ids
+        self.graphs = {g.name: g for g in graphs}
+
+    def graph_path(self, name: str) -> Path:
+        return self.root / self.graphs[name].file
+
+    def embeddings(self) -> B.EmbeddingTable:
+        return B.export_embeddings(self.root)
+
+    def check_session_io(self, name: str, session) -> None:
+        if not _structure_check(self.report, session, self.graphs[name]):
+            raise _Refused
 
 
 @dataclass
 class _RefStep:
     """One step of the episode on the reference side, kept for the onnxruntime phase."""
 
+    frame: np.ndarray  # the step's new camera frame
     seq: Any
     pixel_values: np.ndarray  # the step's patches, all frames (sequence order)
     vision: dict[int, tuple[np.ndarray, np.ndarray]]  # res -> reference (embeds, deepstack)
@@ -422,14 +399,15 @@ def _tier_index(seq) -> dict[int, list[int]]:
     return dict(sorted(tiers.items()))
 
 
-def _reference_phase(ep: _Episode, steps: int, graphs: list[TracedGraph], instruction: str):
+def _reference_phase(ep: Episode, steps: int, graphs: list[TracedGraph], instruction: str):
     """The whole episode through transformers, before any onnxruntime session exists: the
     validation peak is the larger of the two phases, not their sum (memvln_export.budget)."""
     torch, model = ep.torch, ep.model
     ep.policy.reset(instruction)
     out: list[_RefStep] = []
     for _ in range(steps):
-        inputs, seq = ep.policy.build_inputs(ep.frame())
+        frame = ep.frame()
+        inputs, seq = ep.policy.build_inputs(frame)
         with torch.inference_mode():
             vision = model.model.get_image_features(
                 inputs["pixel_values"], inputs["image_grid_thw"], return_dict=True
@@ -451,6 +429,7 @@ def _reference_phase(ep: _Episode, steps: int, graphs: list[TracedGraph], instru
         one_last, one_logits = ep.reference(inputs, vision, ids1, pos1)
         out.append(
             _RefStep(
+                frame,
                 seq,
                 inputs["pixel_values"].numpy().copy(),
                 per_tier,
@@ -495,20 +474,76 @@ def _slices(seq) -> list[tuple[int, int]]:
     return spans
 
 
-def _structure_check(report: ParityReport, session, g: TracedGraph) -> bool:
-    problem = check_structure(session, g)
+def _contract_check(report: ParityReport, name: str, problem: str | None, why: str) -> None:
     report.checks.append(
         {
-            "name": f"io.{g.name}",
+            "name": name,
             "metric": "contract",
             "op": "==",
-            "threshold": "names+axes",
+            "threshold": "names+axes" if name.startswith("io.") else "ok",
             "value": problem or "ok",
             "passed": problem is None,
-            "why": "I/O names and dynamic axes of the graph contract",
+            "why": why,
         }
     )
+
+
+def _structure_check(report: ParityReport, session, g: TracedGraph) -> bool:
+    problem = check_structure(session, g)
+    _contract_check(
+        report, f"io.{g.name}", problem, "I/O names and dynamic axes of the graph contract"
+    )
     return problem is None
+
+
+def _decoder_phase(report: ParityReport, stat, policy, lm_head, ref_steps, image, deep):
+    """The episode through OnnxPolicy with exact reuse (the robot's path: the suffix case),
+    plus a full prefill of each step's sequence and one appended token after it, compared with
+    the reference; the agreement per step, or None when a step could not be compared (a
+    failed check is then in the report)."""
+    entries = {k: FrameEntry(r.frame) for k, r in enumerate(ref_steps)}
+    action_ids = list(policy.bundle.action_token_ids)
+    policy.reset(report.instruction)
+    agree = []
+    for k, r in enumerate(ref_steps):
+        # This step's vision outputs for every frame, as the reference step saw them (dynamic
+        # int8 quantises a batch as a whole, so a frame's outputs depend on its batch).
+        for i, slot in enumerate(r.seq.frames):
+            entries[slot.frame].embeds[slot.resolution] = image[k][i]
+            entries[slot.frame].deepstack[slot.resolution] = deep[k][i]
+        try:
+            out = policy.step(entries[k])
+        except PolicyFault as exc:
+            _contract_check(report, "decoder.step", str(exc), "the runtime policy's decoder step")
+            return None
+        seq = policy.sequence
+        fields = ("input_ids", "position_ids", "visual_mask")
+        if not all(np.array_equal(getattr(seq, f), getattr(r.seq, f)) for f in fields):
+            problem = f"step {k}: OnnxPolicy's tokens differ from the reference's"
+            _contract_check(report, "decoder.sequence", problem, "one assembler for both")
+            return None
+        full = policy.prefill()
+        stat("prefill.action_logits").add(r.actions, full.action_logits[0])
+        stat("prefill.last_hidden_state").add(r.last, full.last_hidden[0])
+        agree.append(int(np.argmax(full.action_logits[0])) == int(np.argmax(r.actions)))
+        report.cases["prefill"] = report.cases.get("prefill", 0) + 1
+        if out.tokens_reused:
+            stat("suffix.action_logits").add(r.actions, out.logits)
+            stat("suffix.last_hidden_state").add(r.last, policy.last_hidden[0])
+            report.cases["suffix"] = report.cases.get("suffix", 0) + 1
+            reused = report.cases.get("suffix_tokens_reused", 0) + out.tokens_reused
+            report.cases["suffix_tokens_reused"] = reused
+        one = policy.runner.one_token(
+            policy.embed_table[[r.token]], seq.next_position, full.presents
+        )
+        stat("one_token.action_logits").add(r.one_logits[action_ids], one.action_logits[0])
+        stat("one_token.last_hidden_state").add(r.one_last, one.last_hidden[0])
+        if lm_head is not None:  # the optional text-action head (--text-head)
+            hidden = one.last_hidden.astype(np.float32)
+            head = lm_head.run(None, {"last_hidden_state": hidden})[0][0]
+            stat("lm_head.logits").add(r.one_logits, head)
+        report.cases["one_token"] = report.cases.get("one_token", 0) + 1
+    return agree
 
 
 def validate_bundle(
@@ -532,7 +567,7 @@ def validate_bundle(
     Three phases, so that at most one large thing is resident at a time: the episode through
     transformers (decoder layers streamed), which is then released; each vision graph in its own
     onnxruntime session, opened, run on its tier's frames and closed; the decoder (and the
-    optional lm_head)."""
+    optional lm_head), through OnnxPolicy without vision sessions."""
     import dataclasses
     import gc
 
@@ -545,7 +580,6 @@ def validate_bundle(
     report = ParityReport(precision, steps, seed, " ".join(words) + ".", frames_label)
     report.pyramid = {"counts": list(pyramid.counts), "resolutions": list(pyramid.resolutions)}
     limits = THRESHOLDS[precision]
-    embed = B.export_embeddings(bundle_dir)
     stats: dict[str, ErrorStat] = {}
 
     def stat(name: str) -> ErrorStat:
@@ -554,7 +588,7 @@ def validate_bundle(
     # 1. transformers itself, its decoder layers streamed from disk: any size fits (streamref.py)
     own_model = model is None
     model = model if model is not None else streamed_hf_model(ckpt)
-    ep = _Episode(ckpt, model, {}, embed, seed, frames, pyramid)
+    ep = Episode(ckpt, model, seed, frames, pyramid)
     ref_steps, extra = _reference_phase(ep, steps, graphs, report.instruction)
     ep.model = ep.policy = model = None  # type: ignore[assignment]
     if own_model:
@@ -587,53 +621,22 @@ def validate_bundle(
         del session
         gc.collect()
 
-    # 3. the decoder (and the optional text head) on the ONNX vision outputs
+    # 3. the decoder through the runtime policy itself, fed the ONNX vision outputs
+    staged = _Staged(ckpt, bundle_dir, precision, graphs, report)
+    config = SessionConfig(intra_op_threads=threads, inter_op_threads=1)
+    try:
+        policy = OnnxPolicy(staged, config, pyramid=pyramid, vision=False)
+    except _Refused:
+        return report
+    sessions = {}
     for g in graphs:
-        if g.kind == "vision":
-            continue
-        ep.sessions[g.name] = open_session(bundle_dir / g.file, threads)
-        if not _structure_check(report, ep.sessions[g.name], g):
-            return report
-    prev_seq, prev_present = None, None
-    agree = []
-    for k, r in enumerate(ref_steps):
-        seq = r.seq
-        embeds = embed[seq.input_ids].astype(np.float32)
-        embeds[seq.visual_mask] = np.concatenate(image[k])
-        deepstack = np.concatenate(deep[k], axis=1)  # [n_ds, V, H], frames in sequence order
-        logits, last, present = ep.decoder(
-            embeds, seq.position_ids, seq.visual_mask, deepstack, None
-        )
-        stat("prefill.action_logits").add(r.actions, logits)
-        stat("prefill.last_hidden_state").add(r.last, last)
-        agree.append(int(np.argmax(logits)) == int(np.argmax(r.actions)))
-        report.cases["prefill"] = report.cases.get("prefill", 0) + 1
-
-        cp = seq.common_prefix(prev_seq)
-        if prev_present is not None and 0 < cp < len(seq):
-            v0 = int(seq.visual_mask[:cp].sum())
-            past = [t[:, :, :cp] for t in prev_present]
-            s_logits, s_last, _ = ep.decoder(
-                embeds[cp:], seq.position_ids[:, cp:], seq.visual_mask[cp:], deepstack[:, v0:], past
-            )
-            stat("suffix.action_logits").add(r.actions, s_logits)
-            stat("suffix.last_hidden_state").add(r.last, s_last)
-            report.cases["suffix"] = report.cases.get("suffix", 0) + 1
-            report.cases["suffix_tokens_reused"] = report.cases.get("suffix_tokens_reused", 0) + cp
-
-        pos = np.full((3, 1), seq.next_position, np.int64)
-        o_logits, o_last, _ = ep.decoder(
-            embed[[r.token]].astype(np.float32), pos, np.zeros(1, bool), deepstack[:, :0], present
-        )
-        stat("one_token.action_logits").add(r.one_logits[ep.action_ids], o_logits)
-        stat("one_token.last_hidden_state").add(r.one_last, o_last)
-        if "lm_head" in ep.sessions:  # the optional text-action head (--text-head)
-            head = ep.sessions["lm_head"].run(
-                None, {"last_hidden_state": o_last[None].astype(np.float32)}
-            )[0][0]
-            stat("lm_head.logits").add(r.one_logits, head)
-        report.cases["one_token"] = report.cases.get("one_token", 0) + 1
-        prev_seq, prev_present = seq, present
+        if g.kind == "lm_head":
+            sessions[g.name] = open_session(bundle_dir / g.file, threads)
+            if not _structure_check(report, sessions[g.name], g):
+                return report
+    agree = _decoder_phase(report, stat, policy, sessions.get("lm_head"), ref_steps, image, deep)
+    if agree is None:
+        return report
 
     if frames:
         report.frames = f"{frames_label}; {ep.frames_drawn} frames drawn"

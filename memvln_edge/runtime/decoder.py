@@ -1,17 +1,12 @@
-"""The decoder-step protocol, in one place: what a call of decoder.onnx takes and gives back.
+"""The decoder-step protocol in one place (OnnxPolicy, export validation and calibration, tools).
 
-    inputs_embeds [1, n, H]   position_ids [3, 1, n]   attention_mask [1, P + n]
-    visual_mask [1, n]        deepstack_embeds [n_ds, V, H] (V = visual tokens among the n)
-    past_key_values.N.key/value [1, kv, P, hd]  ->  action_logits [1, 10], last_hidden_state
-    [1, H], present.N.key/value [1, kv, P + n, hd]
+    inputs_embeds [1, n, H], position_ids [3, 1, n], attention_mask [1, P + n], visual_mask
+    [1, n], deepstack_embeds [n_ds, V, H], past_key_values.N.key/value [1, kv, P, hd]
+    -> action_logits [1, 10], last_hidden_state [1, H], present.N.key/value [1, kv, P + n, hd]
 
-The same graph serves a full prefill (P = 0), the tokens after a reused prefix (the past KV
-truncated to it), a prefill cut into several calls (each attends to the KV of the ones before) and
-one appended token (the autoregressive text-action baseline). OnnxPolicy, export validation,
-calibration and tools/profile_decoder.py all run it through DecoderRunner, so the gate tests the
-code a robot runs. The shapes it feeds come from the session itself (the graph's static
-dimensions), so a runner needs nothing but the session. Imports numpy only (onnxruntime for IO
-binding).
+One graph serves a full prefill (P = 0), the tokens after a reused prefix (past KV truncated to
+it), a prefill cut into calls that each attend to the KV of the ones before, and one appended
+token (the text-action baseline). Shapes come from the session's own static dims.
 """
 
 from __future__ import annotations
@@ -30,11 +25,6 @@ class DecoderOutput(NamedTuple):
     last_hidden: np.ndarray  # [1, H], final-norm hidden of the last position
     presents: KV  # the KV of every token so far
     runs: int  # decoder session runs it took
-
-
-def chunk_bounds(n: int, calls: int) -> list[int]:
-    """Token offsets of `calls` equal chunks of `n` tokens (no short last call)."""
-    return [round(i * n / calls) for i in range(calls + 1)]
 
 
 class DecoderRunner:
@@ -119,7 +109,7 @@ class DecoderRunner:
         n = embeds.shape[0]
         if calls is None:
             calls = 1 if self.chunk <= 0 else -(-n // self.chunk)
-        bounds = chunk_bounds(n, calls)
+        bounds = [round(i * n / calls) for i in range(calls + 1)]  # equal: no short last call
         v0, runs = 0, 0
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
             v1 = v0 + int(visual_mask[a:b].sum())
