@@ -332,55 +332,48 @@ def test_fp16_runs_on_cpu_within_its_tolerance(exports):
 
 
 def test_decoder_serves_prefill_suffix_and_one_token(exports):
-    """Same logits from a full prefill, a prefix + suffix, and a prefix + one-token steps."""
+    """Same logits from a full prefill, a prefix + suffix, equal chunks and a prefix + one-token
+    steps, through the runtime's DecoderRunner."""
     import onnxruntime as ort
+
+    from memvln_edge.runtime.decoder import DecoderRunner
 
     bundle = B.Bundle.open(exports("fp32"))
     d = bundle.dims
-    sess = ort.InferenceSession(str(bundle.graph_path("decoder")))
+    runner = DecoderRunner(ort.InferenceSession(str(bundle.graph_path("decoder"))))
     rng = np.random.default_rng(0)
     n = 12
-    embeds = rng.standard_normal((1, n, d.hidden_size)).astype(np.float32)
-    pos = np.tile(np.arange(n), (3, 1, 1)).astype(np.int64)
-    pos[1, 0, 3:7] += np.array([0, 0, 1, 1])  # a 2x2 visual grid: (t, t+row, t+col)
-    pos[2, 0, 3:7] += np.array([0, 1, 0, 1])
-    visual = np.zeros((1, n), bool)
-    visual[0, 3:7] = True
+    embeds = rng.standard_normal((n, d.hidden_size)).astype(np.float32)
+    pos = np.tile(np.arange(n), (3, 1)).astype(np.int64)
+    pos[1, 3:7] += np.array([0, 0, 1, 1])  # a 2x2 visual grid: (t, t+row, t+col)
+    pos[2, 3:7] += np.array([0, 1, 0, 1])
+    visual = np.zeros(n, bool)
+    visual[3:7] = True
     deep = rng.standard_normal((d.num_deepstack, 4, d.hidden_size)).astype(np.float32)
 
-    def run(lo, hi, past):
-        p = 0 if past is None else past[0].shape[2]
-        feeds = {
-            "inputs_embeds": embeds[:, lo:hi],
-            "position_ids": pos[:, :, lo:hi],
-            "attention_mask": np.ones((1, p + hi - lo), np.int64),
-            "visual_mask": visual[:, lo:hi],
-            "deepstack_embeds": deep[:, int(visual[0, :lo].sum()) : int(visual[0, :hi].sum())],
-        }
-        for i in range(d.num_layers):
-            k, v = B.past_names(i)
-            feeds[k] = (
-                past[2 * i] if past else np.zeros((1, d.num_kv_heads, 0, d.head_dim), np.float32)
-            )
-            feeds[v] = (
-                past[2 * i + 1]
-                if past
-                else np.zeros((1, d.num_kv_heads, 0, d.head_dim), np.float32)
-            )
-        out = sess.run(None, feeds)
-        assert out[2].shape == (1, d.num_kv_heads, p + hi - lo, d.head_dim)
-        return out[0], out[2:]
+    def run(lo, hi, past, calls=1):
+        p = 0 if past is None else past[0][0].shape[2]
+        v0, v1 = int(visual[:lo].sum()), int(visual[:hi].sum())
+        out = runner.prefill(
+            embeds[lo:hi], pos[:, lo:hi], visual[lo:hi], deep[:, v0:v1], past, calls
+        )
+        assert out.presents[0][0].shape == (1, d.num_kv_heads, p + hi - lo, d.head_dim)
+        assert out.runs == calls
+        return out.action_logits, out.presents
 
     full, full_kv = run(0, n, None)
     _, prefix_kv = run(0, 5, None)  # the prefix ends inside the visual span
     suffix, _ = run(5, n, prefix_kv)
     np.testing.assert_allclose(suffix, full, rtol=0, atol=1e-5 * np.abs(full).max())
-    kv = [t[:, :, : n - 3] for t in full_kv]
-    for j in range(n - 3, n):
-        step, kv = run(j, j + 1, kv)
+    chunked, _ = run(0, n, None, calls=3)  # each chunk ends inside or after the visual span
+    np.testing.assert_allclose(chunked, full, rtol=0, atol=1e-5 * np.abs(full).max())
+    kv = [(k[:, :, : n - 3], v[:, :, : n - 3]) for k, v in full_kv]
+    for j in range(n - 3, n):  # text tokens: one position on all three M-RoPE axes
+        out = runner.one_token(embeds[j : j + 1], int(pos[0, j]), kv)
+        step, kv = out.action_logits, out.presents
     np.testing.assert_allclose(step, full, rtol=0, atol=1e-5 * np.abs(full).max())
     # a wrong past (token 4 dropped) must change the answer: the checks above can fail
-    bad, _ = run(5, n, [t[:, :, :4] for t in prefix_kv])
+    bad, _ = run(5, n, [(k[:, :, :4], v[:, :, :4]) for k, v in prefix_kv])
     assert np.abs(bad - full).max() > 1e-3 * np.abs(full).max()
 
 
