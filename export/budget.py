@@ -8,7 +8,7 @@ The streamed export has two phases that never overlap:
     validation               first transformers in float32 with every decoder layer streamed
                              (memvln_export.streamref): the resident tensors (vision tower,
                              embeddings, norm, an untied head) plus one layer and the episode's
-                             activations; released, then each vision graph in its own
+                             activations; released, then the vision graph in its own
                              onnxruntime session; then the decoder session with the mapped
                              embedding table. The peak is the largest of these, not their sum.
 
@@ -116,7 +116,7 @@ def estimate(
     validate_bytes = 0
     if validate:
         # memvln_export.validate runs in phases that never overlap: the reference (above), then
-        # each vision graph in its own session, then the decoder (+ lm_head) with the mapped
+        # the vision graph in its own session, then the decoder (+ lm_head) with the mapped
         # embedding table. The largest phase is the peak.
         per = _PER_BYTE[precision]
         vision = sum(

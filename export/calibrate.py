@@ -8,7 +8,7 @@ DynamicQuantizeLinear / MatMulIntegerToFloat, which have no CUDA kernels).
 The scales come from the traced fp32 graphs run on a calibration episode built exactly as the
 export-time validation episode (`memvln_export.validate`): the shared assembler, preprocessing and
 pyramid, every decoder case (prefill, suffix after the reusable prefix with truncated past KV, one
-appended token), every vision graph. The episode's seed is the validation seed + CALIBRATION_SEED_OFFSET,
+appended token), the vision graph at every tier resolution. The episode's seed is the validation seed + CALIBRATION_SEED_OFFSET,
 so the frames that set the scales are not the frames that check parity. Frames are smooth random
 scenes by default. With `--frames DIR` (images from the deployment's own camera or simulator, in
 natural file-name order) calibration takes the first half of the files and validation the second
@@ -32,7 +32,7 @@ from memvln_edge.errors import MemVLNError
 from memvln_edge.preprocess import preprocess_frame
 from memvln_edge.sources.images import list_images
 from memvln_export.trace import TracedGraph
-from memvln_export.validate import INSTRUCTION_WORDS, _Episode, open_session
+from memvln_export.validate import INSTRUCTION_WORDS, _Episode, open_session, vision_feeds
 
 CALIBRATION_SEED_OFFSET = 1000
 
@@ -66,6 +66,7 @@ def calibration_feeds(
     seed: int,
     images: list[np.ndarray] | None = None,
     threads: int = 2,
+    extra_resolutions: tuple[int, ...] = (),
 ) -> tuple[dict[str, list[dict[str, np.ndarray]]], int]:
     """({graph name: the input feeds it received over the calibration episode}, frames drawn).
 
@@ -88,7 +89,7 @@ def calibration_feeds(
         inputs, seq = ep.policy.build_inputs(next_frame())
         image, deep, batches = ep.vision(seq, inputs)
         for res, batch in ep.tier_batches(seq, inputs).items():
-            feeds[B.vision_graph_name(res)].append({"pixel_values": batch})
+            feeds["vision"].append(vision_feeds(ckpt, res, batch))
         embeds = embed[seq.input_ids].astype(np.float32)
         embeds[seq.visual_mask] = np.concatenate(image)
         deepstack = np.concatenate(deep, axis=1)
@@ -125,10 +126,9 @@ def calibration_feeds(
         feeds["decoder"].append(ep.decoder_feeds(*one))
         prev_seq, prev_present = seq, present
     own = set(ckpt.spec.pyramid.resolutions)
-    for g in graphs:  # tiers the short episode never reached, and profile-only resolutions
-        if g.kind != "vision":
-            continue
-        for _ in range(1 if g.resolution in own else max(1, steps // 2)):
-            pairs = [preprocess_frame(next_frame(), g.resolution, ckpt.vision) for _ in range(2)]
-            feeds[g.name].append({"pixel_values": np.stack([p for p, _ in pairs])})
+    # Tiers the short episode never reached, and profile-only resolutions.
+    for res in sorted(own | set(extra_resolutions)):
+        for _ in range(1 if res in own else max(1, steps // 2)):
+            pairs = [preprocess_frame(next_frame(), res, ckpt.vision) for _ in range(2)]
+            feeds["vision"].append(vision_feeds(ckpt, res, np.stack([p for p, _ in pairs])))
     return feeds, ep.frames_drawn

@@ -8,9 +8,9 @@ export/validate.py) in the shape the ONNX graphs need, without calling transform
     LMHead                        last_hidden_state [B, H] -> logits [B, vocab] (--text-head)
 
 memvln_export.parts assembles them into the graphs a part at a time (streamed export); the
-per-resolution host constants of the vision tower (bilinear position-embedding taps and weights,
-2D rotary cos/sin: bilinear_taps, vision_rotary) become constants of each `vision_{res}.onnx`.
-The decoder's M-RoPE is computed in-graph from `position_ids`.
+per-resolution tables of the vision tower (bilinear position-embedding taps and weights, 2D
+rotary cos/sin) are inputs of the one `vision.onnx`, computed by memvln_edge.vision_tables. The
+decoder's M-RoPE is computed in-graph from `position_ids`.
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -161,54 +160,6 @@ _VISION_ACTS = {
     "gelu": lambda: nn.GELU(),
     "silu": lambda: nn.SiLU(),
 }
-
-
-# ------------------------------------------------------------------------------ host constants
-
-
-def merge_order_rows_cols(grid: int, merge: int) -> tuple[np.ndarray, np.ndarray]:
-    """(row, col) of every patch of a grid x grid frame in merge-block order (the HF order)."""
-    rows, cols = np.meshgrid(np.arange(grid), np.arange(grid), indexing="ij")
-    shape = (grid // merge, merge, grid // merge, merge)
-    rows = rows.reshape(shape).transpose(0, 2, 1, 3).ravel()
-    cols = cols.reshape(shape).transpose(0, 2, 1, 3).ravel()
-    return rows, cols
-
-
-def bilinear_taps(grid: int, side: int, merge: int) -> tuple[np.ndarray, np.ndarray]:
-    """Indices [N, 4] into the side x side position table and weights [N, 4] for a grid x grid
-    frame: bilinear, align_corners=True, as F.interpolate (and HF's precompute) does."""
-    rows, cols = merge_order_rows_cols(grid, merge)
-
-    def axis(coord: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        src = (
-            coord * ((side - 1) / (grid - 1))
-            if grid > 1
-            else np.zeros_like(coord, dtype=np.float64)
-        )
-        lo = np.clip(np.floor(src).astype(np.int64), 0, side - 1)
-        hi = np.clip(lo + 1, 0, side - 1)
-        frac = (src - lo).astype(np.float32)
-        return lo, hi, frac
-
-    h0, h1, dh = axis(rows)
-    w0, w1, dw = axis(cols)
-    idx = np.stack([h0 * side + w0, h0 * side + w1, h1 * side + w0, h1 * side + w1], axis=1)
-    wts = np.stack([(1 - dh) * (1 - dw), (1 - dh) * dw, dh * (1 - dw), dh * dw], axis=1)
-    return idx.astype(np.int64), wts.astype(np.float32)
-
-
-def vision_rotary(
-    grid: int, merge: int, head_dim: int, theta: float
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """cos, sin [N, head_dim] of the 2D axial rotary embedding (rows then cols, repeated twice)."""
-    rows, cols = merge_order_rows_cols(grid, merge)
-    spatial = head_dim // 2
-    inv_freq = 1.0 / (theta ** (torch.arange(0, spatial, 2, dtype=torch.float) / spatial))
-    pos = torch.from_numpy(np.stack([rows, cols], axis=-1))  # [N, 2]
-    freqs = (pos[..., None].float() * inv_freq).flatten(1)  # [N, head_dim / 2]
-    emb = torch.cat([freqs, freqs], dim=-1)
-    return emb.cos(), emb.sin()
 
 
 def mrope_axis_index(head_dim: int, section: tuple[int, int, int]) -> torch.Tensor:

@@ -3,10 +3,10 @@
     decoder.onnx = prologue (M-RoPE cos/sin, mask, DeepStack gathers)
                    -> layers.0 -> ... -> layers.{N-1}   (one traced + quantised part each)
                    -> epilogue (final norm, the ten action rows of lm_head)
-    vision_{res}.onnx = patch embedding -> blocks.0 .. blocks.{D-1} (DeepStack mergers inside the
+    vision.onnx  = patch embedding -> blocks.0 .. blocks.{D-1} (DeepStack mergers inside the
                    blocks that feed them) -> merger, stacked DeepStack features; the per-resolution
-                   tables (bilinear position taps, 2D rotary cos/sin) are constants of each graph,
-                   so every part is resolution-free and its weights are stored once
+                   tables (bilinear position taps, 2D rotary cos/sin) are graph inputs
+                   (memvln_edge.vision_tables), so one graph serves every tier resolution
     lm_head.onnx = the full vocabulary head (text actions; optional)
 
 `LazyState` reads a tensor from its shard (plain reads at the header's offsets, no mmap that
@@ -31,6 +31,7 @@ from torch import nn
 from memvln_edge import bundle as B
 from memvln_edge.checkpoint import Checkpoint, TensorInfo
 from memvln_edge.errors import CheckpointError
+from memvln_edge.vision_tables import VisionPositions
 from memvln_export import modules as M
 from memvln_export import trace
 from memvln_export.smooth import SmoothedLayer
@@ -249,6 +250,7 @@ class PartsPlan:
     action_ids: tuple[int, ...]
     attention: str
     tied: bool
+    dims: B.ModelDims  # the bundle's view of the same shapes: its graph I/O contract
 
     @property
     def num_deepstack(self) -> int:
@@ -384,8 +386,8 @@ def vision_parts(state: LazyState, plan: PartsPlan, work: Path, on_part) -> list
     }
     file = trace_part(VisionPrologue(state), pro_in, ["x"], work / "vision.prologue.onnx")
     parts.append(Part(on_part("vision.prologue", file), "patch_embed",
-                      {"pixel_values": "pixel_values", "pos_idx": "/pos_idx",
-                       "pos_wts": "/pos_wts"}, {"x": "/patch_embed/x"}))  # fmt: skip
+                      {"pixel_values": "pixel_values", "pos_idx": "pos_idx",
+                       "pos_wts": "pos_wts"}, {"x": "/patch_embed/x"}))  # fmt: skip
     x = "/patch_embed/x"
     unit = vd.merge_size**2
     at = {layer: j for j, layer in enumerate(vd.deepstack_indexes)}
@@ -408,7 +410,7 @@ def vision_parts(state: LazyState, plan: PartsPlan, work: Path, on_part) -> list
         if i in at:
             wired["deepstack"] = f"/deepstack.{at[i]}"
         parts.append(Part(on_part(f"vision.blocks.{i}", file), f"blocks.{i}",
-                          {"x": x, "cos": "/cos", "sin": "/sin"}, wired))  # fmt: skip
+                          {"x": x, "cos": "rotary_cos", "sin": "rotary_sin"}, wired))  # fmt: skip
         x = f"/blocks.{i}/x"
     merger = M.PatchMerger(
         _LayerState(state, p + "merger."), p + "merger.", unit, postshuffle=False
@@ -420,30 +422,12 @@ def vision_parts(state: LazyState, plan: PartsPlan, work: Path, on_part) -> list
     return parts
 
 
-def vision_tables(vd: M.VisionDims, resolution: int) -> dict[str, np.ndarray]:
-    """The per-resolution constants of a vision graph: bilinear position taps, 2D rotary."""
-    if resolution % (vd.patch_size * vd.merge_size):
-        raise CheckpointError(
-            f"resolution {resolution} is not a multiple of patch x merge = {vd.patch_size * vd.merge_size}"
-        )
-    grid = resolution // vd.patch_size
-    idx, wts = M.bilinear_taps(grid, int(math.isqrt(vd.num_position_embeddings)), vd.merge_size)
-    cos, sin = M.vision_rotary(grid, vd.merge_size, vd.head_dim, vd.rope_theta)
-    return {
-        "/pos_idx": idx,
-        "/pos_wts": wts,
-        "/cos": cos[None].numpy(),
-        "/sin": sin[None].numpy(),
-    }
-
-
 def stitch_vision(
-    parts: list[Part], plan: PartsPlan, resolution: int, dst: Path, data: DataFile
+    parts: list[Part], plan: PartsPlan, dst: Path, data: DataFile
 ) -> tuple[tuple[B.TensorSpec, ...], tuple[B.TensorSpec, ...]]:
-    ins, outs = trace.vision_io(plan.vision, plan.text.hidden_size, resolution)
+    ins, outs = B.graph_io("vision", plan.dims)
     n_ds = len(plan.vision.deepstack_indexes)
     nodes, consts = stack_nodes([f"/deepstack.{j}" for j in range(n_ds)], "deepstack_embeds", 1)
-    consts.update(vision_tables(plan.vision, resolution))
     stitch(parts, ins, outs, dst, data, consts, nodes)
     return ins, outs
 
@@ -451,7 +435,7 @@ def stitch_vision(
 def stitch_decoder(
     parts: list[Part], plan: PartsPlan, dst: Path, data: DataFile
 ) -> tuple[tuple[B.TensorSpec, ...], tuple[B.TensorSpec, ...]]:
-    ins, outs = trace.decoder_io(plan.text, len(plan.vision.deepstack_indexes))
+    ins, outs = B.graph_io("decoder", plan.dims)
     stitch(parts, ins, outs, dst, data)
     return ins, outs
 
@@ -470,6 +454,32 @@ def embedding_chunks(state: LazyState, rows: int = 8192) -> Iterator[tuple[int, 
         yield start, state.rows(name, start, min(total, start + rows)).numpy()
 
 
+def vision_positions(vd: M.VisionDims) -> VisionPositions:
+    """What the vision graph's table inputs are computed from (memvln_edge.vision_tables)."""
+    return VisionPositions(vd.head_dim, vd.rope_theta, math.isqrt(vd.num_position_embeddings))
+
+
 def plan_of(ckpt: Checkpoint, attention: str) -> PartsPlan:
     text, vision = M.checkpoint_dims(ckpt)
-    return PartsPlan(text, vision, tuple(ckpt.action_token_ids), attention, ckpt.tied_embeddings)
+    geo = ckpt.vision
+    dims = B.ModelDims(
+        hidden_size=text.hidden_size,
+        num_layers=text.num_layers,
+        num_heads=text.num_heads,
+        num_kv_heads=text.num_kv_heads,
+        head_dim=text.head_dim,
+        vocab_size=text.vocab_size,
+        num_deepstack=len(vision.deepstack_indexes),
+        patch_size=geo.patch_size,
+        merge_size=geo.merge_size,
+        temporal_patch_size=geo.temporal_patch_size,
+        in_channels=geo.in_channels,
+        patch_dim=geo.patch_dim,
+        image_mean=tuple(geo.image_mean),  # type: ignore[arg-type]
+        image_std=tuple(geo.image_std),  # type: ignore[arg-type]
+        rope=B.RopeConfig(text.rope_theta, tuple(text.mrope_section)),  # type: ignore[arg-type]
+        vision_positions=vision_positions(vision),
+    )
+    return PartsPlan(
+        text, vision, tuple(ckpt.action_token_ids), attention, ckpt.tied_embeddings, dims
+    )

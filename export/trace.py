@@ -1,4 +1,4 @@
-"""torch -> ONNX for one part (memvln_export.parts), and the graph I/O contract of memvln_edge.bundle.
+"""torch -> ONNX for one part (memvln_export.parts); the graph I/O contract is memvln_edge.bundle.graph_io.
 
 Uses the dynamo-based `torch.onnx.export` (torch.export + onnxscript). Example inputs have every
 dynamic dim >= 2 and distinct tensors (torch.export specialises dims of size 0/1 and aliases equal
@@ -20,7 +20,6 @@ from pathlib import Path
 import torch
 
 from memvln_edge import bundle as B
-from memvln_export.modules import TextDims, VisionDims
 
 OPSET = 18
 
@@ -30,52 +29,9 @@ class TracedGraph:
     name: str
     file: str
     kind: str
-    resolution: int | None
     inputs: tuple[B.TensorSpec, ...]
     outputs: tuple[B.TensorSpec, ...]
     external_data: bool
-
-
-def vision_io(
-    dims: VisionDims, text_hidden: int, resolution: int
-) -> tuple[tuple[B.TensorSpec, ...], ...]:
-    n = (resolution // dims.patch_size) ** 2
-    m = n // dims.merge_size**2
-    patch_dim = dims.in_channels * dims.temporal_patch_size * dims.patch_size**2
-    ins = (B.TensorSpec("pixel_values", ("frames", n, patch_dim), "float32"),)
-    outs = (
-        B.TensorSpec("image_embeds", ("frames", m, text_hidden), "float32"),
-        B.TensorSpec(
-            "deepstack_embeds", ("frames", len(dims.deepstack_indexes), m, text_hidden), "float32"
-        ),
-    )
-    return ins, outs
-
-
-def decoder_io(dims: TextDims, num_deepstack: int) -> tuple[tuple[B.TensorSpec, ...], ...]:
-    h, kv, hd = dims.hidden_size, dims.num_kv_heads, dims.head_dim
-    ins = [
-        B.TensorSpec("inputs_embeds", ("batch", "seq", h), "float32"),
-        B.TensorSpec("position_ids", (3, "batch", "seq"), "int64"),
-        B.TensorSpec("attention_mask", ("batch", "total"), "int64"),
-        B.TensorSpec("visual_mask", ("batch", "seq"), "bool"),
-        B.TensorSpec("deepstack_embeds", (num_deepstack, "visual", h), "float32"),
-    ]
-    outs = [
-        B.TensorSpec("action_logits", ("batch", B.NUM_ACTIONS), "float32"),
-        B.TensorSpec("last_hidden_state", ("batch", h), "float32"),
-    ]
-    for i in range(dims.num_layers):
-        ins += [B.TensorSpec(n, ("batch", kv, "past", hd), "float32") for n in B.past_names(i)]
-        outs += [B.TensorSpec(n, ("batch", kv, "total", hd), "float32") for n in B.present_names(i)]
-    return tuple(ins), tuple(outs)
-
-
-def lm_head_io(dims: TextDims) -> tuple[tuple[B.TensorSpec, ...], ...]:
-    return (
-        (B.TensorSpec("last_hidden_state", ("batch", dims.hidden_size), "float32"),),
-        (B.TensorSpec("logits", ("batch", dims.vocab_size), "float32"),),
-    )
 
 
 def _export(

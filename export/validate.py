@@ -5,7 +5,8 @@ then values. The values come from a short episode (random frames, a random instr
 through the shared SequenceAssembler and preprocessing, so every pyramid tier is exercised:
 
     reference  transformers' Qwen3VLForConditionalGeneration (fp32, CPU) = ground truth
-    vision     each vision_{res}.onnx on all frames of that tier, vs get_image_features
+    vision     vision.onnx on all frames of each tier, fed that resolution's tables
+               (memvln_edge.vision_tables), vs get_image_features
     prefill    decoder.onnx on the whole sequence (P = 0), fed by the ONNX vision outputs
     suffix     decoder.onnx on the tokens after the prefix unchanged since the previous step,
                with the previous step's present KV truncated to that prefix
@@ -31,6 +32,8 @@ import numpy as np
 from memvln_edge import bundle as B
 from memvln_edge.checkpoint import Checkpoint
 from memvln_edge.preprocess import preprocess_frame
+from memvln_edge.vision_tables import vision_tables
+from memvln_export.modules import checkpoint_dims
 from memvln_export.trace import TracedGraph
 
 INSTRUCTION_WORDS = (
@@ -257,6 +260,17 @@ def check_structure(session, graph: TracedGraph) -> str | None:
 # ---------------------------------------------------------------------------- values
 
 
+def vision_feeds(ckpt: Checkpoint, resolution: int, pixel_values: np.ndarray) -> dict:
+    """vision.onnx's feeds for a batch [frames, patches, D] of resolution-px frames: the patches
+    and the resolution's tables, computed by the runtime's own code."""
+    from memvln_export.parts import vision_positions
+
+    g = ckpt.vision
+    positions = vision_positions(checkpoint_dims(ckpt)[1])
+    tables = vision_tables(resolution, g.patch_size, g.merge_size, positions)
+    return {"pixel_values": pixel_values, **tables}
+
+
 def smooth_scene(rng: np.random.Generator) -> np.ndarray:
     """A random camera-sized frame: a low-frequency colour field plus mild pixel noise."""
     from PIL import Image
@@ -359,7 +373,7 @@ class _Episode:
         batches = {}
         for res, batch in self.tier_batches(seq, inputs).items():
             idx = [i for i, s in enumerate(seq.frames) if s.resolution == res]
-            emb, ds = self.sessions[B.vision_graph_name(res)].run(None, {"pixel_values": batch})
+            emb, ds = self.sessions["vision"].run(None, vision_feeds(self.ckpt, res, batch))
             for j, i in enumerate(idx):
                 image[i], deep[i] = emb[j], ds[j]
             batches[res] = (idx, emb, ds)
@@ -422,7 +436,7 @@ def _tier_index(seq) -> dict[int, list[int]]:
     return dict(sorted(tiers.items()))
 
 
-def _reference_phase(ep: _Episode, steps: int, graphs: list[TracedGraph], instruction: str):
+def _reference_phase(ep: _Episode, steps: int, resolutions: list[int], instruction: str):
     """The whole episode through transformers, before any onnxruntime session exists: the
     validation peak is the larger of the two phases, not their sum (memvln_export.budget)."""
     torch, model = ep.torch, ep.model
@@ -461,13 +475,11 @@ def _reference_phase(ep: _Episode, steps: int, graphs: list[TracedGraph], instru
                 one_logits.copy(),
             )
         )
-    # Two more frames through every vision graph, so a tier the short episode never reached
-    # (e.g. long-term frames after 12 steps) is still compared with the reference.
-    extra: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-    for g in graphs:
-        if g.kind != "vision":
-            continue
-        pairs = [preprocess_frame(ep.frame(), g.resolution, ep.ckpt.vision) for _ in range(2)]
+    # Two more frames at every resolution, so a tier the short episode never reached (e.g.
+    # long-term frames after 12 steps) and a profile-only resolution are still compared.
+    extra: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    for res in resolutions:
+        pairs = [preprocess_frame(ep.frame(), res, ep.ckpt.vision) for _ in range(2)]
         with torch.inference_mode():
             ref = model.model.get_image_features(
                 torch.from_numpy(np.concatenate([p for p, _ in pairs])),
@@ -477,7 +489,7 @@ def _reference_phase(ep: _Episode, steps: int, graphs: list[TracedGraph], instru
         ref_ds = np.stack(
             [np.stack([f[i].numpy() for f in ref.deepstack_features]) for i in range(2)]
         )
-        extra[g.name] = (
+        extra[res] = (
             np.stack([p for p, _ in pairs]),
             np.stack([t.numpy() for t in ref.pooler_output]),
             ref_ds,
@@ -523,16 +535,18 @@ def validate_bundle(
     frames: list[np.ndarray] | None = None,
     frames_label: str = "synthetic",
     counts: tuple[int, int, int] | None = None,
+    extra_resolutions: tuple[int, ...] = (),
 ) -> ParityReport:
     """Run every check; never raises for a failed check (the report says which failed).
     `frames`: the episode's frames (cycled) instead of smooth random scenes. `counts`: frames per
     tier for the episode (default the checkpoint's pyramid; a shorter sequence bounds the time of
-    a real-size validation; every vision graph is still checked at its own resolution).
+    a real-size validation; the vision graph is still checked at every tier resolution).
+    `extra_resolutions`: more resolutions to check the vision graph at (a profile's pyramid).
 
     Three phases, so that at most one large thing is resident at a time: the episode through
-    transformers (decoder layers streamed), which is then released; each vision graph in its own
-    onnxruntime session, opened, run on its tier's frames and closed; the decoder (and the
-    optional lm_head)."""
+    transformers (decoder layers streamed), which is then released; the vision graph in its own
+    onnxruntime session, run on every tier's frames and closed; the decoder (and the optional
+    lm_head)."""
     import dataclasses
     import gc
 
@@ -555,12 +569,13 @@ def validate_bundle(
     own_model = model is None
     model = model if model is not None else streamed_hf_model(ckpt)
     ep = _Episode(ckpt, model, {}, embed, seed, frames, pyramid)
-    ref_steps, extra = _reference_phase(ep, steps, graphs, report.instruction)
+    resolutions = sorted(set(pyramid.resolutions) | set(extra_resolutions))
+    ref_steps, extra = _reference_phase(ep, steps, resolutions, report.instruction)
     ep.model = ep.policy = model = None  # type: ignore[assignment]
     if own_model:
         gc.collect()
 
-    # 2. each vision graph alone: the ONNX image/deepstack embeddings of every frame of its tier
+    # 2. the vision graph alone: the ONNX image/deepstack embeddings of every frame, per tier
     image: list[list[np.ndarray | None]] = [[None] * len(r.seq.frames) for r in ref_steps]
     deep: list[list[np.ndarray | None]] = [[None] * len(r.seq.frames) for r in ref_steps]
     for g in graphs:
@@ -569,21 +584,24 @@ def validate_bundle(
         session = open_session(bundle_dir / g.file, threads)
         if not _structure_check(report, session, g):
             return report
-        for k, r in enumerate(ref_steps):
-            idx = _tier_index(r.seq).get(g.resolution)
-            if not idx:
-                continue
-            spans = _slices(r.seq)
-            batch = np.stack([r.pixel_values[spans[i][0] : spans[i][0] + spans[i][1]] for i in idx])
-            emb, ds = session.run(None, {"pixel_values": batch})
-            for j, i in enumerate(idx):
-                image[k][i], deep[k][i] = emb[j], ds[j]
-            stat(f"vision_{g.resolution}.image_embeds").add(r.vision[g.resolution][0], emb)
-            stat(f"vision_{g.resolution}.deepstack_embeds").add(r.vision[g.resolution][1], ds)
-        batch, ref_emb, ref_ds = extra[g.name]
-        emb, ds = session.run(None, {"pixel_values": batch})
-        stat(f"{g.name}.image_embeds").add(ref_emb, emb)
-        stat(f"{g.name}.deepstack_embeds").add(ref_ds, ds)
+        for res in resolutions:
+            for k, r in enumerate(ref_steps):
+                idx = _tier_index(r.seq).get(res)
+                if not idx:
+                    continue
+                spans = _slices(r.seq)
+                batch = np.stack(
+                    [r.pixel_values[spans[i][0] : spans[i][0] + spans[i][1]] for i in idx]
+                )
+                emb, ds = session.run(None, vision_feeds(ckpt, res, batch))
+                for j, i in enumerate(idx):
+                    image[k][i], deep[k][i] = emb[j], ds[j]
+                stat(f"vision_{res}.image_embeds").add(r.vision[res][0], emb)
+                stat(f"vision_{res}.deepstack_embeds").add(r.vision[res][1], ds)
+            batch, ref_emb, ref_ds = extra[res]
+            emb, ds = session.run(None, vision_feeds(ckpt, res, batch))
+            stat(f"vision_{res}.image_embeds").add(ref_emb, emb)
+            stat(f"vision_{res}.deepstack_embeds").add(ref_ds, ds)
         del session
         gc.collect()
 

@@ -121,7 +121,9 @@ class ExportOptions:
     threads: int = 2
     validate: bool = True
     attention: str = "fused"  # decoder attention: "fused" GroupQueryAttention or "eager" ops
-    extra_resolutions: tuple[int, ...] = ()  # vision graphs beyond the checkpoint's tiers
+    # Resolutions beyond the checkpoint's tiers (a profile's pyramid) that calibration and
+    # validation also run the vision graph at.
+    extra_resolutions: tuple[int, ...] = ()
     calibration_steps: int = 8  # static int8 (quant.static): calibration episode length
     frames: list | None = None  # uint8 RGB frames (--frames); None = smooth random scenes
     frames_source: str = "synthetic"  # what the manifest records about them
@@ -194,7 +196,6 @@ def export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
             opts.quant,
             stage,
             attention=opts.attention,
-            extra=opts.extra_resolutions,
             calibration=opts if opts.quant.static else None,
             text_head=opts.text_head,
             calibration_counts=opts.validation_counts,
@@ -216,6 +217,7 @@ def export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
                 frames=val_frames,
                 frames_label=val_label,
                 counts=opts.validation_counts,
+                extra_resolutions=opts.extra_resolutions,
             )
             parity = report.as_dict()
             parity["forced"] = bool(opts.force and not report.passed)
@@ -258,7 +260,6 @@ def build_graphs(
     quant: QuantConfig,
     stage,
     attention: str = "fused",
-    extra: tuple[int, ...] = (),
     calibration: ExportOptions | None = None,
     inline_max_bytes: int = INLINE_MAX_BYTES,
     text_head: bool = False,
@@ -287,7 +288,7 @@ def build_graphs(
                 return file
             from memvln_export.quantize import quantize_graph
 
-            part = trace.TracedGraph(name, file.name, kind, None, (), (), True)
+            part = trace.TracedGraph(name, file.name, kind, (), (), True)
             dst = work / "q" / file.name
             done[kind].append(quantize_graph(file, dst, part, quant, plan.text.num_layers))
             _remove_graph(file)
@@ -302,13 +303,9 @@ def build_graphs(
     stage(f"tracing vision (one part per block, {plan.vision.depth} blocks)")
     vparts = P.vision_parts(state, plan, work, on_part("vision"))
     graphs = []
-    vdata = DataFile(stage_dir / B.VISION_DATA_FILE)
-    for res in sorted(set(ckpt.spec.pyramid.resolutions) | set(extra)):
-        file = B.vision_file(res)
-        ins, outs = P.stitch_vision(vparts, plan, res, stage_dir / file, vdata)
-        graphs.append(
-            trace.TracedGraph(B.vision_graph_name(res), file, "vision", res, ins, outs, True)
-        )
+    vdata = DataFile(stage_dir / (B.VISION_FILE + ".data"))
+    ins, outs = P.stitch_vision(vparts, plan, stage_dir / B.VISION_FILE, vdata)
+    graphs.append(trace.TracedGraph("vision", B.VISION_FILE, "vision", ins, outs, True))
     smoothing = None
     if quant.smooth_alpha is not None:
         stage(f"calibrating SmoothQuant scales (alpha {quant.smooth_alpha})")
@@ -317,32 +314,28 @@ def build_graphs(
     dparts = P.decoder_parts(state, plan, work, on_part("decoder"), smoothing)
     ddata = DataFile(stage_dir / (B.DECODER_FILE + ".data"))
     ins, outs = P.stitch_decoder(dparts, plan, stage_dir / B.DECODER_FILE, ddata)
-    graphs.append(trace.TracedGraph("decoder", B.DECODER_FILE, "decoder", None, ins, outs, True))
+    graphs.append(trace.TracedGraph("decoder", B.DECODER_FILE, "decoder", ins, outs, True))
     datas = [vdata, ddata]
     if text_head:
         stage("tracing lm_head")
         head = on_part("lm_head")("lm_head", P.lm_head_part(state, plan, work))
         wiring = ({"last_hidden_state": "last_hidden_state"}, {"logits": "logits"})
         datas.append(DataFile(stage_dir / (B.LM_HEAD_FILE + ".data")))
-        ins, outs = trace.lm_head_io(plan.text)
+        ins, outs = B.graph_io("lm_head", plan.dims)
         P.stitch(
             [P.Part(head, "lm_head", *wiring)], ins, outs, stage_dir / B.LM_HEAD_FILE, datas[-1]
         )
-        graphs.append(
-            trace.TracedGraph("lm_head", B.LM_HEAD_FILE, "lm_head", None, ins, outs, True)
-        )
+        graphs.append(trace.TracedGraph("lm_head", B.LM_HEAD_FILE, "lm_head", ins, outs, True))
     shutil.rmtree(work)
-    # Inline a data file only when every graph that reads it can hold a copy within the limit:
-    # the vision weights are shared by every tier resolution and stay stored once otherwise.
-    users = {d.path.name: sum(_data_of(g) == d.path.name for g in graphs) for d in datas}
-    small = [d for d in datas if d.size * users[d.path.name] <= inline_max_bytes]
+    # A graph whose weights are small keeps them inside its .onnx (one file).
+    small = {d.path.name for d in datas if d.size <= inline_max_bytes}
     for g in graphs:
-        if _data_of(g) in {d.path.name for d in small}:
+        if g.file + ".data" in small:
             inline(stage_dir / g.file)
-    for d in small:
-        d.path.unlink(missing_ok=True)
+            (stage_dir / (g.file + ".data")).unlink(missing_ok=True)
     graphs = [
-        dataclasses.replace(g, external_data=(stage_dir / _data_of(g)).exists()) for g in graphs
+        dataclasses.replace(g, external_data=(stage_dir / (g.file + ".data")).exists())
+        for g in graphs
     ]
     stage(f"writing embeddings ({EMBEDDING_DTYPE[quant.precision]})")
     _write_embeddings(state, tmp, quant.precision)
@@ -368,7 +361,7 @@ def build_graphs(
             )
     for name in TOKENIZER_FILES:
         shutil.copyfile(ckpt.path / name, tmp / name)
-    meta = {"text": plan.text, "vision": plan.vision}
+    meta = {"text": plan.text, "vision": plan.vision, "dims": plan.dims}
     return graphs, records, meta
 
 
@@ -399,10 +392,6 @@ def _smooth_stats(ckpt: Checkpoint, state, counts: tuple[int, int, int] | None):
     stats = calibrate(model, policy, frames, " ".join(words) + ".")
     del policy, model
     return stats
-
-
-def _data_of(g) -> str:
-    return B.VISION_DATA_FILE if g.kind == "vision" else g.file + ".data"
 
 
 def _remove_graph(file: Path) -> None:
@@ -477,6 +466,7 @@ def _static_pass(ckpt, tmp, graphs, quant, calibration, stage, plan) -> dict:
         calibration.seed,
         calib_frames,
         calibration.threads,
+        calibration.extra_resolutions,
     )
     records = {}
     for g in graphs:
@@ -531,7 +521,6 @@ def make_manifest(
 ) -> B.Manifest:
     from memvln_export.trace import OPSET
 
-    text, vision = meta["text"], meta["vision"]
     entries = {}
     for g in graphs:
         precision, q = records[g.name]
@@ -540,7 +529,6 @@ def make_manifest(
             g.name,
             g.file,
             g.kind,
-            g.resolution,
             precision,
             q,
             g.inputs,
@@ -548,24 +536,7 @@ def make_manifest(
             B.sha256_file(tmp / g.file),
             ext,
         )
-    geo = ckpt.vision
-    dims = B.ModelDims(
-        hidden_size=text.hidden_size,
-        num_layers=text.num_layers,
-        num_heads=text.num_heads,
-        num_kv_heads=text.num_kv_heads,
-        head_dim=text.head_dim,
-        vocab_size=text.vocab_size,
-        num_deepstack=len(vision.deepstack_indexes),
-        patch_size=geo.patch_size,
-        merge_size=geo.merge_size,
-        temporal_patch_size=geo.temporal_patch_size,
-        in_channels=geo.in_channels,
-        patch_dim=geo.patch_dim,
-        image_mean=tuple(geo.image_mean),
-        image_std=tuple(geo.image_std),  # type: ignore[arg-type]
-        rope=B.RopeConfig(text.rope_theta, tuple(text.mrope_section)),  # type: ignore[arg-type]
-    )
+    dims = meta["dims"]
     spec = ckpt.spec
     actions = tuple(
         {
@@ -580,7 +551,7 @@ def make_manifest(
     embeddings = B.Embeddings(
         B.EMBEDDINGS_FILE,
         EMBEDDING_DTYPE[opts.quant.precision],
-        (text.vocab_size, text.hidden_size),
+        (dims.vocab_size, dims.hidden_size),
         B.sha256_file(tmp / B.EMBEDDINGS_FILE),
         B.FileRef(scales.name, B.sha256_file(scales)) if scales.exists() else None,
     )

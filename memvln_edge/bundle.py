@@ -1,6 +1,6 @@
 """The bundle contract: what `memvln-export` writes and what the runtime trusts (docs/bundle.md).
 
-A bundle is a directory with `manifest.json`, the ONNX graphs (`vision_{res}.onnx`, `decoder.onnx`,
+A bundle is a directory with `manifest.json`, the ONNX graphs (`vision.onnx`, `decoder.onnx`,
 `lm_head.onnx`, each optionally with external-data files), the text-embedding table
 (`embed_tokens.npy`) and the tokenizer files. This module defines the manifest as dataclasses,
 the graph I/O names, and the validation the runtime relies on: format and version, paths that stay
@@ -30,33 +30,22 @@ import numpy as np
 from memvln_edge.checkpoint import SpecialTokens, VisionGeometry, sha256_file
 from memvln_edge.errors import BundleError, MemVLNError
 from memvln_edge.spec import MemVLNSpec, parse_spec
+from memvln_edge.vision_tables import VisionPositions
 
 FORMAT = "memvln-bundle"
-FORMAT_VERSION = 1
+# 2: one vision graph for every resolution (its position tables are inputs; format 1 had a
+# vision_{res}.onnx per tier resolution, each loading its own copy of the vision weights).
+FORMAT_VERSION = 2
 MANIFEST = "manifest.json"
 EMBEDDINGS_FILE = "embed_tokens.npy"
 EMBED_SCALES_FILE = "embed_scales.npy"  # int8 embeddings: one float32 scale per row
 DECODER_FILE = "decoder.onnx"
-# Every vision graph (one per tier resolution) reads its weights from this one file.
-VISION_DATA_FILE = "vision.onnx.data"
+VISION_FILE = "vision.onnx"
 LM_HEAD_FILE = "lm_head.onnx"
 PRECISIONS = ("fp32", "fp16", "int8", "int4")
 GRAPH_KINDS = ("vision", "decoder", "lm_head")
 DTYPES = ("float32", "float16", "int64", "bool")
 NUM_ACTIONS = 10
-
-VISION_INPUTS = ("pixel_values",)
-VISION_OUTPUTS = ("image_embeds", "deepstack_embeds")
-DECODER_INPUTS = (
-    "inputs_embeds",
-    "position_ids",
-    "attention_mask",
-    "visual_mask",
-    "deepstack_embeds",
-)
-DECODER_OUTPUTS = ("action_logits", "last_hidden_state")
-LM_HEAD_INPUTS = ("last_hidden_state",)
-LM_HEAD_OUTPUTS = ("logits",)
 
 # The manifest's deepest real nesting is 5 (graphs.decoder.quantisation.options.<key>); 32 leaves
 # room for options while a hostile file fails here instead of as a RecursionError.
@@ -65,33 +54,12 @@ MAX_DEPTH = 32
 MAX_MANIFEST_BYTES = 64 * 2**20
 
 
-def vision_graph_name(resolution: int) -> str:
-    return f"vision_{resolution}"
-
-
-def vision_file(resolution: int) -> str:
-    return f"vision_{resolution}.onnx"
-
-
 def past_names(layer: int) -> tuple[str, str]:
     return f"past_key_values.{layer}.key", f"past_key_values.{layer}.value"
 
 
 def present_names(layer: int) -> tuple[str, str]:
     return f"present.{layer}.key", f"present.{layer}.value"
-
-
-def required_io(kind: str, num_layers: int) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    """(input names, output names) a graph of this kind must have, in order."""
-    if kind == "vision":
-        return VISION_INPUTS, VISION_OUTPUTS
-    if kind == "lm_head":
-        return LM_HEAD_INPUTS, LM_HEAD_OUTPUTS
-    if kind == "decoder":
-        past = tuple(n for i in range(num_layers) for n in past_names(i))
-        present = tuple(n for i in range(num_layers) for n in present_names(i))
-        return DECODER_INPUTS + past, DECODER_OUTPUTS + present
-    raise BundleError(f"graph kind {kind!r} is unknown; expected one of {', '.join(GRAPH_KINDS)}")
 
 
 # ------------------------------------------------------------------------------ dataclasses
@@ -144,7 +112,6 @@ class GraphEntry:
     name: str
     file: str
     kind: str
-    resolution: int | None
     precision: str
     quantisation: Quantisation
     inputs: tuple[TensorSpec, ...]
@@ -162,7 +129,6 @@ class GraphEntry:
         return {
             "file": self.file,
             "kind": self.kind,
-            "resolution": self.resolution,
             "precision": self.precision,
             "quantisation": self.quantisation.as_dict(),
             "inputs": [t.as_dict() for t in self.inputs],
@@ -207,16 +173,14 @@ class ModelDims:
     patch_dim: int
     image_mean: tuple[float, float, float]
     image_std: tuple[float, float, float]
-    # Optional: bundles written before it have none (approximate reuse then refuses them).
-    rope: RopeConfig | None = None
+    rope: RopeConfig
+    vision_positions: VisionPositions  # what the vision graph's table inputs are computed from
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["image_mean"], d["image_std"] = list(self.image_mean), list(self.image_std)
-        if self.rope is None:
-            del d["rope"]
-        else:
-            d["rope"] = self.rope.as_dict()
+        d["rope"] = self.rope.as_dict()
+        d["vision_positions"] = self.vision_positions.as_dict()
         return d
 
 
@@ -450,7 +414,7 @@ def _quantisation(r: _Reader) -> Quantisation:
     )
 
 
-def _graph(name: str, r: _Reader, num_layers: int) -> GraphEntry:
+def _graph(name: str, r: _Reader, dims: ModelDims) -> GraphEntry:
     kind = r.get("kind", str)
     if kind not in GRAPH_KINDS:
         raise BundleError(
@@ -462,22 +426,18 @@ def _graph(name: str, r: _Reader, num_layers: int) -> GraphEntry:
     outputs = tuple(
         _tensor(_Reader(t, f"{r.where}.outputs[{i}]")) for i, t in enumerate(r.get("outputs", list))
     )
-    if kind == "decoder":  # first: required_io builds names for num_layers layers
-        _check_layers(r.where, inputs, outputs, num_layers)
-    want_in, want_out = required_io(kind, num_layers)
-    for label, want, have in (("inputs", want_in, inputs), ("outputs", want_out, outputs)):
+    if kind == "decoder":  # first: graph_io builds names for num_layers layers
+        _check_layers(r.where, inputs, outputs, dims.num_layers)
+    want_in, want_out = graph_io(kind, dims)
+    for label, want_specs, have in (("inputs", want_in, inputs), ("outputs", want_out, outputs)):
         names = [t.name for t in have]
+        want = [t.name for t in want_specs]
         missing = [n for n in want if n not in names]
         if missing:
             raise BundleError(
                 f"{MANIFEST}: {r.where}.{label} lacks {missing[:3]}{'...' if len(missing) > 3 else ''}; "
                 f"expected the {kind} graph I/O contract (docs/bundle.md)"
             )
-    resolution = r.get("resolution", (int, type(None)), None)
-    if kind == "vision" and not (isinstance(resolution, int) and resolution > 0):
-        raise BundleError(
-            f"{MANIFEST}: {r.where}.resolution = {resolution!r}; expected a positive integer for a vision graph"
-        )
     precision = r.get("precision", str)
     if precision not in PRECISIONS:
         raise BundleError(
@@ -491,7 +451,6 @@ def _graph(name: str, r: _Reader, num_layers: int) -> GraphEntry:
         name=name,
         file=_rel_path(r.get("file", str), r._name("file")),
         kind=kind,
-        resolution=resolution,
         precision=precision,
         quantisation=_quantisation(r.sub("quantisation")),
         inputs=inputs,
@@ -545,13 +504,35 @@ def _dims(r: _Reader) -> ModelDims:
             f"{MANIFEST}: dims.patch_dim = {ints['patch_dim']}; expected in_channels x "
             f"temporal_patch_size x patch_size^2 = {expected_patch}"
         )
-    rope = _rope(r.sub("rope")) if "rope" in r.data else None
-    return ModelDims(**ints, **triples, rope=rope)
+    return ModelDims(
+        **ints,
+        **triples,
+        rope=_rope(r.sub("rope")),
+        vision_positions=_positions(r.sub("vision_positions")),
+    )
+
+
+def _positions(r: _Reader) -> VisionPositions:
+    head_dim, side = r.get("head_dim", int), r.get("table_side", int)
+    theta = r.get("rope_theta", (int, float))
+    for k, v in (("head_dim", head_dim), ("table_side", side)):
+        if v < 1:
+            raise BundleError(f"{MANIFEST}: {r._name(k)} = {v}; expected a positive integer")
+    if head_dim % 4:
+        raise BundleError(
+            f"{MANIFEST}: {r._name('head_dim')} = {head_dim}; expected a multiple of 4 (rows and "
+            "columns each rotate half of the head)"
+        )
+    if not (math.isfinite(theta) and theta > 1.0):
+        raise BundleError(
+            f"{MANIFEST}: {r._name('rope_theta')} = {theta!r}; expected a finite number above 1"
+        )
+    return VisionPositions(head_dim, float(theta), side)
 
 
 def _check_rope(d: ModelDims) -> None:
     """After the graphs agree with dims.head_dim: the M-RoPE sections cover its frequencies."""
-    if d.rope is not None and sum(d.rope.mrope_section) != d.head_dim // 2:
+    if sum(d.rope.mrope_section) != d.head_dim // 2:
         raise BundleError(
             f"{MANIFEST}: dims.rope.mrope_section = {list(d.rope.mrope_section)}; expected three "
             f"non-negative integers summing to head_dim / 2 = {d.head_dim // 2}"
@@ -584,27 +565,48 @@ def _rope(r: _Reader) -> RopeConfig:
 _KV_NAME = re.compile(r"(past_key_values|present)\.(\d+)\.(key|value)")
 
 
+def graph_io(kind: str, d: ModelDims) -> tuple[tuple[TensorSpec, ...], tuple[TensorSpec, ...]]:
+    """The I/O contract of a graph kind: (inputs, outputs) with names, shapes (a string is a
+    symbolic dim) and dtypes. memvln-export declares exactly these; the loader checks them."""
+    h, f32 = d.hidden_size, "float32"
+    if kind == "vision":
+        vhd = d.vision_positions.head_dim
+        return (
+            TensorSpec("pixel_values", ("frames", "patches", d.patch_dim), f32),
+            TensorSpec("pos_idx", ("patches", 4), "int64"),
+            TensorSpec("pos_wts", ("patches", 4), f32),
+            TensorSpec("rotary_cos", (1, "patches", vhd), f32),
+            TensorSpec("rotary_sin", (1, "patches", vhd), f32),
+        ), (
+            TensorSpec("image_embeds", ("frames", "tokens", h), f32),
+            TensorSpec("deepstack_embeds", ("frames", d.num_deepstack, "tokens", h), f32),
+        )
+    if kind == "lm_head":
+        return (TensorSpec("last_hidden_state", ("batch", h), f32),), (
+            TensorSpec("logits", ("batch", d.vocab_size), f32),
+        )
+    kv = ("batch", d.num_kv_heads, "past", d.head_dim)
+    ins = [
+        TensorSpec("inputs_embeds", ("batch", "seq", h), f32),
+        TensorSpec("position_ids", (3, "batch", "seq"), "int64"),
+        TensorSpec("attention_mask", ("batch", "total"), "int64"),
+        TensorSpec("visual_mask", ("batch", "seq"), "bool"),
+        TensorSpec("deepstack_embeds", (d.num_deepstack, "visual", h), f32),
+    ]
+    outs = [
+        TensorSpec("action_logits", ("batch", NUM_ACTIONS), f32),
+        TensorSpec("last_hidden_state", ("batch", h), f32),
+    ]
+    for i in range(d.num_layers):
+        ins += [TensorSpec(n, kv, f32) for n in past_names(i)]
+        outs += [TensorSpec(n, (*kv[:2], "total", kv[3]), f32) for n in present_names(i)]
+    return tuple(ins), tuple(outs)
+
+
 def _expected_shapes(g: GraphEntry, d: ModelDims) -> dict[str, tuple[int | None, ...]]:
     """The shape each tensor of `g` must have given `dims` (None: any size, e.g. a batch)."""
-    if g.kind == "vision":
-        n = (g.resolution or 0) // d.patch_size
-        m = (n // d.merge_size) ** 2
-        return {
-            "pixel_values": (None, n * n, d.patch_dim),
-            "image_embeds": (None, m, d.hidden_size),
-            "deepstack_embeds": (None, d.num_deepstack, m, d.hidden_size),
-        }
-    if g.kind == "lm_head":
-        return {"last_hidden_state": (None, d.hidden_size), "logits": (None, d.vocab_size)}
-    kv = (None, d.num_kv_heads, None, d.head_dim)
-    return {
-        "inputs_embeds": (None, None, d.hidden_size),
-        "position_ids": (3, None, None),
-        "deepstack_embeds": (d.num_deepstack, None, d.hidden_size),
-        "action_logits": (None, NUM_ACTIONS),
-        "last_hidden_state": (None, d.hidden_size),
-        **{n: kv for i in range(d.num_layers) for n in (*past_names(i), *present_names(i))},
-    }
+    ins, outs = graph_io(g.kind, d)
+    return {t.name: tuple(None if isinstance(x, str) else x for x in t.shape) for t in ins + outs}
 
 
 def _check_layers(
@@ -656,7 +658,8 @@ def parse_manifest(data: Any) -> Manifest:
     version = r.get("format_version", int)
     if version != FORMAT_VERSION:
         raise BundleError(
-            f"{MANIFEST}: format_version = {version}; expected {FORMAT_VERSION} (re-export the bundle with this memvln-export)"
+            f"{MANIFEST}: format_version = {version}; expected {FORMAT_VERSION} (re-export the "
+            "bundle with this memvln-export: format 1 had a vision graph per resolution)"
         )
     precision = r.get("precision", str)
     if precision not in PRECISIONS:
@@ -665,7 +668,7 @@ def parse_manifest(data: Any) -> Manifest:
         )
     dims = _dims(r.sub("dims"))
     graphs_r = r.sub("graphs")
-    graphs = {name: _graph(name, graphs_r.sub(name), dims.num_layers) for name in graphs_r.data}
+    graphs = {name: _graph(name, graphs_r.sub(name), dims) for name in graphs_r.data}
     _check_against_dims(graphs, dims)
     _check_rope(dims)
     memvln = r.get("memvln", dict)
@@ -750,13 +753,8 @@ def _check_graph_set(graphs: dict[str, GraphEntry], spec: MemVLNSpec) -> None:
         raise BundleError(
             f"{MANIFEST}: graphs.lm_head has kind {graphs['lm_head'].kind!r}; expected lm_head"
         )
-    for res in sorted(set(spec.pyramid.resolutions)):
-        g = graphs.get(vision_graph_name(res))
-        if g is None or g.kind != "vision" or g.resolution != res:
-            raise BundleError(
-                f"{MANIFEST}: graphs.{vision_graph_name(res)} is missing; expected a vision graph for "
-                f"pyramid resolution {res}"
-            )
+    if "vision" not in graphs or graphs["vision"].kind != "vision":
+        raise BundleError(f"{MANIFEST}: graphs.vision is missing; expected a vision graph")
 
 
 # ------------------------------------------------------------------------------ file checks
@@ -969,17 +967,6 @@ class Bundle:
 
     def graph_path(self, name: str) -> Path:
         return resolve_inside(self.root, self.graph(name).file)
-
-    def vision_graphs(self) -> dict[int, Path]:
-        """Resolution -> vision graph path."""
-        return {
-            g.resolution: resolve_inside(self.root, g.file)
-            for g in self.manifest.graphs.values()
-            if g.kind == "vision" and g.resolution is not None
-        }
-
-    def vision_graph(self, resolution: int) -> Path:
-        return self.graph_path(vision_graph_name(resolution))
 
     def embeddings(self, mmap: bool = True) -> EmbeddingTable:
         """The [vocab, hidden] text-embedding table, memory-mapped (never unpickles)."""

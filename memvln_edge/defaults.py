@@ -28,6 +28,7 @@ import sys
 import threading
 from pathlib import Path
 
+from memvln_edge.bundle import FORMAT_VERSION as BUNDLE_FORMAT_VERSION
 from memvln_edge.checkpoint import load_checkpoint
 from memvln_edge.errors import MemVLNError
 
@@ -174,7 +175,9 @@ def default_bundle() -> Path:
     ckpt_name = "miniworld-policy" if shipped else "tiny"
     precision = DEFAULT_PRECISION if shipped else "fp32"
     ckpt = default_checkpoint()
-    path = cache_dir() / f"{ckpt_name}-{load_checkpoint(ckpt).digest()[:12]}-{precision}"
+    # The bundle format in the name: a toolkit that reads a new format exports anew.
+    digest = load_checkpoint(ckpt).digest()[:12]
+    path = cache_dir() / f"{ckpt_name}-{digest}-{precision}-b{BUNDLE_FORMAT_VERSION}"
     if (path / "manifest.json").is_file():
         return path
     print(

@@ -64,7 +64,10 @@ def test_bundle_rebuilds_what_the_assembler_needs_without_the_checkpoint(exporte
     assert (
         b.tokenizer().encode("go to the red box").ids == c.tokenizer.encode("go to the red box").ids
     )
-    assert set(b.vision_graphs()) == set(c.spec.pyramid.resolutions)
+    assert [g.name for g in b.manifest.graphs.values() if g.kind == "vision"] == ["vision"]
+    assert b.dims.vision_positions.table_side**2 == c.config["vision_config"].get(
+        "num_position_embeddings", 2304
+    )
     assert b.graph_path("decoder") == (exported / "decoder.onnx").resolve()
     d = b.dims
     assert (d.hidden_size, d.num_layers, d.vocab_size) == (64, 3, c.text_config["vocab_size"])
@@ -165,11 +168,14 @@ def test_symlink_escaping_the_bundle_is_refused(bundle_copy, tmp_path):
 @pytest.mark.parametrize(
     "edit, match",
     [
-        (lambda d: d.__setitem__("format_version", 2), "format_version = 2"),
+        (
+            lambda d: d.__setitem__("format_version", 1),
+            "format 1 had a vision graph per resolution",
+        ),
         (lambda d: d.__setitem__("format", "other"), "format = 'other'"),
         (lambda d: d["graphs"]["decoder"]["inputs"].pop(3), "visual_mask"),
         (lambda d: d["graphs"]["decoder"]["outputs"].pop(), "present"),
-        (lambda d: d["graphs"].pop("vision_64"), "vision_64"),
+        (lambda d: d["graphs"].pop("vision"), "graphs.vision is missing"),
         (lambda d: d["graphs"]["lm_head"].__setitem__("sha256", "xyz"), "sha256"),
         (lambda d: d["dims"].__setitem__("num_layers", "3"), "dims.num_layers"),
         (lambda d: d["embeddings"].__setitem__("shape", [1, 2]), "embeddings.shape"),
@@ -189,7 +195,10 @@ def test_symlink_escaping_the_bundle_is_refused(bundle_copy, tmp_path):
         (lambda d: d["dims"].__setitem__("image_mean", [0.5, 0.5]), "image_mean"),
         (lambda d: d["dims"].__setitem__("image_mean", [0.5, 0.5, 255]), "image_mean"),
         (lambda d: d["graphs"]["lm_head"]["outputs"][0].__setitem__("shape", [1, 9]), "logits"),
-        (lambda d: d["graphs"]["vision_64"]["inputs"][0]["shape"].__setitem__(1, 4), "pixel"),
+        (lambda d: d["graphs"]["vision"]["inputs"][0]["shape"].__setitem__(2, 4), "pixel"),
+        (lambda d: d["dims"]["vision_positions"].__setitem__("head_dim", 6), "multiple of 4"),
+        (lambda d: d["dims"]["vision_positions"].__setitem__("rope_theta", 0), "rope_theta"),
+        (lambda d: d["dims"].pop("vision_positions"), "vision_positions"),
         (lambda d: d["special"].__setitem__("image", 10**6), "special.image"),
         # A hostile layer count is compared with the I/O list before any name is built from it.
         (lambda d: d["dims"].__setitem__("num_layers", 10**12), "num_layers = 1000000000000"),

@@ -46,7 +46,7 @@ def test_embedded_default_exports_a_passing_int8_bundle_and_runs(tmp_path):
     assert all(0 <= r["action_id"] <= 9 for r in records)
     digest = load_checkpoint(SHIPPED_CHECKPOINT).digest()
     (bundle,) = (tmp_path / "cache").iterdir()
-    assert bundle.name == f"miniworld-policy-{digest[:12]}-int8"
+    assert bundle.name == f"miniworld-policy-{digest[:12]}-int8-b{B.FORMAT_VERSION}"
     manifest = B.load_manifest(bundle)
     # The gates passed for real: the default export never forces.
     assert manifest.parity["passed"] is True and not manifest.parity.get("forced")

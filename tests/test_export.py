@@ -97,11 +97,13 @@ def test_fp32_bundle_matches_reference_policy_on_a_fresh_episode(exports, ckpt):
     from memvln_edge.memory import EpisodicMemory
     from memvln_edge.preprocess import preprocess_frame
     from memvln_edge.reference import ReferencePolicy
+    from memvln_edge.vision_tables import vision_tables
 
     bundle = B.Bundle.open(exports("fp32"))
     ref = ReferencePolicy(ckpt, dtype="fp32", device="cpu")
     asm = bundle.assembler()
-    sessions = {r: ort.InferenceSession(str(p)) for r, p in bundle.vision_graphs().items()}
+    vision = ort.InferenceSession(str(bundle.graph_path("vision")))
+    bundle.check_session_io("vision", vision)
     decoder = ort.InferenceSession(str(bundle.graph_path("decoder")))
     bundle.check_session_io("decoder", decoder)
     table = bundle.embeddings()
@@ -118,7 +120,8 @@ def test_fp32_bundle_matches_reference_policy_on_a_fresh_episode(exports, ckpt):
         images, deep = [], []
         for slot in seq.frames:
             patches, _ = preprocess_frame(memory[slot.frame], slot.resolution, bundle.geometry)
-            emb, ds = sessions[slot.resolution].run(None, {"pixel_values": patches[None]})
+            tables = vision_tables(slot.resolution, d.patch_size, d.merge_size, d.vision_positions)
+            emb, ds = vision.run(None, {"pixel_values": patches[None], **tables})
             images.append(emb[0])
             deep.append(ds[0])
         embeds[seq.visual_mask] = np.concatenate(images)
@@ -230,7 +233,8 @@ def test_bench_runtime_counts_the_int8_bundles_weight_matmuls(exports, ckpt):
         got = sorted((ws[0][0], tuple(sorted(w[1] for w in ws))) for ws in shared.values())
         assert got == want, (layer_index, got)
     vision = next(g for g in manifest.graphs.values() if g.kind == "vision")
-    matmuls, _ = tool.vision_frame_work(d, config["vision_config"], vision.resolution)
+    res = max(manifest.spec.pyramid.resolutions)
+    matmuls, _ = tool.vision_frame_work(d, config["vision_config"], res)
     assert weight_shapes(out / vision.file) == collections.Counter((k, n) for _, k, n in matmuls)
 
 
@@ -392,7 +396,6 @@ def _reuse_graphs(bundle_dir: Path):
     what runs after it, validation and writing, is the real code)."""
     import shutil
 
-    from memvln_export.modules import checkpoint_dims
     from memvln_export.trace import TracedGraph
 
     m = B.load_manifest(bundle_dir)
@@ -401,12 +404,11 @@ def _reuse_graphs(bundle_dir: Path):
         for ref in m.files():
             shutil.copyfile(bundle_dir / ref.file, tmp / ref.file)
         graphs = [
-            TracedGraph(g.name, g.file, g.kind, g.resolution, g.inputs, g.outputs, False)
+            TracedGraph(g.name, g.file, g.kind, g.inputs, g.outputs, False)
             for g in m.graphs.values()
         ]
         records = {g.name: (g.precision, g.quantisation) for g in m.graphs.values()}
-        text, vision = checkpoint_dims(ckpt)
-        return graphs, records, {"text": text, "vision": vision}
+        return graphs, records, {"dims": m.dims}
 
     return build
 
@@ -449,7 +451,7 @@ def test_real_thresholds_pass_on_reused_graphs(exports, ckpt, tmp_path, monkeypa
 
 def _failing_build(exc: BaseException):
     def build(ckpt, tmp, quant, stage, attention="eager", extra=(), calibration=None, **_):
-        (tmp / "vision_32.onnx").write_bytes(b"half a graph")
+        (tmp / "vision.onnx").write_bytes(b"half a graph")
         raise exc
 
     return build
@@ -477,7 +479,7 @@ def _wait_for_partial(parent: Path, proc: subprocess.Popen, timeout: float = 120
         found = [
             p
             for p in parent.glob(".b.partial-*")
-            if (p / "vision_32.onnx").exists() or (p / ".fp32").exists()
+            if (p / "vision.onnx").exists() or (p / ".fp32").exists()
         ]
         if found:
             return found[0]
@@ -557,8 +559,9 @@ def _bad(argv: list[str], capsys) -> str:
 
 
 def test_profile_tier_graphs_are_exported_validated_and_run(exports, ckpt):
-    """--profile adds a vision graph per resolution of the profile's pyramid override, each
-    compared with transformers like the checkpoint's own tiers; the runtime then runs it."""
+    """--profile validates the one vision graph at every resolution of the profile's pyramid
+    override too, compared with transformers like the checkpoint's own tiers; the runtime then
+    runs that pyramid on it."""
     import numpy as np
 
     from memvln_edge.profiles import load_profile
@@ -570,8 +573,9 @@ def test_profile_tier_graphs_are_exported_validated_and_run(exports, ckpt):
     manifest = B.load_manifest(out)
     own = set(B.load_manifest(exports("fp32")).memvln["pyramid"]["resolutions"])
     wanted = own | set(profile.pyramid.resolutions)
-    assert {g.resolution for g in manifest.graphs.values() if g.kind == "vision"} == wanted
-    for res in set(profile.pyramid.resolutions) - own:
+    assert [g.name for g in manifest.graphs.values() if g.kind == "vision"] == ["vision"]
+    assert set(profile.pyramid.resolutions) - own
+    for res in wanted:
         assert _metric(manifest, f"vision_{res}.image_embeds", "max_rel") <= 1e-4
     # A CUDA profile and an fp32 bundle: eager attention by default (CUDA's GQA is fp16-only).
     assert manifest.optimizer["attention"] == "eager"
@@ -662,7 +666,7 @@ def test_manifest_is_self_describing(exports, ckpt):
 
     out = exports("fp32")
     raw = json.loads((out / B.MANIFEST).read_text())
-    assert raw["format"] == "memvln-bundle" and raw["format_version"] == 1
+    assert raw["format"] == "memvln-bundle" and raw["format_version"] == 2
     assert set(raw["created_by"]) == {
         "memvln_export",
         "torch",
@@ -707,45 +711,42 @@ def test_default_bundle_has_no_text_head_and_no_validate_is_recorded(ckpt, tmp_p
 
 
 def test_large_graphs_share_one_vision_data_file(exports, ckpt, tmp_path):
-    """Above the inline size every vision graph reads its weights from one vision.onnx.data
-    (stored once for all tier resolutions), the decoder from decoder.onnx.data; the bundle
-    loads, verifies, and runs the same numbers as the inline bundle."""
+    """Above the inline size the vision graph reads its weights from vision.onnx.data, the
+    decoder from decoder.onnx.data; the bundle loads, verifies, and runs the same numbers as
+    the inline bundle at every tier resolution."""
     import onnxruntime as ort
 
     from memvln_edge.checkpoint import load_checkpoint
+    from memvln_edge.vision_tables import vision_tables
     from memvln_export.quantize import QuantConfig
     from memvln_export.writer import build_graphs
 
     ck = load_checkpoint(ckpt)
     small, big = exports("fp32"), tmp_path / "big"  # the inline bundle; the same forced external
     big.mkdir()
-    graphs, _, _ = build_graphs(ck, big, QuantConfig("fp32"), lambda _m: None, inline_max_bytes=0)
-    vision = [g for g in graphs if g.kind == "vision"]
-    assert len(vision) == 3 and not list(small.glob("*.data"))
+    graphs, _, meta = build_graphs(
+        ck, big, QuantConfig("fp32"), lambda _m: None, inline_max_bytes=0
+    )
+    (vision,) = [g for g in graphs if g.kind == "vision"]
+    assert not list(small.glob("*.data"))
     assert sorted(p.name for p in big.glob("*.data")) == [
         B.DECODER_FILE + ".data",
-        B.VISION_DATA_FILE,
+        B.VISION_FILE + ".data",
     ]
     assert not (big / B.LM_HEAD_FILE).exists()  # no --text-head
-    locations = set()
-    for g in vision:
-        model = onnx.load(str(big / g.file), load_external_data=False)
-        locations |= {
-            kv.value
-            for i in model.graph.initializer
-            for kv in i.external_data
-            if kv.key == "location"
-        }
-    assert locations == {B.VISION_DATA_FILE}
-    # One copy of the vision weights: the shared file is a third of the three inline graphs'.
-    inline_bytes = sum((small / g.file).stat().st_size for g in vision)
-    assert (big / B.VISION_DATA_FILE).stat().st_size < 0.5 * inline_bytes
+    model = onnx.load(str(big / vision.file), load_external_data=False)
+    locations = {
+        kv.value for i in model.graph.initializer for kv in i.external_data if kv.key == "location"
+    }
+    assert locations == {B.VISION_FILE + ".data"}
     rng = np.random.default_rng(0)
-    for g in vision:
-        n, pd = g.inputs[0].shape[1], g.inputs[0].shape[2]
-        x = rng.standard_normal((2, n, pd)).astype(np.float32)
-        a = ort.InferenceSession(str(small / g.file)).run(None, {"pixel_values": x})
-        b = ort.InferenceSession(str(big / g.file)).run(None, {"pixel_values": x})
+    d = meta["dims"]
+    a_s, b_s = (ort.InferenceSession(str(root / vision.file)) for root in (small, big))
+    for res in sorted(set(ck.spec.pyramid.resolutions)):
+        tables = vision_tables(res, d.patch_size, d.merge_size, d.vision_positions)
+        x = rng.standard_normal((2, len(tables["pos_idx"]), d.patch_dim)).astype(np.float32)
+        a = a_s.run(None, {"pixel_values": x, **tables})
+        b = b_s.run(None, {"pixel_values": x, **tables})
         for u, v in zip(a, b, strict=True):
             np.testing.assert_array_equal(u, v)
 
@@ -893,3 +894,4 @@ def test_memory_plan_counts_the_largest_part_and_the_streamed_reference(ckpt):
     assert with_head.largest_part_bytes == max(plan.largest_part_bytes, 4 * vocab * hidden)
     short, long = (budget.estimate(ck, "int8", True, False, n) for n in (100, 4000))
     assert long.validate_bytes > short.validate_bytes > plan.export_bytes - 1
+

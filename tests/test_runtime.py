@@ -59,6 +59,23 @@ def test_parity_with_reference_and_with_itself_without_reuse(fp32_bundle, refere
     assert sum(f.tokens_reused for f in fast) > 0 and all(s.tokens_reused == 0 for s in slow)
 
 
+def test_one_vision_graph_runs_a_pyramid_it_was_not_exported_with(fp32_bundle, tiny_ckpt):
+    """The vision graph's position tables are inputs, so a profile's pyramid (other sides than
+    the checkpoint's 96/64/32, one of them larger) runs on the same bundle and still matches
+    transformers at that pyramid; one vision session serves every tier."""
+    from memvln_edge.reference import ReferencePolicy
+    from memvln_edge.spec import PyramidConfig
+
+    pyramid = PyramidConfig(counts=(1, 2, 3), resolutions=(128, 64, 32))
+    policy = OnnxPolicy(fp32_bundle, reuse=True, pyramid=pyramid)
+    assert sorted(policy.vision_tables) == [32, 64, 128]
+    frames = episode_frames(8)
+    ref = run(ReferencePolicy(tiny_ckpt, dtype="fp32", device="cpu", pyramid=pyramid), frames)
+    for r, f in zip(ref, run(policy, frames), strict=True):
+        assert f.action_id == r.action_id
+        assert_close_logits(f.logits, r.logits)
+
+
 @pytest.mark.parametrize("chunk", [1, 7, 40])
 def test_chunked_prefill_is_exact_and_runs_the_decoder_per_chunk(fp32_bundle, reference, chunk):
     frames = episode_frames(10)
@@ -330,8 +347,8 @@ def test_info_reports_what_runs_where(fp32_bundle):
         and info["memory_estimate_mb"]["total"] > 0
     )
     assert {"decoder", "lm_head"} <= set(info["graphs"])
-    # The tiny bundle has only its checkpoint's tiers, not the profile's 384/192/96.
-    assert info["missing_vision_resolutions"] and not info["pyramid_runnable"]
+    # One vision graph serves the profile's 384/192/96, which the checkpoint's tiers are not.
+    assert sorted(info["tokens_per_frame"]) == ["192", "384", "96"]
     assert info["session"]["decoder_chunk"] == 0 and info["session"]["io_binding"] is True
     # A fused fp32 bundle on a CUDA profile: GroupQueryAttention has no float32 CUDA kernel.
     (warning,) = info["placement_warnings"]

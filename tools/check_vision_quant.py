@@ -29,6 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     from memvln_edge.bundle import Bundle
     from memvln_edge.preprocess import preprocess_frame
     from memvln_edge.sim import make_env, make_episodes
+    from memvln_edge.vision_tables import vision_tables
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--fp32", required=True)
@@ -48,16 +49,19 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(0)
     noise = [rng.integers(0, 256, (side, side, 3), dtype=np.uint8) for _ in sim_frames]
     out: dict[str, dict[str, float]] = {}
-    for res, path in sorted(ref.vision_graphs().items()):
-        s_ref = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        s_q = ort.InferenceSession(
-            str(quant.vision_graphs()[res]), providers=["CPUExecutionProvider"]
-        )
+    s_ref, s_q = (
+        ort.InferenceSession(str(b.graph_path("vision")), providers=["CPUExecutionProvider"])
+        for b in (ref, quant)
+    )
+    d = ref.dims
+    for res in sorted(set(ref.spec.pyramid.resolutions)):
+        tables = vision_tables(res, d.patch_size, d.merge_size, d.vision_positions)
         for name, frames in (("sim", sim_frames), ("white_noise", noise)):
             pv = np.stack([preprocess_frame(f, res, ref.geometry)[0] for f in frames]).astype(
                 np.float32
             )
-            a, b = s_ref.run(None, {"pixel_values": pv}), s_q.run(None, {"pixel_values": pv})
+            feeds = {"pixel_values": pv, **tables}
+            a, b = s_ref.run(None, feeds), s_q.run(None, feeds)
             out[f"vision_{res}.{name}"] = {
                 "image_embeds_db": sqnr_db(a[0], b[0]),
                 "deepstack_embeds_db": sqnr_db(a[1], b[1]),

@@ -89,7 +89,6 @@ def bundle_info(bundle_dir: str | Path, profile_name: str = "cpu") -> dict[str, 
         graphs[name] = {
             "file": g.file,
             "kind": g.kind,
-            "resolution": g.resolution,
             "precision": g.precision,
             "quantisation": g.quantisation.as_dict()
             if hasattr(g.quantisation, "as_dict")
@@ -100,7 +99,6 @@ def bundle_info(bundle_dir: str | Path, profile_name: str = "cpu") -> dict[str, 
         sum(v["size_mb"] for v in graphs.values())
         + _bytes_of(bundle.root, [bundle.manifest.embeddings.file]) / 2**20
     )
-    missing_tiers = sorted(set(pyramid.resolutions) - set(bundle.vision_graphs()))
     return {
         "bundle": str(bundle.root),
         "precision": bundle.precision,
@@ -114,8 +112,6 @@ def bundle_info(bundle_dir: str | Path, profile_name: str = "cpu") -> dict[str, 
         "install_hint": install_hint(list(profile.providers), available_providers()),
         "graphs": graphs,
         "pyramid": pyramid.as_dict(),
-        "pyramid_runnable": not missing_tiers,
-        "missing_vision_resolutions": missing_tiers,
         "tokens_per_frame": {
             str(r): tokens_per_frame(r, d.patch_size, d.merge_size) for r in pyramid.resolutions
         },

@@ -130,8 +130,7 @@ def bundle_shapes(bundle) -> Shapes:
 
 
 def bundle_weights_mb(bundle) -> dict[str, float]:
-    """Resident MiB per graph; files shared by several graphs (vision weights) count once,
-    as onnxruntime sessions of one process would still each load them (see below)."""
+    """Resident MiB per graph: its file and external data, times its method's WEIGHT_FACTOR."""
     out: dict[str, float] = {}
     for name, g in bundle.manifest.graphs.items():
         if name == "lm_head":
@@ -147,11 +146,9 @@ def size_plan(config: dict[str, Any], precision: str, pyramid, decoder_chunk: in
     tc, vc = config["text_config"], config["vision_config"]
     counts = parameter_counts(config)
     factor = WEIGHT_FACTOR[METHOD_OF[precision]] * BYTES_PER_PARAM[precision] / 2**20
-    n_res = len(set(pyramid.resolutions))
     weights = {
         "decoder": counts["decoder"] * factor,
-        # one session per tier resolution, each holding the vision weights
-        "vision": counts["vision"] * factor * n_res,
+        "vision": counts["vision"] * factor,  # one session for every tier resolution
     }
     shapes = Shapes(
         hidden=tc["hidden_size"],

@@ -37,6 +37,7 @@ from memvln_edge.preprocess import preprocess_frame
 from memvln_edge.runtime.reuse_plan import ReusePlan, plan_step
 from memvln_edge.runtime.sessions import SessionConfig, make_session
 from memvln_edge.spec import PyramidConfig
+from memvln_edge.vision_tables import vision_tables
 
 REUSE_MODES = ("exact", "approximate")
 # Exact steps every this many steps under approximate reuse unless told otherwise (docs/reuse.md,
@@ -86,7 +87,7 @@ class OnnxPolicy:
         reuse_mode: str = "exact",
         refresh: int | None = None,
     ) -> None:
-        from memvln_edge.bundle import Bundle, vision_graph_name
+        from memvln_edge.bundle import Bundle
 
         if reuse_mode not in REUSE_MODES:
             raise ValueError(f"reuse_mode {reuse_mode!r}; expected one of {', '.join(REUSE_MODES)}")
@@ -118,22 +119,17 @@ class OnnxPolicy:
         self.session_config = session or SessionConfig()
         self.reuse = reuse
         self.pyramid = (pyramid or b.spec.pyramid).validate(multiple=b.geometry.factor)
-        vision_graphs = b.vision_graphs()
-        missing = sorted(set(self.pyramid.resolutions) - set(vision_graphs))
-        if missing:
-            from memvln_edge.errors import BundleError
-
-            raise BundleError(
-                f"{b.root}: no vision graph for resolution(s) {missing}; expected one of "
-                f"{sorted(vision_graphs)} (re-export with memvln-export --profile NAME or "
-                "--resolutions to add them)"
-            )
         self.assembler = b.assembler(b.spec.with_pyramid(self.pyramid))
         self.memory = EpisodicMemory(self.pyramid)
-        self.vision = {}
-        for res in sorted(set(self.pyramid.resolutions)):
-            self.vision[res] = make_session(vision_graphs[res], self.session_config)
-            b.check_session_io(vision_graph_name(res), self.vision[res])
+        # One vision session for every tier: its per-resolution tables are inputs, computed
+        # once per resolution here (memvln_edge.vision_tables).
+        self.vision = make_session(b.graph_path("vision"), self.session_config)
+        b.check_session_io("vision", self.vision)
+        d = b.dims
+        self.vision_tables = {
+            res: vision_tables(res, d.patch_size, d.merge_size, d.vision_positions)
+            for res in sorted(set(self.pyramid.resolutions))
+        }
         self.decoder = make_session(b.graph_path("decoder"), self.session_config)
         b.check_session_io("decoder", self.decoder)
         self._lm_head = None
@@ -262,9 +258,9 @@ class OnnxPolicy:
             timings["preprocess"] += _ms(t0)
             t0 = time.perf_counter()
             try:
-                embeds, deepstack = self.vision[res].run(
+                embeds, deepstack = self.vision.run(
                     ["image_embeds", "deepstack_embeds"],
-                    {"pixel_values": patches.astype(self.float_type)},
+                    {"pixel_values": patches.astype(self.float_type), **self.vision_tables[res]},
                 )
             except Exception as exc:
                 raise PolicyFault(

@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from memvln_edge.errors import BundleError
-
 
 def mrope_axis(head_dim: int, section: tuple[int, int, int]) -> np.ndarray:
     """Axis (0 = t, 1 = h, 2 = w) of each of the head_dim / 2 frequencies, interleaved: j is h
@@ -51,15 +49,8 @@ class Rerotator:
 
     @classmethod
     def for_bundle(cls, bundle) -> Rerotator:
-        """From the bundle's manifest (dims.rope). Raises BundleError for a bundle exported
-        before the manifest recorded its rotary parameters."""
+        """From the bundle's manifest (dims.rope)."""
         d = bundle.dims
-        if d.rope is None:
-            raise BundleError(
-                f"{bundle.root}: the manifest has no dims.rope (rotary theta and M-RoPE "
-                "sections), which approximate reuse needs to re-rotate cached keys; expected a "
-                "bundle exported by this memvln-export (re-export it), or --reuse exact"
-            )
         return cls(d.head_dim, d.rope.theta, d.rope.mrope_section)
 
     def tables(self, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

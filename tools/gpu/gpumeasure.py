@@ -170,7 +170,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     else:
         out["providers"] = {
             "decoder": list(policy.decoder.get_providers()),
-            "vision": {str(r): list(s.get_providers()) for r, s in policy.vision.items()},
+            "vision": list(policy.vision.get_providers()),
         }
         out["io_binding"] = policy.io_binding
         out["decoder_chunk"] = policy.decoder_chunk
