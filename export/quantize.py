@@ -39,6 +39,7 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import onnx
 
 from memvln_edge.bundle import Quantisation
@@ -221,6 +222,40 @@ def _save(model: onnx.ModelProto, dst: Path, external: bool) -> None:
         onnx.save(model, str(dst))
 
 
+# A float32 initializer this large that the fp16 pass kept (the vision position table, read by a
+# root-scope Gather) is stored in float16 and cast back in the graph: a bf16 checkpoint's values
+# are exact in float16 (8 mantissa bits in 11) unless below its normal range, and an fp16 bundle
+# stays no larger than its checkpoint.
+HALF_STORED_MIN_BYTES = 2**20
+
+
+def _store_half(model: onnx.ModelProto) -> list[str]:
+    """Large float32 initializers stored as float16; returns their names. Where the fp16
+    converter already reads one as float16 (its value_info says so and a Cast to float32 follows)
+    only the data changes; otherwise a Cast back to float32 is added under the old name."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    infos = {v.name: v for v in model.graph.value_info}
+    stored = []
+    for init in model.graph.initializer:
+        if init.data_type != TensorProto.FLOAT:
+            continue
+        array = numpy_helper.to_array(init)
+        if array.nbytes < HALF_STORED_MIN_BYTES:
+            continue
+        name, info = init.name, infos.get(init.name)
+        if info is not None and info.type.tensor_type.elem_type == TensorProto.FLOAT16:
+            init.CopyFrom(numpy_helper.from_array(array.astype(np.float16), name))
+        else:
+            init.CopyFrom(numpy_helper.from_array(array.astype(np.float16), name + "/fp16"))
+            cast = helper.make_node(
+                "Cast", [name + "/fp16"], [name], to=TensorProto.FLOAT, name=f"/{name}/Cast"
+            )
+            model.graph.node.insert(0, cast)
+        stored.append(name)
+    return stored
+
+
 def _fp16(
     src: Path, dst: Path, graph: TracedGraph, config: QuantConfig, prefixes: tuple[str, ...]
 ) -> Quantisation:
@@ -238,13 +273,18 @@ def _fp16(
         op_block_list=list(DEFAULT_OP_BLOCK_LIST) + list(FP16_KEEP_OPS),
         node_block_list=sorted(set(block)),
     )
+    stored = _store_half(model)
     _save(model, dst, graph.external_data)
     return Quantisation(
         method="fp16",
         weight_type="float16",
         quantised_nodes=tuple(quantised),
         kept_fp=tuple(kept),
-        options={"keep_io_types": True, "op_block_list": list(FP16_KEEP_OPS)},
+        options={
+            "keep_io_types": True,
+            "op_block_list": list(FP16_KEEP_OPS),
+            **({"fp16_stored_fp32_tables": stored} if stored else {}),
+        },
     )
 
 

@@ -57,6 +57,8 @@ def _export(
             verbose=False,
         )
     rename_nodes(program.model.graph)
+    for node in program.model.graph:  # the exporter's debug record of each node (its FX node,
+        node.metadata_props.clear()  # Python stack with local paths): a third of a graph's proto
     _name_dims(program.model.graph, inputs, outputs)
     if external:  # every weight outside the proto (stitch appends them to the bundle's file)
         import onnx_ir as ir

@@ -739,6 +739,10 @@ def test_large_graphs_share_one_vision_data_file(exports, ckpt, tmp_path):
         kv.value for i in model.graph.initializer for kv in i.external_data if kv.key == "location"
     }
     assert locations == {B.VISION_FILE + ".data"}
+    # No exporter debug records (FX nodes, stack traces with this machine's paths) in a bundle.
+    for g in graphs:
+        nodes = onnx.load(str(big / g.file), load_external_data=False).graph.node
+        assert nodes and not any(n.metadata_props for n in nodes)
     rng = np.random.default_rng(0)
     d = meta["dims"]
     a_s, b_s = (ort.InferenceSession(str(root / vision.file)) for root in (small, big))
@@ -895,3 +899,48 @@ def test_memory_plan_counts_the_largest_part_and_the_streamed_reference(ckpt):
     short, long = (budget.estimate(ck, "int8", True, False, n) for n in (100, 4000))
     assert long.validate_bytes > short.validate_bytes > plan.export_bytes - 1
 
+
+def test_fp16_stores_large_kept_fp32_tables_in_half(tmp_path):
+    """A large float32 initializer the fp16 pass keeps (the vision position table behind a
+    root-scope Gather) is stored as float16: half the bytes, and the graph computes what it
+    computed on the float16-rounded table (exact for a bf16 checkpoint's values). Both forms: the
+    fp16 pass's own graph, and a bare one that needs a Cast added."""
+    import onnxruntime as ort
+    from onnx import TensorProto, helper, numpy_helper
+
+    from memvln_export.quantize import HALF_STORED_MIN_BYTES, QuantConfig, _fp16, _store_half
+    from memvln_export.trace import TracedGraph
+
+    rows = HALF_STORED_MIN_BYTES // (4 * 64) + 1
+    table = np.random.default_rng(0).standard_normal((rows, 64)).astype(np.float32)
+    graph = helper.make_graph(
+        [
+            helper.make_node("Gather", ["table", "idx"], ["g"], name="/Gather"),
+            helper.make_node("Add", ["g", "small"], ["out"], name="/part/Add"),
+        ],
+        "t",
+        [helper.make_tensor_value_info("idx", TensorProto.INT64, [None])],
+        [helper.make_tensor_value_info("out", TensorProto.FLOAT, [None, 64])],
+        [
+            numpy_helper.from_array(table, "table"),
+            numpy_helper.from_array(np.ones(64, np.float32), "small"),  # below the size
+        ],
+    )
+    src = tmp_path / "src.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), str(src))
+    idx = np.array([0, 3, rows - 1])
+    want = table.astype(np.float16).astype(np.float32)[idx] + 1.0
+    # through the fp16 pass (the Gather is root-scope, so it stays float32)
+    part = TracedGraph("t", "t.onnx", "vision", (), (), False)
+    q = _fp16(src, tmp_path / "a.onnx", part, QuantConfig("fp16"), ())
+    assert q.options["fp16_stored_fp32_tables"] == ["table"]
+    # and a bare graph: the Cast is added
+    bare = onnx.load(str(src))
+    assert _store_half(bare) == ["table"]
+    onnx.save(bare, str(tmp_path / "b.onnx"))
+    for name in ("a.onnx", "b.onnx"):
+        model = onnx.load(str(tmp_path / name))
+        sizes = {i.name: i.data_type for i in model.graph.initializer if i.name.startswith("table")}
+        assert list(sizes.values()) == [TensorProto.FLOAT16], (name, sizes)
+        (out,) = ort.InferenceSession(str(tmp_path / name)).run(None, {"idx": idx})
+        np.testing.assert_allclose(out, want, rtol=1e-3, atol=1e-3)
