@@ -38,6 +38,7 @@ from memvln_edge.runtime.decoder import KV, DecoderOutput, DecoderRunner
 from memvln_edge.runtime.reuse_plan import ReusePlan, plan_step
 from memvln_edge.runtime.sessions import SessionConfig, make_session
 from memvln_edge.spec import PyramidConfig
+from memvln_edge.vision_tables import vision_tables
 
 REUSE_MODES = ("exact", "approximate")
 # Exact steps every this many steps under approximate reuse unless told otherwise (docs/reuse.md,
@@ -90,9 +91,9 @@ class OnnxPolicy:
     ) -> None:
         """``vision=False`` opens no vision session: every frame must then be stepped as a
         FrameEntry that already holds its vision outputs at each resolution the episode shows it
-        at (export validation, which runs each vision graph alone in an earlier phase so that
+        at (export validation, which runs the vision graph alone in an earlier phase so that
         one large session is resident at a time)."""
-        from memvln_edge.bundle import Bundle, vision_graph_name
+        from memvln_edge.bundle import Bundle
 
         if reuse_mode not in REUSE_MODES:
             raise ValueError(f"reuse_mode {reuse_mode!r}; expected one of {', '.join(REUSE_MODES)}")
@@ -126,19 +127,18 @@ class OnnxPolicy:
         self.pyramid = (pyramid or b.spec.pyramid).validate(multiple=b.geometry.factor)
         self.assembler = b.assembler(b.spec.with_pyramid(self.pyramid))
         self.memory = EpisodicMemory(self.pyramid)
-        self.vision = {}
+        # One vision session for every tier: its per-resolution tables are inputs, computed
+        # once per resolution here (memvln_edge.vision_tables).
+        self.vision = None
+        self.vision_tables: dict[int, dict[str, np.ndarray]] = {}
         if vision:
-            vision_graphs = b.vision_graphs()
-            missing = sorted(set(self.pyramid.resolutions) - set(vision_graphs))
-            if missing:
-                raise BundleError(
-                    f"{b.root}: no vision graph for resolution(s) {missing}; expected one of "
-                    f"{sorted(vision_graphs)} (re-export with memvln-export --profile NAME or "
-                    "--resolutions to add them)"
-                )
-            for res in sorted(set(self.pyramid.resolutions)):
-                self.vision[res] = make_session(vision_graphs[res], self.session_config)
-                b.check_session_io(vision_graph_name(res), self.vision[res])
+            self.vision = make_session(b.graph_path("vision"), self.session_config)
+            b.check_session_io("vision", self.vision)
+            d = b.dims
+            self.vision_tables = {
+                res: vision_tables(res, d.patch_size, d.merge_size, d.vision_positions)
+                for res in sorted(set(self.pyramid.resolutions))
+            }
         decoder = make_session(b.graph_path("decoder"), self.session_config)
         b.check_session_io("decoder", decoder)
         self.runner = DecoderRunner(decoder, io_binding, decoder_chunk)
@@ -280,9 +280,9 @@ class OnnxPolicy:
             timings["preprocess"] += _ms(t0)
             t0 = time.perf_counter()
             try:
-                embeds, deepstack = self.vision[res].run(
+                embeds, deepstack = self.vision.run(
                     ["image_embeds", "deepstack_embeds"],
-                    {"pixel_values": patches.astype(self.float_type)},
+                    {"pixel_values": patches.astype(self.float_type), **self.vision_tables[res]},
                 )
             except Exception as exc:
                 raise PolicyFault(
