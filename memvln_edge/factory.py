@@ -8,7 +8,6 @@ the policy is built, so every onnxruntime session opens once.
 
 from __future__ import annotations
 
-import inspect
 from pathlib import Path
 
 from memvln_edge.bundle import Bundle
@@ -52,11 +51,7 @@ def onnx_policy(
 
 
 def with_pyramid(policy: OnnxPolicy, pyramid: PyramidConfig) -> OnnxPolicy:
-    """``policy``'s bundle and settings (sessions, reuse, IO binding, chunking) over another
-    pyramid, with sessions of its own (a server's session that asks for its own pyramid)."""
-    same = {  # every other constructor argument, as ``policy`` holds it
-        name: getattr(policy, name)
-        for name in inspect.signature(OnnxPolicy).parameters
-        if name not in ("bundle", "session", "pyramid") and hasattr(policy, name)
-    }
-    return OnnxPolicy(policy.bundle, session=policy.session_config, pyramid=pyramid, **same)
+    """``policy``'s bundle, sessions and settings (reuse, IO binding, chunking) over another
+    pyramid: a fork, so no session opens again (a server's session that asks for its own
+    pyramid)."""
+    return policy.fork(pyramid)

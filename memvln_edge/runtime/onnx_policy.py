@@ -187,15 +187,26 @@ class OnnxPolicy:
         """The last decision's token sequence (None before one, after a fault or a generate)."""
         return self._prev
 
-    def fork(self) -> OnnxPolicy:
+    def fork(self, pyramid: PyramidConfig | None = None) -> OnnxPolicy:
         """A policy with its own episode state (memory, vision cache, KV, counters, the refresh
         schedule) over the same loaded bundle and onnxruntime sessions: one per robot in a
-        server, no second load. It keeps this policy's reuse mode and refresh interval.
-        onnxruntime allows concurrent Run calls on one session; each fork is still driven by one
-        thread at a time."""
+        server, no second load. It keeps this policy's reuse mode and refresh interval, and its
+        pyramid unless given another (the vision graph serves any resolution: only the
+        assembler and the per-resolution tables are new). onnxruntime allows concurrent Run
+        calls on one session; each fork is still driven by one thread at a time."""
         other = object.__new__(OnnxPolicy)
         other.__dict__.update(self.__dict__)
-        other.memory = EpisodicMemory(self.pyramid)
+        if pyramid is not None:
+            b = self.bundle
+            other.pyramid = pyramid.validate(multiple=b.geometry.factor)
+            other.assembler = b.assembler(b.spec.with_pyramid(other.pyramid))
+            if self.vision is not None:
+                d = b.dims
+                other.vision_tables = {
+                    res: vision_tables(res, d.patch_size, d.merge_size, d.vision_positions)
+                    for res in sorted(set(other.pyramid.resolutions))
+                }
+        other.memory = EpisodicMemory(other.pyramid)
         other.counters = Counters()
         other._prompt = None
         other._text_embeds = {}

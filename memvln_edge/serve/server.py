@@ -45,7 +45,7 @@ from memvln_edge.spec import PyramidConfig
 
 SERVICE_NAME = "memvln.v1.Policy"
 SESSION_METADATA = "x-session-id"  # what a load balancer hashes on (docs/deployment.md)
-MAX_PYRAMIDS = 4  # distinct pyramids loaded at once (each loads its own sessions)
+MAX_PYRAMIDS = 4  # distinct pyramids at once (each a fork of the loaded sessions: a bound on state)
 
 
 @dataclass(frozen=True)
