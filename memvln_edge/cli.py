@@ -164,8 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # -- run -------------------------------------------------------------------------------------
-def make_policy(args: Any, profile: DeviceProfile) -> Any:
-    """The policy named on the command line (or the embedded default bundle)."""
+def make_policy(args: Any, profile: DeviceProfile, sessions: int = 1) -> Any:
+    """The policy named on the command line (or the embedded default bundle); its memory plan
+    counts `sessions` episodes' KV (a server's --max-sessions)."""
     if args.reference:
         if getattr(args, "reuse", None) or getattr(args, "refresh", None) is not None:
             raise MemVLNError(
@@ -186,7 +187,7 @@ def make_policy(args: Any, profile: DeviceProfile) -> Any:
         )
     profile = with_reuse(args, profile)
     bundle = args.bundle if args.bundle is not None else default_bundle()
-    check_memory(bundle, profile)  # before any session loads a weight
+    check_memory(bundle, profile, sessions)  # before any session loads a weight
     return onnx_policy(bundle, profile, strict=args.strict_provider, reuse=not args.no_reuse)
 
 
@@ -212,9 +213,10 @@ def with_reuse(args: Any, profile: DeviceProfile) -> DeviceProfile:
     return replace(profile, reuse=mode, refresh=profile.refresh if refresh is None else refresh)
 
 
-def check_memory(bundle: Any, profile: Any) -> None:
-    """Refuse (one line) a bundle whose memory plan on the profile's pyramid exceeds the
-    profile's memory_mb (or, without one, this host's available memory)."""
+def check_memory(bundle: Any, profile: Any, sessions: int = 1) -> None:
+    """Refuse (one line) a bundle whose memory plan on the profile's pyramid, with `sessions`
+    episodes' KV cache resident at once, exceeds the profile's memory_mb (or, without one, this
+    host's available memory)."""
     b = Bundle.open(bundle, verify=False)
     plan = memplan.plan(
         memplan.bundle_shapes(b),
@@ -223,12 +225,16 @@ def check_memory(bundle: Any, profile: Any) -> None:
         profile_pyramid(b.spec.pyramid, profile),
         profile.decoder_chunk or 0,
     )
+    kv = plan["kv_cache_mb"] * sessions
+    total = plan["total_mb"] + kv - plan["kv_cache_mb"]
     avail = available_mb(profile)
-    if avail is not None and plan["total_mb"] > avail:
+    if avail is not None and total > avail:
         where = f"--profile {profile.name}'s memory_mb" if profile.memory_mb else "available memory"
         raise MemVLNError(
-            f"--bundle {bundle}: its memory plan is {plan['total_mb']:,.0f} MiB (weights "
-            f"{plan['weights_mb']:,.0f}, KV {plan['kv_cache_mb']:,.0f}, activations and arena "
+            f"--bundle {bundle}: its memory plan is {total:,.0f} MiB (weights "
+            f"{plan['weights_mb']:,.0f}, KV {kv:,.0f}"
+            + (f" for {sessions} sessions" if sessions > 1 else "")
+            + f", activations and arena "
             f"{plan['activations_mb'] + plan['arena_mb']:,.0f}) and the {where} is {avail:,.0f} "
             "MiB; expected a smaller precision or pyramid (memvln-edge info shows the plan)"
         )
@@ -279,6 +285,16 @@ def cmd_run(args: Any) -> int:
     profile = load_profile(args.profile)
     instruction = args.instruction
     remote = args.server is not None  # the policy runs on a memvln-edge serve
+    if not remote:
+        for flag, value in (
+            ("--token-file", args.token_file),
+            ("--server-ca", args.server_ca),
+            ("--frame-format", args.frame_format != "raw"),
+        ):
+            if value:
+                raise MemVLNError(
+                    f"{flag} is a --server option; expected it with --server HOST:PORT"
+                )
     policy = remote_policy(args, profile) if remote else make_policy(args, profile)
     source = make_source(args, profile, resolution=max(policy.pyramid.resolutions))
     if instruction is None:

@@ -71,9 +71,18 @@ def test_one_vision_graph_runs_a_pyramid_it_was_not_exported_with(fp32_bundle, t
     assert sorted(policy.vision_tables) == [32, 64, 128]
     frames = episode_frames(8)
     ref = run(ReferencePolicy(tiny_ckpt, dtype="fp32", device="cpu", pyramid=pyramid), frames)
-    for r, f in zip(ref, run(policy, frames), strict=True):
+    steps = run(policy, frames)
+    for r, f in zip(ref, steps, strict=True):
         assert f.action_id == r.action_id
         assert_close_logits(f.logits, r.logits)
+    # A fork with that pyramid (a server robot asking for its own) shares the loaded sessions
+    # and computes the same steps.
+    base = OnnxPolicy(fp32_bundle, reuse=True)
+    fork = base.fork(pyramid)
+    assert fork.vision is base.vision and fork.runner is base.runner
+    assert fork.pyramid == policy.pyramid and base.pyramid != policy.pyramid
+    for a, b in zip(steps, run(fork, frames), strict=True):
+        np.testing.assert_array_equal(a.logits, b.logits)
 
 
 @pytest.mark.parametrize("chunk", [1, 7, 40])
@@ -297,6 +306,9 @@ def test_sim_run_writes_only_json_records_on_stdout(fp32_bundle):
         (["--bundle", "BUNDLE", "--images", "IMAGES", "--max-steps", "0"], "max-steps"),
         (["--bundle", "BUNDLE", "--images", "IMAGES", "--deadline-ms", "soon"], "soon"),
         (["--bundle", "BUNDLE", "--no-such-flag"], "--no-such-flag"),
+        # a --server option without --server would be silently ignored
+        (["--bundle", "BUNDLE", "--images", "IMAGES", "--token-file", "t"], "--token-file is a"),
+        (["--bundle", "BUNDLE", "--images", "IMAGES", "--frame-format", "png"], "--frame-format"),
     ],
 )
 def test_bad_arguments_are_one_line_and_exit_2(fp32_bundle, tmp_path, args, needle):
@@ -397,6 +409,29 @@ def test_run_refuses_a_bundle_whose_memory_plan_exceeds_the_profile(fp32_bundle,
         and "memory_mb is 10 MiB" in lines[-1]
     ), lines
     assert proc.stdout == ""  # nothing ran: no record
+
+
+def test_memory_check_counts_every_session_a_server_may_hold(fp32_bundle):
+    """`serve --max-sessions N` plans N episodes' KV: a profile that fits one session of the
+    bundle refuses a server of many, in one line naming the count."""
+    import dataclasses
+
+    from memvln_edge.bundle import Bundle
+    from memvln_edge.cli import check_memory
+    from memvln_edge.errors import MemVLNError
+    from memvln_edge.profiles import load_profile
+    from memvln_edge.runtime import memplan
+    from memvln_edge.runtime.info import profile_pyramid
+
+    b, cpu = Bundle.open(fp32_bundle, verify=False), load_profile("cpu")
+    pyramid = profile_pyramid(b.spec.pyramid, cpu)
+    plan = memplan.plan(memplan.bundle_shapes(b), memplan.bundle_weights_mb(b), 0.0, pyramid, 0)
+    room = plan["total_mb"] + 0.5 * plan["kv_cache_mb"]  # one session fits, two do not
+    profile = dataclasses.replace(cpu, memory_mb=room, decoder_chunk=0)
+    check_memory(fp32_bundle, profile, sessions=1)
+    with pytest.raises(MemVLNError, match="for 2 sessions") as info:
+        check_memory(fp32_bundle, profile, sessions=2)
+    assert len(str(info.value).splitlines()) == 1
 
 
 def test_placement_warnings_follow_onnxruntime_cuda_kernels():

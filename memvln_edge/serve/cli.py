@@ -146,15 +146,17 @@ def serve_config(args: Any) -> Any:
     )
 
 
-def load_base_policy(bundle: str, profile: Any, strict_provider: bool = False) -> Any:
-    """The policy `memvln-edge run --bundle B --profile P` would build (memory check
-    included), so a session over the server acts exactly like a local run."""
+def load_base_policy(
+    bundle: str, profile: Any, strict_provider: bool = False, sessions: int = 1
+) -> Any:
+    """The policy `memvln-edge run --bundle B --profile P` would build, so a session over the
+    server acts exactly like a local run; its memory check counts `sessions` episodes' KV."""
     from memvln_edge import cli
 
     # run's own parser, so every option of run keeps its default here.
     args = cli.build_parser().parse_args(["run", "--bundle", str(bundle)])
     args.strict_provider = strict_provider
-    return cli.make_policy(args, profile)
+    return cli.make_policy(args, profile, sessions)
 
 
 def cmd_serve(args: Any) -> int:
@@ -163,7 +165,7 @@ def cmd_serve(args: Any) -> int:
 
     config = serve_config(args)  # options first: nothing loads for a bad one
     profile = load_profile(args.profile)
-    policy = load_base_policy(args.bundle, profile, args.strict_provider)
+    policy = load_base_policy(args.bundle, profile, args.strict_provider, args.max_sessions)
     server = PolicyServer(policy, config, profile.executor, bundle_name=str(args.bundle))
     metrics = ""
     if args.metrics_port is not None:
