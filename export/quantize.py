@@ -71,11 +71,6 @@ FP16_KEEP_OPS = (
 DEFAULT_SMOOTH_ALPHA = 0.5  # dynamic int8's default recipe: SmoothQuant (memvln_export.smooth)
 
 
-def default_smooth_alpha(precision: str, static: bool = False) -> float | None:
-    """SmoothQuant's alpha where it is the default (dynamic int8), None elsewhere."""
-    return DEFAULT_SMOOTH_ALPHA if precision == "int8" and not static else None
-
-
 @dataclass(frozen=True)
 class QuantConfig:
     """What precision pass to apply; validate() raises MemVLNError naming the bad value."""

@@ -57,10 +57,6 @@ def visual_token_budget(pyramid: PyramidConfig, patch_size: int = 16, merge_size
     )
 
 
-def selection_tokens(selection: list[Selected], patch_size: int = 16, merge_size: int = 2) -> int:
-    return sum(tokens_per_frame(s.resolution, patch_size, merge_size) for s in selection)
-
-
 def select_frames(history_len: int, pyramid: PyramidConfig) -> list[Selected]:
     """The frames kept at a step with `history_len` frames so far, oldest first."""
     if history_len <= 0:
