@@ -322,15 +322,17 @@ def test_forks_keep_their_own_reuse_state(fp32_bundle, frames):
 
 
 def test_approximate_reuse_needs_the_bundles_rope_parameters(fp32_bundle, tmp_path):
+    """dims.rope (what re-rotation needs) is part of the bundle format: a manifest without it is
+    refused at load, in one line naming it; one whose sections contradict head_dim too."""
     old = tmp_path / "old"
     shutil.copytree(fp32_bundle, old)
     manifest = json.loads((old / "manifest.json").read_text())
     assert manifest["dims"]["rope"]["mrope_section"] == [4, 2, 2]
     del manifest["dims"]["rope"]
     (old / "manifest.json").write_text(json.dumps(manifest))
-    OnnxPolicy(old)  # exact reuse needs no rotary parameters
-    with pytest.raises(BundleError, match=r"dims\.rope.*re-export"):
+    with pytest.raises(BundleError, match=r"dims\.rope") as info:
         OnnxPolicy(old, reuse_mode="approximate")
+    assert len(str(info.value).splitlines()) == 1
     manifest["dims"]["rope"] = {"theta": 5e5, "mrope_section": [4, 2, 3], "interleaved": True}
     (old / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(BundleError, match=r"mrope_section.*head_dim / 2 = 8"):

@@ -542,7 +542,7 @@ def test_a_profile_pyramid_opens_every_session_once(fp32_bundle, tmp_path, monke
     )  # fmt: skip
     policy = make_policy(args, load_profile(path))
     assert policy.pyramid.counts == (1, 1, 1) and policy.session_config.strict
-    assert len(opened) == len(set(opened)) == len(set(policy.pyramid.resolutions)) + 1
+    assert len(opened) == len(set(opened)) == 2  # vision.onnx (every tier) and decoder.onnx
 
 
 def test_profile_decoder_tool_reports_per_operator_time(fp32_bundle):
