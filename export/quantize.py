@@ -217,37 +217,45 @@ def _save(model: onnx.ModelProto, dst: Path, external: bool) -> None:
         onnx.save(model, str(dst))
 
 
-# A float32 initializer this large that the fp16 pass kept (the vision position table, read by a
-# root-scope Gather) is stored in float16 and cast back in the graph: a bf16 checkpoint's values
-# are exact in float16 (8 mantissa bits in 11) unless below its normal range, and an fp16 bundle
-# stays no larger than its checkpoint.
+# onnxruntime's fp16 converter declares a table behind a blocked root-scope Gather (the vision
+# position table, 9.4 MB at 2B/4B) float16, with a Cast to float32 before the Gather, but leaves its
+# data float32. Stored as the float16 it is declared (a bf16 checkpoint's values are exact in
+# float16 unless below its normal range), the fp16 bundle stays the size of its checkpoint. Only
+# tables that Gathers read: the float32 weights of --keep-fp layers (MatMuls) stay float32.
 HALF_STORED_MIN_BYTES = 2**20
+_GATHERS = ("Gather", "GatherND", "GatherElements")
 
 
 def _store_half(model: onnx.ModelProto) -> list[str]:
-    """Large float32 initializers stored as float16; returns their names. Where the fp16
-    converter already reads one as float16 (its value_info says so and a Cast to float32 follows)
-    only the data changes; otherwise a Cast back to float32 is added under the old name."""
-    from onnx import TensorProto, helper, numpy_helper
+    """Store as float16 the large float32 tables the fp16 converter declared float16 and only
+    Gathers read (through its Casts); returns their names."""
+    from onnx import TensorProto, numpy_helper
 
-    infos = {v.name: v for v in model.graph.value_info}
+    g = model.graph
+    declared = {v.name for v in g.value_info if v.type.tensor_type.elem_type == TensorProto.FLOAT16}
+    users: dict[str, list] = {}
+    for node in g.node:
+        for name in node.input:
+            users.setdefault(name, []).append(node)
+
+    def readers(name: str) -> list:
+        out = []
+        for node in users.get(name, []):
+            out += readers(node.output[0]) if node.op_type == "Cast" else [node]
+        return out
+
     stored = []
-    for init in model.graph.initializer:
-        if init.data_type != TensorProto.FLOAT:
+    for init in g.initializer:
+        if init.data_type != TensorProto.FLOAT or init.name not in declared:
             continue
-        array = numpy_helper.to_array(init)
-        if array.nbytes < HALF_STORED_MIN_BYTES:
+        if 4 * int(np.prod(init.dims)) < HALF_STORED_MIN_BYTES:
             continue
-        name, info = init.name, infos.get(init.name)
-        if info is not None and info.type.tensor_type.elem_type == TensorProto.FLOAT16:
-            init.CopyFrom(numpy_helper.from_array(array.astype(np.float16), name))
-        else:
-            init.CopyFrom(numpy_helper.from_array(array.astype(np.float16), name + "/fp16"))
-            cast = helper.make_node(
-                "Cast", [name + "/fp16"], [name], to=TensorProto.FLOAT, name=f"/{name}/Cast"
-            )
-            model.graph.node.insert(0, cast)
-        stored.append(name)
+        found = readers(init.name)
+        if not found or any(n.op_type not in _GATHERS for n in found):
+            continue
+        half = numpy_helper.to_array(init).astype(np.float16)
+        init.CopyFrom(numpy_helper.from_array(half, init.name))
+        stored.append(init.name)
     return stored
 
 

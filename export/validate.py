@@ -39,6 +39,7 @@ from memvln_edge.runtime.onnx_policy import FrameEntry, OnnxPolicy
 from memvln_edge.runtime.sessions import SessionConfig
 from memvln_edge.vision_tables import vision_tables
 from memvln_export.modules import checkpoint_dims
+from memvln_export.parts import vision_positions
 from memvln_export.trace import TracedGraph
 
 INSTRUCTION_WORDS = (
@@ -268,8 +269,6 @@ def check_structure(session, graph: TracedGraph) -> str | None:
 def vision_feeds(ckpt: Checkpoint, resolution: int, pixel_values: np.ndarray) -> dict:
     """vision.onnx's feeds for a batch [frames, patches, D] of resolution-px frames: the patches
     and the resolution's tables, computed by the runtime's own code."""
-    from memvln_export.parts import vision_positions
-
     g = ckpt.vision
     positions = vision_positions(checkpoint_dims(ckpt)[1])
     tables = vision_tables(resolution, g.patch_size, g.merge_size, positions)

@@ -894,46 +894,49 @@ def test_memory_plan_counts_the_largest_part_and_the_streamed_reference(ckpt):
 
 
 def test_fp16_stores_large_kept_fp32_tables_in_half(tmp_path):
-    """A large float32 initializer the fp16 pass keeps (the vision position table behind a
-    root-scope Gather) is stored as float16: half the bytes, and the graph computes what it
-    computed on the float16-rounded table (exact for a bf16 checkpoint's values). Both forms: the
-    fp16 pass's own graph, and a bare one that needs a Cast added."""
+    """A large table the fp16 converter declares float16 but leaves float32 (the vision position
+    table behind a root-scope Gather) is stored as float16: half the bytes, and the graph
+    computes what it computed on the float16-rounded table. The float32 weights of a --keep-fp
+    layer are not touched."""
     import onnxruntime as ort
     from onnx import TensorProto, helper, numpy_helper
 
-    from memvln_export.quantize import HALF_STORED_MIN_BYTES, QuantConfig, _fp16, _store_half
+    from memvln_export.quantize import HALF_STORED_MIN_BYTES, QuantConfig, _fp16
     from memvln_export.trace import TracedGraph
 
     rows = HALF_STORED_MIN_BYTES // (4 * 64) + 1
-    table = np.random.default_rng(0).standard_normal((rows, 64)).astype(np.float32)
+    rng = np.random.default_rng(0)
+    table = rng.standard_normal((rows, 64)).astype(np.float32)
+    kept = rng.standard_normal((64, rows)).astype(np.float32)  # a --keep-fp layer's weight
     graph = helper.make_graph(
         [
             helper.make_node("Gather", ["table", "idx"], ["g"], name="/Gather"),
-            helper.make_node("Add", ["g", "small"], ["out"], name="/part/Add"),
+            helper.make_node("Add", ["g", "small"], ["a"], name="/part/Add"),
+            helper.make_node("MatMul", ["a", "kept"], ["out"], name="/keep/MatMul"),
         ],
         "t",
         [helper.make_tensor_value_info("idx", TensorProto.INT64, [None])],
-        [helper.make_tensor_value_info("out", TensorProto.FLOAT, [None, 64])],
+        [helper.make_tensor_value_info("out", TensorProto.FLOAT, [None, rows])],
         [
             numpy_helper.from_array(table, "table"),
             numpy_helper.from_array(np.ones(64, np.float32), "small"),  # below the size
+            numpy_helper.from_array(kept, "kept"),
+        ],
+        # the torch exporter gives every constant a value_info, which the converter retypes
+        value_info=[
+            helper.make_tensor_value_info("table", TensorProto.FLOAT, [rows, 64]),
+            helper.make_tensor_value_info("kept", TensorProto.FLOAT, [64, rows]),
         ],
     )
     src = tmp_path / "src.onnx"
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), str(src))
-    idx = np.array([0, 3, rows - 1])
-    want = table.astype(np.float16).astype(np.float32)[idx] + 1.0
-    # through the fp16 pass (the Gather is root-scope, so it stays float32)
     part = TracedGraph("t", "t.onnx", "vision", (), (), False)
-    q = _fp16(src, tmp_path / "a.onnx", part, QuantConfig("fp16"), ())
+    q = _fp16(src, tmp_path / "a.onnx", part, QuantConfig("fp16"), ("/keep/",))
     assert q.options["fp16_stored_fp32_tables"] == ["table"]
-    # and a bare graph: the Cast is added
-    bare = onnx.load(str(src))
-    assert _store_half(bare) == ["table"]
-    onnx.save(bare, str(tmp_path / "b.onnx"))
-    for name in ("a.onnx", "b.onnx"):
-        model = onnx.load(str(tmp_path / name))
-        sizes = {i.name: i.data_type for i in model.graph.initializer if i.name.startswith("table")}
-        assert list(sizes.values()) == [TensorProto.FLOAT16], (name, sizes)
-        (out,) = ort.InferenceSession(str(tmp_path / name)).run(None, {"idx": idx})
-        np.testing.assert_allclose(out, want, rtol=1e-3, atol=1e-3)
+    model = onnx.load(str(tmp_path / "a.onnx"))
+    types = {i.name: i.data_type for i in model.graph.initializer}
+    assert types["table"] == TensorProto.FLOAT16 and types["kept"] == TensorProto.FLOAT
+    idx = np.array([0, 3, rows - 1])
+    (out,) = ort.InferenceSession(str(tmp_path / "a.onnx")).run(None, {"idx": idx})
+    want = (table.astype(np.float16).astype(np.float32)[idx] + 1.0) @ kept
+    np.testing.assert_allclose(out, want, rtol=2e-3, atol=2e-2)

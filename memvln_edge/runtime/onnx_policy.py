@@ -134,11 +134,7 @@ class OnnxPolicy:
         if vision:
             self.vision = make_session(b.graph_path("vision"), self.session_config)
             b.check_session_io("vision", self.vision)
-            d = b.dims
-            self.vision_tables = {
-                res: vision_tables(res, d.patch_size, d.merge_size, d.vision_positions)
-                for res in sorted(set(self.pyramid.resolutions))
-            }
+            self.vision_tables = self._tables(self.pyramid)
         decoder = make_session(b.graph_path("decoder"), self.session_config)
         b.check_session_io("decoder", decoder)
         self.runner = DecoderRunner(decoder, io_binding, decoder_chunk)
@@ -201,11 +197,7 @@ class OnnxPolicy:
             other.pyramid = pyramid.validate(multiple=b.geometry.factor)
             other.assembler = b.assembler(b.spec.with_pyramid(other.pyramid))
             if self.vision is not None:
-                d = b.dims
-                other.vision_tables = {
-                    res: vision_tables(res, d.patch_size, d.merge_size, d.vision_positions)
-                    for res in sorted(set(other.pyramid.resolutions))
-                }
+                other.vision_tables = self._tables(other.pyramid)
         other.memory = EpisodicMemory(other.pyramid)
         other.counters = Counters()
         other._prompt = None
@@ -216,6 +208,14 @@ class OnnxPolicy:
         other._steps = 0
         other.last_hidden = None
         return other
+
+    def _tables(self, pyramid: PyramidConfig) -> dict[int, dict[str, np.ndarray]]:
+        """The vision graph's position tables for every resolution of ``pyramid``."""
+        d = self.bundle.dims
+        return {
+            res: vision_tables(res, d.patch_size, d.merge_size, d.vision_positions)
+            for res in sorted(set(pyramid.resolutions))
+        }
 
     # -- episode -----------------------------------------------------------------------------
     def reset(self, instruction: str) -> None:
