@@ -31,9 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from memvln_export.cli import precision_args
+from memvln_export.cli import bundle_once
+from memvln_export.make_checkpoint import checkpoint_once
 
-TOOLS = Path(__file__).resolve().parent
 INSTRUCTION = "go down the hallway and stop at the red box"
 
 
@@ -157,24 +157,15 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     layers = [x for x in args.layers.split(",") if x]
     name = f"ckpt_{args.size}" + ("_" + "x".join(layers) if layers else "")
-    ckpt = work / name
-    if not (ckpt / "config.json").exists():
-        cmd = [sys.executable, str(TOOLS / "make_checkpoint.py"), str(ckpt), "--size", args.size]
-        if layers:
-            cmd += ["--text-layers", layers[0], "--vision-layers", layers[1]]
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    cut = ["--text-layers", layers[0], "--vision-layers", layers[1]] if layers else []
+    ckpt = checkpoint_once(work / name, args.size, *cut)
     precisions = [x for x in args.precisions.split(",") if x]
     export_s = {}
     for prec in precisions:
         out = work / f"{name}_{prec}"
         if not (out / "manifest.json").exists():
-            print(f"exporting {prec} ...", file=sys.stderr, flush=True)
             t0 = time.perf_counter()
-            subprocess.run(
-                ["memvln-export", "--ckpt", str(ckpt), "--out", str(out), *precision_args(prec), "--text-head",
-                 "--no-validate", "--overwrite", "--quiet"],
-                check=True, stdout=subprocess.DEVNULL,
-            )  # fmt: skip
+            bundle_once(ckpt, out, prec, "--text-head", "--no-validate", "--quiet")
             export_s[prec] = round(time.perf_counter() - t0, 1)
     video = work / "pan.avi"
     n = args.fill + 1 + args.steps

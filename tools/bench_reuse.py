@@ -2,9 +2,11 @@
 
     python tools/bench_reuse.py [--work DIR] [--precision int8] [--steps 48] [--fill 44]
                                 [--refresh 4,8,16,0] [--decoder-chunk 512]
+                                [--size bench|2b|4b|8b [--layers TEXT,VISION]]
 
 On the "bench" checkpoint (29.5 M parameters, 4/8/32 frames at 512/256/128, tools/bench_runtime.py
-builds the same one): exports one bundle (cached in --work; without validation: this measures
+builds the same one), or with --size on a random checkpoint of a released Qwen3-VL geometry
+(tools/make_checkpoint.py --size, cut to --layers): exports one bundle (cached in --work; without validation: this measures
 speed), then on the SAME frames measures, in one run, the transformers reference (fp32, full
 recompute every step), the bundle with exact reuse, and the bundle with approximate reuse at
 each --refresh interval (0 = never). Every bundle first steps through --fill untimed frames (the
@@ -22,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import subprocess
 import sys
 from pathlib import Path
 
@@ -33,6 +34,8 @@ from memvln_edge.cli import DEFAULT_INSTRUCTION
 from memvln_edge.evaluation.fidelity import kl_divergence
 from memvln_edge.hostinfo import host_description
 from memvln_edge.runtime.onnx_policy import OnnxPolicy
+from memvln_export.cli import bundle_once
+from memvln_export.make_checkpoint import checkpoint_once
 
 
 def _refresh_list(text: str) -> list[int] | None:
@@ -84,7 +87,10 @@ def main(argv: list[str] | None = None) -> int:
         help="decoder_chunk for every bundle run (512: the cpu profile's)",
     )
     parser.add_argument("--no-reference", action="store_true", help="skip the transformers run")
+    parser.add_argument("--size", default="bench", choices=("bench", "2b", "4b", "8b"))
+    parser.add_argument("--layers", default="", help="TEXT,VISION layers of a --size cut")
     args = parser.parse_args(argv)
+    layers = [x for x in args.layers.split(",") if x]
     refreshes = _refresh_list(args.refresh)
     if refreshes is None:
         print(f"error: --refresh {args.refresh!r}; expected integers >= 0", file=sys.stderr)
@@ -92,22 +98,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.steps < 1 or args.fill < 0 or args.decoder_chunk < 0:
         print("error: expected --steps >= 1, --fill >= 0, --decoder-chunk >= 0", file=sys.stderr)
         return 2
+    if len(layers) not in (0, 2) or (layers and args.size == "bench"):
+        print(f"error: --layers {args.layers!r}; expected TEXT,VISION with --size", file=sys.stderr)
+        return 2
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
-    ckpt = work / "bench-ckpt"
-    if not (ckpt / "memvln.json").is_file():
-        from memvln_export.tiny import make_checkpoint
-
-        make_checkpoint(ckpt, "bench", seed=0, overwrite=True)
-    bundle = work / f"bundle-{args.precision}"
-    if not (bundle / "manifest.json").is_file():
-        print(f"exporting {args.precision} ...", file=sys.stderr)
-        subprocess.run(
-            ["memvln-export", "--ckpt", str(ckpt), "--out", str(bundle), f"--{args.precision}",
-             "--no-validate", "--overwrite"],
-            stdout=subprocess.DEVNULL,  # keep stdout for this script's one JSON line
-            check=True,
-        )  # fmt: skip
+    name = "bench" if args.size == "bench" else "x".join([args.size, *layers])
+    cut = ["--text-layers", layers[0], "--vision-layers", layers[1]] if layers else []
+    ckpt = checkpoint_once(work / f"{name}-ckpt", args.size, *cut)
+    out = f"bundle-{args.precision}" if name == "bench" else f"{name}-{args.precision}"
+    bundle = bundle_once(ckpt, work / out, args.precision, "--no-validate")
 
     stream = br.frames(args.fill + args.steps)
     policies: dict[str, object] = {}
@@ -160,7 +160,8 @@ def main(argv: list[str] | None = None) -> int:
                 "bench": "reuse",
                 "machine": host_description(),
                 "provider": "CPUExecutionProvider",
-                "checkpoint": "bench (29.5M params, pyramid 4/8/32 at 512/256/128)",
+                "checkpoint": {"size": args.size, "text_vision_layers": layers or "all"},
+                "pyramid": "4/8/32 at 512/256/128",
                 "precision": args.precision,
                 "decoder_chunk": args.decoder_chunk,
                 "fill": args.fill,

@@ -35,7 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from memvln_export.cli import precision_args
+from memvln_export.cli import bundle_once
+from memvln_export.make_checkpoint import checkpoint_once
 from memvln_export.speedbound import decoder_flops, gemm_gflops, speed_bound
 
 
@@ -109,29 +110,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
-    ckpt = work / "bench-ckpt"
-    if not (ckpt / "memvln.json").is_file():
-        from memvln_export.tiny import make_checkpoint
-
-        make_checkpoint(ckpt, "bench", seed=0, overwrite=True)
+    ckpt = checkpoint_once(work / "bench-ckpt", "bench")
     precisions = args.precisions.split(",")
     for p in precisions:
-        out = work / f"bundle-{p}"
-        if not (out / "manifest.json").is_file():
-            print(f"exporting {p} ...", file=sys.stderr)
-            subprocess.run(
-                [
-                    "memvln-export",
-                    "--ckpt",
-                    str(ckpt),
-                    "--out",
-                    str(out),
-                    *precision_args(p),
-                    "--overwrite",
-                ],  # fmt: skip
-                stdout=subprocess.DEVNULL,  # keep stdout for this script's one JSON line
-                check=True,
-            )
+        bundle_once(ckpt, work / f"bundle-{p}", p)
 
     from memvln_edge.reference import ReferencePolicy
     from memvln_edge.runtime.onnx_policy import OnnxPolicy

@@ -51,23 +51,11 @@ def rss_mb(pid: int) -> float:
 
 
 def build_bundle(work: Path, size: str, precision: str) -> Path:
-    from memvln_export.cli import precision_args
+    from memvln_export.cli import bundle_once
+    from memvln_export.make_checkpoint import checkpoint_once
 
-    ckpt = work / f"{size}-ckpt"
-    if not (ckpt / "memvln.json").is_file():
-        from memvln_export.tiny import make_checkpoint
-
-        make_checkpoint(ckpt, size, seed=0, overwrite=True)
-    out = work / f"{size}-bundle-{precision}"
-    if not (out / "manifest.json").is_file():
-        print(f"exporting {size} {precision} ...", file=sys.stderr)
-        subprocess.run(
-            ["memvln-export", "--ckpt", str(ckpt), "--out", str(out), *precision_args(precision),
-             "--overwrite", "--no-validate"],
-            stdout=subprocess.DEVNULL,
-            check=True,
-        )  # fmt: skip
-    return out
+    ckpt = checkpoint_once(work / f"{size}-ckpt", size)
+    return bundle_once(ckpt, work / f"{size}-bundle-{precision}", precision, "--no-validate")
 
 
 def start_server(bundle: Path, max_sessions: int, max_concurrent: int) -> tuple[Any, int]:

@@ -37,7 +37,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 from dataclasses import replace
@@ -53,8 +52,8 @@ from memvln_edge.profiles import PyramidOverride, load_profile
 from memvln_edge.runtime.loop import ControlLoop, LoopConfig
 from memvln_edge.sinks import JsonlSink
 from memvln_edge.sources import make_source
-
-TOOLS = Path(__file__).resolve().parent
+from memvln_export.cli import bundle_once
+from memvln_export.make_checkpoint import checkpoint_once
 
 RSS_GROWTH_LIMIT = 0.05
 P99_RATIO_LIMIT = 1.20
@@ -136,23 +135,8 @@ class SamplingSink:
 
 def build(work: Path, precision: str) -> tuple[Path, Path]:
     """The bench checkpoint and its bundle, made once (the commands other benchmarks use)."""
-    ckpt, bundle = work / "bench-ckpt", work / f"bundle-{precision}"
-    if not (ckpt / "memvln.json").is_file():
-        cmd = [sys.executable, str(TOOLS / "make_checkpoint.py"), str(ckpt), "--size", "bench"]
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    if not (bundle / "manifest.json").is_file():
-        print(f"exporting {precision} ...", file=sys.stderr)
-        cmd = [
-            "memvln-export",
-            "--ckpt",
-            str(ckpt),
-            "--out",
-            str(bundle),
-            f"--{precision}",
-            "--overwrite",
-        ]
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    return ckpt, bundle
+    ckpt = checkpoint_once(work / "bench-ckpt", "bench")
+    return ckpt, bundle_once(ckpt, work / f"bundle-{precision}", precision)
 
 
 def windows(values: list[float], warmup: int, size: int) -> list[dict]:

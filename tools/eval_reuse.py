@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -32,6 +31,7 @@ from memvln_edge.evaluation.records import EvalSettings
 from memvln_edge.evaluation.report import build_report, write_report
 from memvln_edge.evaluation.runner import run_models
 from memvln_edge.profiles import load_profile
+from memvln_export.cli import bundle_once
 
 
 def _refreshes(text: str) -> list[int] | None:
@@ -103,14 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     bundle = work / f"miniworld-policy-{args.precision}"
-    if not (bundle / "manifest.json").is_file():
-        print(f"exporting the shipped policy ({args.precision}) ...", file=sys.stderr)
-        subprocess.run(
-            ["memvln-export", "--ckpt", str(SHIPPED_CHECKPOINT), "--out", str(bundle),
-             f"--{args.precision}", "--no-validate", "--overwrite"],
-            stdout=subprocess.DEVNULL,
-            check=True,
-        )  # fmt: skip
+    bundle_once(SHIPPED_CHECKPOINT, bundle, args.precision, "--no-validate")
     try:
         settings = EvalSettings(
             env=args.env,
