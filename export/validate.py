@@ -359,36 +359,6 @@ class Episode:
         }
 
 
-class _Refused(Exception):
-    """A graph's I/O contract failed (already recorded in the report)."""
-
-
-class _Staged:
-    """The bundle being written, before its manifest exists: what OnnxPolicy reads of a
-    memvln_edge.bundle.Bundle, from the checkpoint and the staged files (the tokenizer file,
-    embedding table and graphs the manifest will vouch for). The decoder's I/O contract check
-    is validation's own (names and dynamic axes), recorded in the report."""
-
-    tokenizer = B.Bundle.tokenizer  # the runtime's own readers
-    assembler = B.Bundle.assembler
-
-    def __init__(self, ckpt: Checkpoint, root: Path, precision: str, graphs, report) -> None:
-        self.root, self.precision, self.report = root, precision, report
-        self.spec, self.geometry, self.special = ckpt.spec, ckpt.vision, ckpt.special
-        self.action_token_ids = ckpt.action_token_ids
-        self.graphs = {g.name: g for g in graphs}
-
-    def graph_path(self, name: str) -> Path:
-        return self.root / self.graphs[name].file
-
-    def embeddings(self) -> B.EmbeddingTable:
-        return B.export_embeddings(self.root)
-
-    def check_session_io(self, name: str, session) -> None:
-        if not _structure_check(self.report, session, self.graphs[name]):
-            raise _Refused
-
-
 @dataclass
 class _RefStep:
     """One step of the episode on the reference side, kept for the onnxruntime phase."""
@@ -559,9 +529,8 @@ def _decoder_phase(report: ParityReport, stat, policy, lm_head, ref_steps, image
 
 def validate_bundle(
     ckpt: Checkpoint,
-    bundle_dir: Path,
+    bundle: B.Bundle,
     graphs: list[TracedGraph],
-    precision: str,
     steps: int = 6,
     seed: int = 0,
     model=None,
@@ -571,7 +540,9 @@ def validate_bundle(
     counts: tuple[int, int, int] | None = None,
     extra_resolutions: tuple[int, ...] = (),
 ) -> ParityReport:
-    """Run every check; never raises for a failed check (the report says which failed).
+    """Run every check on `bundle` (the staged bundle, read through the runtime's own Bundle
+    before its manifest records the result); never raises for a failed check (the report says
+    which failed).
     `frames`: the episode's frames (cycled) instead of smooth random scenes. `counts`: frames per
     tier for the episode (default the checkpoint's pyramid; a shorter sequence bounds the time of
     a real-size validation; the vision graph is still checked at every tier resolution).
@@ -590,6 +561,7 @@ def validate_bundle(
     pyramid = ckpt.spec.pyramid
     if counts is not None:
         pyramid = dataclasses.replace(pyramid, counts=tuple(counts)).validate("--validation-frames")
+    precision, bundle_dir = bundle.precision, bundle.root
     report = ParityReport(precision, steps, seed, " ".join(words) + ".", frames_label)
     report.pyramid = {"counts": list(pyramid.counts), "resolutions": list(pyramid.resolutions)}
     limits = THRESHOLDS[precision]
@@ -639,11 +611,13 @@ def validate_bundle(
         gc.collect()
 
     # 3. the decoder through the runtime policy itself, fed the ONNX vision outputs
-    staged = _Staged(ckpt, bundle_dir, precision, graphs, report)
     config = SessionConfig(intra_op_threads=threads, inter_op_threads=1)
     try:
-        policy = OnnxPolicy(staged, config, pyramid=pyramid, vision=False)
-    except _Refused:
+        policy = OnnxPolicy(bundle, config, pyramid=pyramid, vision=False)
+    except B.BundleError as exc:
+        _contract_check(report, "io.decoder", str(exc), "the bundle's decoder I/O contract")
+        return report
+    if not _structure_check(report, policy.decoder, next(g for g in graphs if g.name == "decoder")):
         return report
     sessions = {}
     for g in graphs:

@@ -1,7 +1,7 @@
 """Atomic bundle writing and the export pipeline that fills it.
 
     <out parent>/.<out name>.partial-XXXX/   everything is written here (with a pid file)
-        -> validated -> manifest.json written last -> renamed to <out>
+        -> manifest.json -> validated through it (the result recorded in it) -> renamed to <out>
 
 An exception, Ctrl-C or SIGTERM removes the temp dir; a SIGKILL or power loss leaves one, and the
 next export to the same --out removes temp dirs whose writer process is gone. --out is never a
@@ -201,6 +201,8 @@ def export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
             calibration_counts=opts.validation_counts,
         )
         parity: dict[str, Any] = {"skipped": True, "passed": None}
+        manifest = make_manifest(ckpt, tmp, graphs, records, meta, opts, parity)
+        B.write_manifest(tmp / B.MANIFEST, manifest)  # validation reads the bundle through it
         if opts.validate:
             from memvln_export.validate import validate_bundle
 
@@ -208,9 +210,8 @@ def export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
             _, val_frames, _, val_label = opts.split_frames()
             report = validate_bundle(
                 ckpt,
-                tmp,
+                B.Bundle.open(tmp, verify=False),  # digests just computed by make_manifest
                 graphs,
-                opts.quant.precision,
                 opts.steps,
                 opts.seed,
                 threads=opts.threads,
@@ -225,8 +226,8 @@ def export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
                 raise ParityError(
                     report.first_failure() + " (no bundle written; --force writes it anyway)"
                 )
-        manifest = make_manifest(ckpt, tmp, graphs, records, meta, opts, parity)
-        B.write_manifest(tmp / B.MANIFEST, manifest)
+            manifest = dataclasses.replace(manifest, parity=parity)
+            B.write_manifest(tmp / B.MANIFEST, manifest)
         B.load_manifest(tmp)  # the runtime's own check, before the bundle becomes visible
     return ExportResult(opts.out, manifest, parity, time.perf_counter() - t0)
 
