@@ -159,11 +159,7 @@ class OnnxPolicy:
         self.counters = Counters()
         self._prompt: EpisodePrompt | None = None
         self._text_embeds: dict[str, np.ndarray] = {}
-        self._prev: TokenSequence | None = None
-        self._kv: KV | None = None  # present KV of the previous step
-        self._exact = 0  # leading tokens of _kv that a full recompute would give
-        self._steps = 0  # decisions since reset (the refresh schedule)
-        self.last_hidden: np.ndarray | None = None  # [1, H] of the last decoder call's last token
+        self._clear_decisions()
 
     @property
     def dims(self):
@@ -200,14 +196,17 @@ class OnnxPolicy:
                 other.vision_tables = self._tables(other.pyramid)
         other.memory = EpisodicMemory(other.pyramid)
         other.counters = Counters()
-        other._prompt = None
-        other._text_embeds = {}
-        other._prev = None
-        other._kv = None
-        other._exact = 0
-        other._steps = 0
-        other.last_hidden = None
+        other._prompt, other._text_embeds = None, {}
+        other._clear_decisions()
         return other
+
+    def _clear_decisions(self) -> None:
+        """No previous decision: nothing to reuse, the refresh schedule from its start."""
+        self._prev: TokenSequence | None = None
+        self._kv: KV | None = None  # present KV of the previous step
+        self._exact = 0  # leading tokens of _kv that a full recompute would give
+        self._steps = 0  # decisions since reset (the refresh schedule)
+        self.last_hidden: np.ndarray | None = None  # [1, H] of the last decoder call's last token
 
     def _tables(self, pyramid: PyramidConfig) -> dict[int, dict[str, np.ndarray]]:
         """The vision graph's position tables for every resolution of ``pyramid``."""
@@ -230,10 +229,7 @@ class OnnxPolicy:
             "vision_start": self._embed((sp.vision_start,)),
             "vision_end": self._embed((sp.vision_end,)),
         }
-        self._prev = None
-        self._kv = None
-        self._exact = 0
-        self._steps = 0
+        self._clear_decisions()
 
     def _embed(self, ids: tuple[int, ...]) -> np.ndarray:
         return np.asarray(self.embed_table[np.asarray(ids, dtype=np.int64)], dtype=self.float_type)
