@@ -89,24 +89,9 @@ def _add_run(sub: Any) -> None:
         default=2.0,
         help="seconds to wait for a frame (positive; default 2)",
     )
-    p.add_argument("--strict-provider", action="store_true", help="refuse to fall back to CPU")
+    add_bundle_flags(p)
     p.add_argument(
         "--no-reuse", action="store_true", help="bundle: recompute everything every step"
-    )
-    p.add_argument(
-        "--reuse",
-        choices=("exact", "approximate"),
-        default=None,
-        help="bundle: KV reuse across steps, exact (the unchanged prefix) or approximate (every "
-        "frame still held, keys re-rotated; docs/reuse.md). Default: the profile's (exact)",
-    )
-    p.add_argument(
-        "--refresh",
-        type=int,
-        default=None,
-        metavar="N",
-        help="--reuse approximate: an exact step every N steps (1 = all exact, 0 = never; "
-        "default: the profile's refresh)",
     )
     p.add_argument(
         "--text-action", action="store_true", help="reference: autoregressive text actions"
@@ -128,6 +113,26 @@ def _add_run(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0, help="--sim: episode seed")
     add_run_options(p)  # run --server (no grpc import here)
     p.set_defaults(func=cmd_run)
+
+
+def add_bundle_flags(p: argparse.ArgumentParser) -> None:
+    """How a bundle runs over its profile (run, eval and profile; applied by with_reuse)."""
+    p.add_argument("--strict-provider", action="store_true", help="refuse to fall back to CPU")
+    p.add_argument(
+        "--reuse",
+        choices=("exact", "approximate"),
+        default=None,
+        help="bundle: KV reuse across steps, exact (the unchanged prefix) or approximate (every "
+        "frame still held, keys re-rotated; docs/reuse.md). Default: the profile's (exact)",
+    )
+    p.add_argument(
+        "--refresh",
+        type=int,
+        default=None,
+        metavar="N",
+        help="--reuse approximate: an exact step every N steps (1 = all exact, 0 = never; "
+        "default: the profile's refresh)",
+    )
 
 
 def _add_info(sub: Any) -> None:

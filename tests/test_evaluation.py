@@ -291,17 +291,19 @@ def test_list_envs(capsys):
     assert capsys.readouterr().out.split() == list_families()
 
 
-def test_bundle_action_tokens_come_from_the_bundle_contract(fp32_bundle, tiny_ckpt, tmp_path):
+def test_bundle_entries_read_the_bundle_contract(fp32_bundle, tiny_ckpt, tmp_path):
     """One manifest reader: the runtime's (memvln_edge.bundle), with its one-line errors."""
     from memvln_edge.checkpoint import load_checkpoint
+    from memvln_edge.profiles import load_profile
 
-    assert (
-        commands.bundle_action_tokens(fp32_bundle) == load_checkpoint(tiny_ckpt).spec.action_tokens
-    )
+    cpu = load_profile("cpu")
+    entry, tokens = commands.bundle_entry(str(fp32_bundle), "b", cpu)
+    assert tokens == load_checkpoint(tiny_ckpt).spec.action_tokens
+    assert entry.info["bundle_size_bytes"] == commands.directory_size(fp32_bundle)
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "manifest.json").write_text(json.dumps({"precision": "int8"}))
     with pytest.raises(MemVLNError, match="manifest.json"):
-        commands.bundle_action_tokens(tmp_path / "bad")
+        commands.bundle_entry(str(tmp_path / "bad"), "b", cpu)
     assert commands.directory_size(tmp_path / "bad") == len(json.dumps({"precision": "int8"}))
 
 

@@ -54,22 +54,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--resolution", type=int, default=128, help="simulator frame side (default 128)")
     p.add_argument("--profile", default="cpu", help="device profile for bundles (default: cpu)")
-    p.add_argument(
-        "--strict-provider", action="store_true", help="bundles: refuse to fall back to CPU"
-    )
-    p.add_argument(
-        "--reuse",
-        choices=("exact", "approximate"),
-        default=None,
-        help="bundles: KV reuse across steps (default: the profile's; docs/reuse.md)",
-    )
-    p.add_argument(
-        "--refresh",
-        type=int,
-        default=None,
-        metavar="N",
-        help="bundles, --reuse approximate: an exact step every N steps (0 = never)",
-    )
+    cli.add_bundle_flags(p)
     p.add_argument(
         "--dtype",
         default="fp32",
@@ -144,12 +129,6 @@ def _require_dir(path: str, flag: str, what: str) -> Path:
 def directory_size(path: str | Path) -> int:
     """Bytes on disk of a bundle: the sum of the sizes of every file under it."""
     return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
-
-
-def bundle_action_tokens(bundle: str | Path) -> tuple[str, ...]:
-    """The ten action tokens of a bundle, in table order, as its manifest records them.
-    Raises BundleError (a MemVLNError) for a bundle whose manifest does not parse."""
-    return tuple(load_manifest(bundle, verify=False).spec.action_tokens)
 
 
 def check_vocabulary(
