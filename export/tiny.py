@@ -39,21 +39,32 @@ class CheckpointSize:
     bpe_vocab: int
 
 
+def vision_config(**shape: Any) -> dict[str, Any]:
+    """A Qwen3-VL vision_config: `shape` (depth, widths, heads, position table, DeepStack
+    indexes) with the paper's patch 16, 2x2 merge and 2-frame temporal patch."""
+    return {"patch_size": 16, "spatial_merge_size": 2, "temporal_patch_size": 2, **shape}
+
+
+def text_config(rope_theta: float, mrope_section: list[int], **shape: Any) -> dict[str, Any]:
+    """A Qwen3-VL text_config: `shape` with interleaved M-RoPE at `rope_theta`."""
+    rope = {"rope_type": "default", "rope_theta": rope_theta, "mrope_section": mrope_section}
+    return {**shape, "rope_parameters": {**rope, "mrope_interleaved": True}}
+
+
 SIZES: dict[str, CheckpointSize] = {
     "tiny": CheckpointSize(
-        vision=dict(
+        vision=vision_config(
             depth=3,
             hidden_size=32,
             intermediate_size=64,
             num_heads=2,
-            patch_size=16,
-            spatial_merge_size=2,
-            temporal_patch_size=2,
             out_hidden_size=64,
             num_position_embeddings=64,
             deepstack_visual_indexes=[0, 1],
         ),
-        text=dict(
+        text=text_config(
+            500000.0,
+            [4, 2, 2],
             hidden_size=64,
             intermediate_size=128,
             num_hidden_layers=3,
@@ -61,30 +72,23 @@ SIZES: dict[str, CheckpointSize] = {
             num_key_value_heads=2,
             head_dim=16,
             max_position_embeddings=4096,
-            rope_parameters={
-                "rope_type": "default",
-                "rope_theta": 500000.0,
-                "mrope_section": [4, 2, 2],
-                "mrope_interleaved": True,
-            },
         ),
         pyramid=PyramidConfig(counts=(2, 2, 4), resolutions=(96, 64, 32)),
         bpe_vocab=600,
     ),
     "bench": CheckpointSize(
-        vision=dict(
+        vision=vision_config(
             depth=4,
             hidden_size=256,
             intermediate_size=1024,
             num_heads=4,
-            patch_size=16,
-            spatial_merge_size=2,
-            temporal_patch_size=2,
             out_hidden_size=512,
             num_position_embeddings=1024,
             deepstack_visual_indexes=[1, 2, 3],
         ),
-        text=dict(
+        text=text_config(
+            500000.0,
+            [12, 10, 10],
             hidden_size=512,
             intermediate_size=1536,
             num_hidden_layers=6,
@@ -92,12 +96,6 @@ SIZES: dict[str, CheckpointSize] = {
             num_key_value_heads=4,
             head_dim=64,
             max_position_embeddings=32768,
-            rope_parameters={
-                "rope_type": "default",
-                "rope_theta": 500000.0,
-                "mrope_section": [12, 10, 10],
-                "mrope_interleaved": True,
-            },
         ),
         pyramid=PyramidConfig(counts=(4, 8, 32), resolutions=(512, 256, 128)),
         bpe_vocab=4000,

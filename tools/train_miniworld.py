@@ -61,19 +61,18 @@ TOKENIZER_FILES = (
 # five object colours apart a room away, and 8 frames cover the last 8 decisions (up to 6 m or
 # 360 deg of motion), enough to remember a target seen while turning.
 MINIWORLD_SIZE = tiny.CheckpointSize(
-    vision=dict(
+    vision=tiny.vision_config(
         depth=3,
         hidden_size=96,
         intermediate_size=192,
         num_heads=3,
-        patch_size=16,
-        spatial_merge_size=2,
-        temporal_patch_size=2,
         out_hidden_size=128,
         num_position_embeddings=64,
         deepstack_visual_indexes=[1, 2],
     ),
-    text=dict(
+    text=tiny.text_config(
+        10000.0,
+        [8, 4, 4],
         hidden_size=128,
         intermediate_size=384,
         num_hidden_layers=4,
@@ -81,12 +80,6 @@ MINIWORLD_SIZE = tiny.CheckpointSize(
         num_key_value_heads=2,
         head_dim=32,
         max_position_embeddings=2048,
-        rope_parameters={
-            "rope_type": "default",
-            "rope_theta": 10000.0,
-            "mrope_section": [8, 4, 4],
-            "mrope_interleaved": True,
-        },
     ),
     pyramid=PyramidConfig(counts=(2, 2, 4), resolutions=(96, 64, 32)),
     bpe_vocab=600,
