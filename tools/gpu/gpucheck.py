@@ -43,7 +43,6 @@ from typing import Any
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
-sys.path.insert(0, str(HERE))
 
 import gpuparts  # noqa: E402
 import gpuprobe  # noqa: E402

@@ -29,8 +29,7 @@ from pathlib import Path
 from typing import Any
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))  # tools/: bench_realsize
-sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent))  # tools/ (bench_realsize); tools/gpu is the script's own
 
 import bench_realsize  # noqa: E402
 import gpuprobe  # noqa: E402
