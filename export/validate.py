@@ -36,7 +36,7 @@ from memvln_edge.checkpoint import Checkpoint
 from memvln_edge.policy import PolicyFault
 from memvln_edge.preprocess import preprocess_frame
 from memvln_edge.runtime.onnx_policy import FrameEntry, OnnxPolicy
-from memvln_edge.runtime.sessions import SessionConfig
+from memvln_edge.runtime.sessions import SessionConfig, make_session
 from memvln_edge.vision_tables import vision_tables
 from memvln_export.modules import checkpoint_dims
 from memvln_export.parts import vision_positions
@@ -234,13 +234,8 @@ def _fmt(v: Any) -> str:
 
 
 def open_session(path: Path, threads: int = 2):
-    import onnxruntime as ort
-
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
-    options.log_severity_level = 3
-    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    """A CPU session opened as the runtime opens one (a graph that fails to load: MemVLNError)."""
+    return make_session(path, SessionConfig(intra_op_threads=threads, inter_op_threads=1))
 
 
 def check_structure(session, graph: TracedGraph) -> str | None:
