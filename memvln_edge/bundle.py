@@ -21,7 +21,7 @@ import os
 import re
 import stat
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path, PurePosixPath
 from typing import Any
 
@@ -461,23 +461,7 @@ def _graph(name: str, r: _Reader, dims: ModelDims) -> GraphEntry:
 
 
 def _dims(r: _Reader) -> ModelDims:
-    ints = {
-        k: r.get(k, int)
-        for k in (
-            "hidden_size",
-            "num_layers",
-            "num_heads",
-            "num_kv_heads",
-            "head_dim",
-            "vocab_size",
-            "num_deepstack",
-            "patch_size",
-            "merge_size",
-            "temporal_patch_size",
-            "in_channels",
-            "patch_dim",
-        )
-    }
+    ints = {f.name: r.get(f.name, int) for f in fields(ModelDims) if f.type == "int"}
     for k, v in ints.items():
         if v < (0 if k == "num_deepstack" else 1):
             raise BundleError(f"{MANIFEST}: dims.{k} = {v}; expected a positive integer")
