@@ -38,7 +38,8 @@ from memvln_export.cli import bundle_once
 from memvln_export.make_checkpoint import checkpoint_once
 
 
-def _refresh_list(text: str) -> list[int] | None:
+def refresh_list(text: str) -> list[int] | None:
+    """'4,8,16,0' -> [4, 8, 16, 0]; None unless every item is an integer >= 0."""
     try:
         values = [int(v) for v in text.split(",")]
     except ValueError:
@@ -91,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--layers", default="", help="TEXT,VISION layers of a --size cut")
     args = parser.parse_args(argv)
     layers = [x for x in args.layers.split(",") if x]
-    refreshes = _refresh_list(args.refresh)
+    refreshes = refresh_list(args.refresh)
     if refreshes is None:
         print(f"error: --refresh {args.refresh!r}; expected integers >= 0", file=sys.stderr)
         return 2

@@ -24,6 +24,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from bench_reuse import refresh_list  # tools/, this script's directory (on sys.path when it runs)
+
 from memvln_edge.defaults import SHIPPED_CHECKPOINT
 from memvln_edge.errors import MemVLNError
 from memvln_edge.evaluation.commands import bundle_entry
@@ -32,14 +34,6 @@ from memvln_edge.evaluation.report import build_report, write_report
 from memvln_edge.evaluation.runner import run_models
 from memvln_edge.profiles import load_profile
 from memvln_export.cli import bundle_once
-
-
-def _refreshes(text: str) -> list[int] | None:
-    try:
-        values = [int(v) for v in text.split(",")]
-    except ValueError:
-        return None
-    return values if values and min(values) >= 0 else None
 
 
 def entries(bundle: Path, profile: Any, refreshes: list[int]) -> list:
@@ -95,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--profile", default="cpu")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
-    refreshes = _refreshes(args.refresh)
+    refreshes = refresh_list(args.refresh)
     if refreshes is None:
         print(f"error: --refresh {args.refresh!r}; expected integers >= 0", file=sys.stderr)
         return 2
