@@ -238,26 +238,6 @@ def open_session(path: Path, threads: int = 2):
     return make_session(path, SessionConfig(intra_op_threads=threads, inter_op_threads=1))
 
 
-def check_structure(session, graph: TracedGraph) -> str | None:
-    """None, or why the session's I/O names or dynamic axes differ from the contract."""
-    for label, have, want in (
-        ("inputs", session.get_inputs(), graph.inputs),
-        ("outputs", session.get_outputs(), graph.outputs),
-    ):
-        names = [v.name for v in have]
-        if names != [t.name for t in want]:
-            return f"{graph.file} {label} {names[:4]} differ from the contract {[t.name for t in want][:4]}"
-        for v, spec in zip(have, want, strict=True):
-            if len(v.shape) != len(spec.shape):
-                return f"{graph.file} {v.name} has rank {len(v.shape)}; expected {len(spec.shape)}"
-            for axis, (got, dim) in enumerate(zip(v.shape, spec.shape, strict=True)):
-                if isinstance(dim, str) and not isinstance(got, str):
-                    return f"{graph.file} {v.name} axis {axis} is static {got}; expected dynamic {dim!r}"
-                if isinstance(dim, int) and got != dim:
-                    return f"{graph.file} {v.name} axis {axis} is {got}; expected {dim}"
-    return None
-
-
 # ---------------------------------------------------------------------------- values
 
 
@@ -465,7 +445,7 @@ def _contract_check(report: ParityReport, name: str, problem: str | None, why: s
 
 
 def _structure_check(report: ParityReport, session, g: TracedGraph) -> bool:
-    problem = check_structure(session, g)
+    problem = B.session_io_problem(session, g)
     _contract_check(
         report, f"io.{g.name}", problem, "I/O names and dynamic axes of the graph contract"
     )
@@ -609,7 +589,7 @@ def validate_bundle(
     config = SessionConfig(intra_op_threads=threads, inter_op_threads=1)
     try:
         policy = OnnxPolicy(bundle, config, pyramid=pyramid, vision=False)
-    except B.BundleError as exc:
+    except B.SessionIOError as exc:  # any other BundleError here is an export bug: raised
         _contract_check(report, "io.decoder", str(exc), "the bundle's decoder I/O contract")
         return report
     if not _structure_check(report, policy.decoder, next(g for g in graphs if g.name == "decoder")):

@@ -799,8 +799,8 @@ def _load_array(path: Path, mmap: bool) -> np.ndarray:
 
 
 def export_embeddings(root: Path) -> EmbeddingTable:
-    """The table an export has just written (before its manifest exists): validation and
-    calibration read it exactly as the runtime will."""
+    """The table an export has just written (before its manifest exists): calibration reads it
+    exactly as the runtime will."""
     table = _load_array(root / EMBEDDINGS_FILE, True)
     scales = root / EMBED_SCALES_FILE
     return EmbeddingTable(table, _load_array(scales, True) if scales.exists() else None)
@@ -999,16 +999,33 @@ class Bundle:
         return SequenceAssembler(self.tokenizer(), spec or self.spec, self.geometry, self.special)
 
     def check_session_io(self, name: str, session: Any) -> None:
-        """An onnxruntime session's input/output names equal the manifest's for graph `name`."""
-        g = self.graph(name)
-        have_in = [i.name for i in session.get_inputs()]
-        have_out = [o.name for o in session.get_outputs()]
-        for label, want, have in (
-            ("inputs", [t.name for t in g.inputs], have_in),
-            ("outputs", [t.name for t in g.outputs], have_out),
-        ):
-            if sorted(want) != sorted(have):
-                raise BundleError(
-                    f"{self.root / g.file}: graph {label} {have[:4]}... differ from {MANIFEST} {want[:4]}...; "
-                    "expected the manifest's I/O names"
-                )
+        """An onnxruntime session's inputs and outputs are the manifest's for graph `name`."""
+        problem = session_io_problem(session, self.graph(name))
+        if problem is not None:
+            raise SessionIOError(f"{self.root}/{problem}; expected the I/O of {MANIFEST}")
+
+
+class SessionIOError(BundleError):
+    """A live session's I/O differs from the manifest's (Bundle.check_session_io)."""
+
+
+def session_io_problem(session: Any, graph: Any) -> str | None:
+    """None, or why an onnxruntime session's I/O differs from `graph`'s (a GraphEntry, or the
+    export's TracedGraph: `file`, `inputs`, `outputs`): names in order, ranks, static sizes,
+    dynamic axes. The runtime's load check and the export's parity report both use it."""
+    for label, have, want in (
+        ("inputs", session.get_inputs(), graph.inputs),
+        ("outputs", session.get_outputs(), graph.outputs),
+    ):
+        names = [v.name for v in have]
+        if names != [t.name for t in want]:
+            return f"{graph.file} {label} {names[:4]} differ from {[t.name for t in want][:4]}"
+        for v, spec in zip(have, want, strict=True):
+            if len(v.shape) != len(spec.shape):
+                return f"{graph.file} {v.name} has rank {len(v.shape)}; expected {len(spec.shape)}"
+            for axis, (got, dim) in enumerate(zip(v.shape, spec.shape, strict=True)):
+                if isinstance(dim, str) and not isinstance(got, str):
+                    return f"{graph.file} {v.name} axis {axis} is static {got}; expected dynamic {dim!r}"
+                if isinstance(dim, int) and got != dim:
+                    return f"{graph.file} {v.name} axis {axis} is {got}; expected {dim}"
+    return None

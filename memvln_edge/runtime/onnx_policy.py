@@ -449,6 +449,7 @@ class OnnxPolicy:
             )
         if self._lm_head is None:
             self._lm_head = make_session(self.bundle.graph_path("lm_head"), self.session_config)
+            self.bundle.check_session_io("lm_head", self._lm_head)
         t0 = time.perf_counter()
         self.step(frame)
         seq, hidden = self._prev, self.last_hidden
