@@ -22,6 +22,7 @@ JSON line on stdout.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import resource
 import sys
@@ -161,8 +162,8 @@ def main(argv: list[str] | None = None) -> int:
                 "bench": "reuse",
                 "machine": host_description(),
                 "provider": "CPUExecutionProvider",
-                "checkpoint": {"size": args.size, "text_vision_layers": layers or "all"},
-                "pyramid": "4/8/32 at 512/256/128",
+                "checkpoint": {"size": args.size, "text_vision_layers": [int(n) for n in layers]},
+                "pyramid": dataclasses.asdict(policies[exact_name].pyramid),
                 "precision": args.precision,
                 "decoder_chunk": args.decoder_chunk,
                 "fill": args.fill,
