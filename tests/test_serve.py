@@ -137,7 +137,6 @@ def test_three_interleaved_sessions_act_exactly_like_their_solo_local_runs(
 
 def test_the_streaming_step_answers_every_frame_in_order(fp32_bundle, server, stub, frames):
     frames = frames[:4]
-    solo = solo_runs(fp32_bundle, frames)[INSTRUCTIONS[2]]
     sid = start(stub, INSTRUCTIONS[2], executor=pb.ExecutorSettings(mode="velocity"))
     requests = (
         pb.StepRequest(session_id=sid, frame_id=i, capture_time=100.0 + i, **encode_frame(f))
@@ -146,12 +145,15 @@ def test_the_streaming_step_answers_every_frame_in_order(fp32_bundle, server, st
     replies = list(stub.StepStream(requests))
     assert [r.frame_id for r in replies] == [0, 1, 2, 3]
     assert [r.capture_time for r in replies] == [100.0, 101.0, 102.0, 103.0]
+    # Newest frame only: a frame still queued when the next one arrives is superseded (how many
+    # are depends on the scheduler, even the first), but nothing replaces the last frame.
     decided = [r for r in replies if not r.superseded]
-    assert decided and decided[0].frame_id == 0  # the first frame never waits behind another
-    for r in decided:  # a superseded frame never reached the policy: later ones still match
-        want = solo[r.step] if len(decided) == len(frames) else None
-        if want is not None:
-            assert r.action_id == want.action_id
+    assert decided and decided[-1].frame_id == len(frames) - 1
+    assert [r.step for r in decided] == list(range(len(decided)))
+    # The policy stepped exactly the decided frames, in order: a solo run on them matches.
+    solo = solo_runs(fp32_bundle, [frames[r.frame_id] for r in decided])[INSTRUCTIONS[2]]
+    for r in decided:
+        assert r.action_id == solo[r.step].action_id
         assert r.HasField("velocity") and not r.low_level
     stub.EndEpisode(pb.EndEpisodeRequest(session_id=sid))
 
