@@ -32,10 +32,22 @@ from memvln_edge.errors import MemVLNError
 from memvln_edge.preprocess import preprocess_frame
 from memvln_edge.runtime.decoder import DecoderRunner
 from memvln_edge.sources.images import list_images
+from memvln_edge.vision_tables import vision_tables
+from memvln_export.modules import checkpoint_dims
+from memvln_export.parts import vision_positions
 from memvln_export.trace import TracedGraph
-from memvln_export.validate import INSTRUCTION_WORDS, Episode, open_session, vision_feeds
+from memvln_export.validate import INSTRUCTION_WORDS, Episode, open_session
 
 CALIBRATION_SEED_OFFSET = 1000
+
+
+def vision_feeds(ckpt: Checkpoint, resolution: int, pixel_values: np.ndarray) -> dict:
+    """vision.onnx's feeds for a batch [frames, patches, D] of resolution-px frames: the patches
+    and the resolution's tables, computed by the runtime's own code."""
+    g = ckpt.vision
+    positions = vision_positions(checkpoint_dims(ckpt)[1])
+    tables = vision_tables(resolution, g.patch_size, g.merge_size, positions)
+    return {"pixel_values": pixel_values, **tables}
 
 
 def load_frames(directory: str | Path) -> list[np.ndarray]:

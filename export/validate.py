@@ -38,8 +38,6 @@ from memvln_edge.preprocess import preprocess_frame
 from memvln_edge.runtime.onnx_policy import FrameEntry, OnnxPolicy
 from memvln_edge.runtime.sessions import SessionConfig, make_session
 from memvln_edge.vision_tables import vision_tables
-from memvln_export.modules import checkpoint_dims
-from memvln_export.parts import vision_positions
 from memvln_export.trace import TracedGraph
 
 INSTRUCTION_WORDS = (
@@ -241,15 +239,6 @@ def open_session(path: Path, threads: int = 2):
 # ---------------------------------------------------------------------------- values
 
 
-def vision_feeds(ckpt: Checkpoint, resolution: int, pixel_values: np.ndarray) -> dict:
-    """vision.onnx's feeds for a batch [frames, patches, D] of resolution-px frames: the patches
-    and the resolution's tables, computed by the runtime's own code."""
-    g = ckpt.vision
-    positions = vision_positions(checkpoint_dims(ckpt)[1])
-    tables = vision_tables(resolution, g.patch_size, g.merge_size, positions)
-    return {"pixel_values": pixel_values, **tables}
-
-
 def smooth_scene(rng: np.random.Generator) -> np.ndarray:
     """A random camera-sized frame: a low-frequency colour field plus mild pixel noise."""
     from PIL import Image
@@ -444,11 +433,12 @@ def _contract_check(report: ParityReport, name: str, problem: str | None, why: s
     )
 
 
+IO_WHY = "I/O names and dynamic axes of the graph contract"
+
+
 def _structure_check(report: ParityReport, session, g: TracedGraph) -> bool:
     problem = B.session_io_problem(session, g)
-    _contract_check(
-        report, f"io.{g.name}", problem, "I/O names and dynamic axes of the graph contract"
-    )
+    _contract_check(report, f"io.{g.name}", problem, IO_WHY)
     return problem is None
 
 
@@ -555,7 +545,12 @@ def validate_bundle(
     if own_model:
         gc.collect()
 
-    # 2. the vision graph alone: the ONNX image/deepstack embeddings of every frame, per tier
+    # 2. the vision graph alone: the ONNX image/deepstack embeddings of every frame, per tier,
+    # fed the tables the runtime computes from the manifest's dims (so a wrong record fails here)
+    d = bundle.dims
+    tables = {
+        r: vision_tables(r, d.patch_size, d.merge_size, d.vision_positions) for r in resolutions
+    }
     image: list[list[np.ndarray | None]] = [[None] * len(r.seq.frames) for r in ref_steps]
     deep: list[list[np.ndarray | None]] = [[None] * len(r.seq.frames) for r in ref_steps]
     for g in graphs:
@@ -573,13 +568,13 @@ def validate_bundle(
                 batch = np.stack(
                     [r.pixel_values[spans[i][0] : spans[i][0] + spans[i][1]] for i in idx]
                 )
-                emb, ds = session.run(None, vision_feeds(ckpt, res, batch))
+                emb, ds = session.run(None, {"pixel_values": batch, **tables[res]})
                 for j, i in enumerate(idx):
                     image[k][i], deep[k][i] = emb[j], ds[j]
                 stat(f"vision_{res}.image_embeds").add(r.vision[res][0], emb)
                 stat(f"vision_{res}.deepstack_embeds").add(r.vision[res][1], ds)
             batch, ref_emb, ref_ds = extra[res]
-            emb, ds = session.run(None, vision_feeds(ckpt, res, batch))
+            emb, ds = session.run(None, {"pixel_values": batch, **tables[res]})
             stat(f"vision_{res}.image_embeds").add(ref_emb, emb)
             stat(f"vision_{res}.deepstack_embeds").add(ref_ds, ds)
         del session
@@ -590,10 +585,9 @@ def validate_bundle(
     try:
         policy = OnnxPolicy(bundle, config, pyramid=pyramid, vision=False)
     except B.SessionIOError as exc:  # any other BundleError here is an export bug: raised
-        _contract_check(report, "io.decoder", str(exc), "the bundle's decoder I/O contract")
+        _contract_check(report, "io.decoder", str(exc), IO_WHY)
         return report
-    if not _structure_check(report, policy.decoder, next(g for g in graphs if g.name == "decoder")):
-        return report
+    _contract_check(report, "io.decoder", None, IO_WHY)  # OnnxPolicy checked it on opening
     sessions = {}
     for g in graphs:
         if g.kind == "lm_head":

@@ -439,6 +439,36 @@ def test_real_thresholds_pass_on_reused_graphs(exports, ckpt, tmp_path, monkeypa
     assert B.load_manifest(out).parity["passed"] is True
 
 
+def test_validation_reads_the_staged_bundle_through_its_manifest(
+    exports, ckpt, tmp_path, monkeypatch, capsys
+):
+    """Validation opens the staged bundle with the runtime's Bundle, so what the runtime
+    computes from the manifest is checked too: a dims.vision_positions whose table_side is
+    wrong (the vision position tables come from it) fails the vision parity; the control is
+    test_real_thresholds_pass_on_reused_graphs. (A wrong rope_theta would not show on the tiny
+    checkpoint: its random vision attention is near uniform, rotation barely matters.)"""
+    import dataclasses
+
+    build = _reuse_graphs(exports("fp32"))
+
+    def wrong_record(*args, **kw):
+        graphs, records, meta = build(*args, **kw)
+        d = meta["dims"]
+        vp = dataclasses.replace(d.vision_positions, table_side=d.vision_positions.table_side - 1)
+        return graphs, records, {"dims": dataclasses.replace(d, vision_positions=vp)}
+
+    monkeypatch.setattr(writer, "build_graphs", wrong_record)
+    out = tmp_path / "b"
+    argv = ["--ckpt", str(ckpt), "--out", str(out), "--fp32", "--quiet", "--steps", "2"]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: parity check "), err
+    assert not out.exists() and not list(tmp_path.glob(".b.partial-*"))
+    assert cli.main([*argv, "--force"]) == 0  # the report says what failed: the vision graph
+    failed = {c["name"] for c in B.load_manifest(out).parity["checks"] if not c["passed"]}
+    assert {"vision_96.image_embeds", "vision_32.image_embeds"} <= failed, failed
+
+
 # ------------------------------------------------------------------------- atomic writing
 
 
