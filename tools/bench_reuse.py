@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", default="bench", choices=("bench", "2b", "4b", "8b"))
     parser.add_argument("--layers", default="", help="TEXT,VISION layers of a --size cut")
     args = parser.parse_args(argv)
-    layers = [x for x in args.layers.split(",") if x]
+    layers = [x.strip() for x in args.layers.split(",") if x.strip()]
     refreshes = refresh_list(args.refresh)
     if refreshes is None:
         print(f"error: --refresh {args.refresh!r}; expected integers >= 0", file=sys.stderr)
@@ -100,8 +100,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.steps < 1 or args.fill < 0 or args.decoder_chunk < 0:
         print("error: expected --steps >= 1, --fill >= 0, --decoder-chunk >= 0", file=sys.stderr)
         return 2
-    if len(layers) not in (0, 2) or (layers and args.size == "bench"):
-        print(f"error: --layers {args.layers!r}; expected TEXT,VISION with --size", file=sys.stderr)
+    if (
+        len(layers) not in (0, 2)
+        or not all(x.isdigit() and int(x) > 0 for x in layers)
+        or (layers and args.size == "bench")
+    ):
+        print(
+            f"error: --layers {args.layers!r}; expected two positive integers TEXT,VISION with "
+            "--size 2b|4b|8b",
+            file=sys.stderr,
+        )
         return 2
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
