@@ -8,10 +8,19 @@ transformers 4.57 format: `rope_theta` and `rope_scaling` with `mrope_section` [
 tokenizer is this project's small BPE, padded with unreachable filler entries so that Qwen's
 special tokens get their released ids; the ten action tokens follow them (151657..151666).
 
-Weights are bf16, N(0, 0.02) for matrices (the configs' initializer_range), ones for norm scales,
-zeros for biases; tensor names and shapes are transformers' own (read from a model built on the
-meta device, so nothing is allocated). `--text-layers` / `--vision-layers` cut the depth (DeepStack
-indexes past the cut are dropped) for tests that must stay fast.
+Two ways to draw the weights (`init`):
+
+- "normal" (default): bf16, N(0, 0.02) for matrices (the configs' initializer_range), ones for
+  norm scales, zeros for biases; tensor names and shapes are transformers' own (read from a model
+  built on the meta device, so nothing is allocated), written shard by shard.
+- "transformers": the model is built by transformers itself (`Qwen3VLForConditionalGeneration`
+  with the library's own `_init_weights`, in bf16) and written with `save_pretrained`, as a user's
+  checkpoint is made; the ten action rows of the tied embedding are then scaled by
+  ACTION_ROW_SCALE so the decision is not near-uniform. The whole model is in memory once (bf16:
+  2 bytes a parameter).
+
+`--text-layers` / `--vision-layers` cut the depth (DeepStack indexes past the cut are dropped) for
+tests that must stay fast.
 """
 
 from __future__ import annotations
@@ -44,6 +53,10 @@ _SPECIAL_IDS = {
     "<|video_pad|>": 151656,
 }
 FIRST_SPECIAL_ID = 151643
+INITS = ("normal", "transformers")
+# --init transformers: the action rows of the (tied) embedding are multiplied by this, so the ten
+# logits spread (N(0, 0.02) rows against a unit-RMS hidden state give logits of std 0.9).
+ACTION_ROW_SCALE = 8.0
 
 
 # The paper's pyramid: 4/8/32 frames at 512/256/128.
@@ -145,39 +158,23 @@ def make_real_checkpoint(
     shard_bytes: int = DEFAULT_SHARD_BYTES,
     overwrite: bool = False,
     pyramid: PyramidConfig = PAPER_PYRAMID,
+    init: str = "normal",
 ) -> Path:
-    """Write the checkpoint atomically (temp dir, then rename), one shard in memory at a time."""
-    import torch
-    from safetensors.torch import save_file
-
+    """Write the checkpoint atomically (temp dir, then rename); with init "normal" one shard in
+    memory at a time, with "transformers" the whole bf16 model (see the module docstring)."""
     out = Path(out)
     if out.exists() and not overwrite:
         raise MemVLNError(f"{out}: already exists; expected a new path (or pass --overwrite)")
     if shard_bytes < 1:
         raise MemVLNError(f"--shard-size {shard_bytes}; expected a positive number of bytes")
+    if init not in INITS:
+        raise MemVLNError(f"--init {init!r}; expected one of {', '.join(INITS)}")
     config = real_config(size, text_layers, vision_layers)
-    shapes = tensor_shapes(config)
-    groups: list[list[str]] = [[]]
-    size_of = {n: math.prod(s) * 2 for n, s in shapes.items()}
-    for name in shapes:
-        if groups[-1] and sum(size_of[n] for n in groups[-1]) + size_of[name] > shard_bytes:
-            groups.append([])
-        groups[-1].append(name)
-    gen = torch.Generator().manual_seed(seed)
     with checkpoint_dir(out) as tmp:
-        weight_map: dict[str, str] = {}
-        for k, names in enumerate(groups):
-            file = f"model-{k + 1:05d}-of-{len(groups):05d}.safetensors"
-            shard = {n: _init(n, shapes[n], gen) for n in names}
-            save_file(shard, str(tmp / file), metadata={"format": "pt"})
-            (tmp / file).chmod(0o644)
-            del shard
-            weight_map.update(dict.fromkeys(names, file))
-        write_json(
-            tmp / "model.safetensors.index.json",
-            {"metadata": {"total_size": sum(size_of.values())}, "weight_map": weight_map},
-        )
-        write_json(tmp / "config.json", config)
+        if init == "transformers":
+            _write_transformers_weights(tmp, config, seed, shard_bytes)
+        else:
+            _write_normal_weights(tmp, config, seed, shard_bytes)
         vc = config["vision_config"]
         write_side_files(
             tmp,
@@ -189,6 +186,53 @@ def make_real_checkpoint(
             pyramid,
         )
     return out
+
+
+def _write_transformers_weights(tmp: Path, config: dict, seed: int, shard_bytes: int) -> None:
+    """transformers' own initialisation and save_pretrained (bf16 shards, tied embeddings); the
+    released config.json as written by this transformers version."""
+    import torch
+    from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
+
+    torch.manual_seed(seed)
+    model = Qwen3VLForConditionalGeneration._from_config(
+        Qwen3VLConfig(**config), dtype=torch.bfloat16
+    )
+    first = FIRST_SPECIAL_ID + len(_SPECIAL_IDS)  # the action tokens follow Qwen's specials
+    with torch.no_grad():
+        rows = model.get_input_embeddings().weight[first : first + len(DEFAULT_ACTION_TOKENS)]
+        rows.mul_(ACTION_ROW_SCALE)
+    model.save_pretrained(str(tmp), max_shard_size=shard_bytes)
+    del model
+    for f in tmp.iterdir():
+        f.chmod(0o644)
+
+
+def _write_normal_weights(tmp: Path, config: dict, seed: int, shard_bytes: int) -> None:
+    import torch
+    from safetensors.torch import save_file
+
+    shapes = tensor_shapes(config)
+    groups: list[list[str]] = [[]]
+    size_of = {n: math.prod(s) * 2 for n, s in shapes.items()}
+    for name in shapes:
+        if groups[-1] and sum(size_of[n] for n in groups[-1]) + size_of[name] > shard_bytes:
+            groups.append([])
+        groups[-1].append(name)
+    gen = torch.Generator().manual_seed(seed)
+    weight_map: dict[str, str] = {}
+    for k, names in enumerate(groups):
+        file = f"model-{k + 1:05d}-of-{len(groups):05d}.safetensors"
+        shard = {n: _init(n, shapes[n], gen) for n in names}
+        save_file(shard, str(tmp / file), metadata={"format": "pt"})
+        (tmp / file).chmod(0o644)
+        del shard
+        weight_map.update(dict.fromkeys(names, file))
+    write_json(
+        tmp / "model.safetensors.index.json",
+        {"metadata": {"total_size": sum(size_of.values())}, "weight_map": weight_map},
+    )
+    write_json(tmp / "config.json", config)
 
 
 def parse_bytes(text: str) -> int:

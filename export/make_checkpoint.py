@@ -2,6 +2,7 @@
 
     python tools/make_checkpoint.py OUT [--size tiny|bench] [--seed N] [--shard-size 200KB]
     python tools/make_checkpoint.py OUT --size 2b|4b|8b [--text-layers N] [--vision-layers M]
+                                        [--init normal|transformers] [--outliers]
 
 tiny / bench: small models for tests and the runtime benchmark (memvln_export.tiny). 2b / 4b / 8b:
 the released Qwen3-VL-{2B,4B,8B}-Instruct geometries in bf16, written shard by shard
@@ -20,7 +21,13 @@ import sys
 from pathlib import Path
 
 from memvln_edge.errors import MemVLNError
-from memvln_export.geometries import RELEASED, add_outliers, make_real_checkpoint, parse_bytes
+from memvln_export.geometries import (
+    INITS,
+    RELEASED,
+    add_outliers,
+    make_real_checkpoint,
+    parse_bytes,
+)
 from memvln_export.tiny import SIZES, make_checkpoint
 
 
@@ -57,6 +64,14 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="scale 4 channels of every text RMSNorm weight by 20-100x (activation-outlier stress)",
     )
+    parser.add_argument(
+        "--init",
+        choices=INITS,
+        default="normal",
+        help="2b/4b/8b: how the weights are drawn: 'normal' (N(0, 0.02), written shard by shard) "
+        "or 'transformers' (the library's own initialisation and save_pretrained, as a user's "
+        "checkpoint is made; the whole bf16 model in memory)",
+    )
     parser.add_argument("--overwrite", action="store_true")
     previous = signal.signal(signal.SIGTERM, _terminate)
     try:
@@ -71,11 +86,16 @@ def main(argv: list[str] | None = None) -> int:
                 args.seed,
                 **({"shard_bytes": shard} if shard else {}),
                 overwrite=args.overwrite,
+                init=args.init,
             )
         else:
             if args.text_layers is not None or args.vision_layers is not None:
                 raise MemVLNError(
                     f"--text-layers/--vision-layers apply to --size 2b|4b|8b; got --size {args.size}"
+                )
+            if args.init != "normal":
+                raise MemVLNError(
+                    f"--init {args.init} applies to --size 2b|4b|8b; got --size {args.size}"
                 )
             path = make_checkpoint(args.out, args.size, args.seed, args.shard_size, args.overwrite)
         if args.outliers:
