@@ -137,6 +137,19 @@ def estimate(
     return ExportBudget(largest, export, validate_bytes, available)
 
 
+def bundle_bytes(ckpt: Checkpoint, precision: str, text_head: bool) -> int:
+    """About what the bundle takes on disk: every weight at the precision's stored width (a
+    tied or skipped head not counted twice; int8/int4 embeddings are int8 rows)."""
+    per = _PER_BYTE[precision]
+    total = 0
+    for name, info in ckpt.tensors.items():
+        if name == "lm_head.weight" and not text_head:
+            continue
+        width = min(per, 1.0) if name.endswith("embed_tokens.weight") else per
+        total += int(width * _numel(info.shape))
+    return total
+
+
 def available_memory() -> int | None:
     """MemAvailable from /proc/meminfo (None where there is no such file)."""
     try:

@@ -1,12 +1,15 @@
 """memvln-export: a MemVLN checkpoint -> a validated, self-describing ONNX bundle (docs/export.md).
 
+    memvln-export --accept OUT.refused [--out DIR] [--overwrite]
     memvln-export --ckpt DIR --out DIR (--fp32|--fp16|--int8|--int4) [--block-size 32]
                   [--int4-algorithm rtn|hqq] [--keep-fp first,last,vision] [--attention eager|fused]
                   [--resolutions 384,192,96] [--profile NAME] [--qdq [--calibration-steps 8]]
                   [--frames DIR] [--force] [--overwrite]
 
 Exit status: 0 written; 2 bad input or a failed parity check (one line `error: ...` on stderr,
-nothing written at --out); 130/143 interrupted (nothing written at --out).
+nothing written at --out: a refused bundle is kept at OUT.refused with its parity report, and
+`--accept OUT.refused` moves it to OUT with `forced: true` in its manifest); 130/143 interrupted
+(nothing written at --out).
 """
 
 from __future__ import annotations
@@ -129,6 +132,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--force", action="store_true", help="write the bundle even if a parity check fails"
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    p.add_argument(
+        "--accept",
+        metavar="OUT.refused",
+        help="accept a bundle the parity gate refused (kept at OUT.refused): record forced: true "
+        "in its manifest and move it to OUT (or --out); needs no other flag",
+    )
     p.add_argument("--steps", type=int, default=6, help="validation episode length (default 6)")
     p.add_argument(
         "--validation-frames",
@@ -145,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-INT8_RECIPES = ("smooth", "dynamic", "blockwise")
+INT8_RECIPES = ("smooth", "dynamic", "blockwise", "token")
 
 
 def _options(args: argparse.Namespace):
@@ -171,6 +180,7 @@ def _options(args: argparse.Namespace):
         static=qdq,
         smooth_alpha=_smooth_alpha(args, qdq),
         blockwise=args.int8_recipe == "blockwise",
+        per_token=args.int8_recipe == "token",
     ).validate()
     if not qdq and args.calibration_steps is not None:
         raise MemVLNError("--calibration-steps applies to --int8 --qdq only")
@@ -253,7 +263,7 @@ def _smooth_alpha(args: argparse.Namespace, qdq: bool) -> float | None:
         if args.int8_recipe_given:
             raise MemVLNError("--int8-recipe/--smooth-alpha apply to dynamic --int8 only")
         return None
-    return args.smooth_alpha if recipe in ("smooth", "blockwise") else None
+    return args.smooth_alpha if recipe in ("smooth", "blockwise", "token") else None
 
 
 def precision_args(token: str) -> list[str]:
@@ -317,7 +327,28 @@ def _terminate(signum, _frame):
     raise KeyboardInterrupt(f"signal {signum}")
 
 
+def _accept_main(argv: list[str]) -> int:
+    """memvln-export --accept OUT.refused [--out DIR] [--overwrite]."""
+    from memvln_export.writer import accept_refused
+
+    p = _Parser(prog="memvln-export --accept", description="Accept a refused bundle.")
+    p.add_argument("--accept", required=True, type=Path, help="the OUT.refused directory")
+    p.add_argument("--out", type=Path, default=None, help="where it goes (default: OUT)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    try:
+        args = p.parse_args(argv)
+        out = accept_refused(args.accept, args.out, args.overwrite)
+    except MemVLNError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps({"out": str(out), "accepted": str(args.accept), "forced": True}))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if any(a == "--accept" or a.startswith("--accept=") for a in argv):
+        return _accept_main(argv)
     try:
         args = build_parser().parse_args(argv)
         opts = _options(args)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import os
 import shutil
 import tempfile
@@ -32,10 +33,86 @@ from memvln_export.quantize import QuantConfig
 
 PARTIAL = ".partial-"
 PID_FILE = ".memvln-export.pid"
+REFUSED_SUFFIX = ".refused"  # a bundle its parity gate refused, kept beside --out
 
 
 class ParityError(MemVLNError):
-    """The exported graphs failed a parity check (the message names it)."""
+    """The exported graphs failed a parity check (the message names it and where the refused
+    bundle was kept)."""
+
+
+def refused_path(out: Path) -> Path:
+    """Where a refused export of `out` is kept: OUT.refused beside it."""
+    return out.with_name(out.name + REFUSED_SUFFIX)
+
+
+def _dir_bytes(path: Path) -> int:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+
+
+def _is_refused_bundle(path: Path) -> bool:
+    """A directory this exporter kept after a refusal: its manifest says parity failed, unforced."""
+    try:
+        parity = json.loads((path / B.MANIFEST).read_text(encoding="utf-8")).get("parity", {})
+    except (OSError, ValueError, AttributeError):
+        return False
+    return isinstance(parity, dict) and parity.get("passed") is False and not parity.get("forced")
+
+
+def remove_stale_refused(out: Path) -> Path | None:
+    """A new export to `out` replaces what an earlier refusal kept; returns the path removed.
+    Raises MemVLNError if OUT.refused exists and is not a refused bundle (never deleted)."""
+    stale = refused_path(out)
+    if not stale.exists():
+        return None
+    if not _is_refused_bundle(stale):
+        raise MemVLNError(
+            f"{stale}: exists and is not a bundle refused by memvln-export; expected it absent "
+            "(a refused export is kept there): move it away"
+        )
+    shutil.rmtree(stale)
+    return stale
+
+
+def keep_refused(tmp: Path, out: Path) -> tuple[Path, int]:
+    """Move the staged (refused) bundle to OUT.refused; returns (path, bytes)."""
+    keep = refused_path(out)
+    (tmp / PID_FILE).unlink(missing_ok=True)
+    tmp.chmod(0o755)
+    for f in tmp.iterdir():
+        f.chmod(0o644)
+    tmp.rename(keep)
+    return keep, _dir_bytes(keep)
+
+
+def accept_refused(refused: Path, out: Path | None = None, overwrite: bool = False) -> Path:
+    """Accept a refused bundle: record `forced: true` in its manifest and move it to `out`
+    (default: its path without .refused). Raises MemVLNError (one line) for anything else."""
+    refused = Path(refused)
+    if not _is_refused_bundle(refused):
+        raise MemVLNError(
+            f"--accept {refused}: not a bundle refused by its parity gate; expected the "
+            f"OUT{REFUSED_SUFFIX} directory a refused memvln-export kept"
+        )
+    if out is None:
+        if not refused.name.endswith(REFUSED_SUFFIX):
+            raise MemVLNError(
+                f"--accept {refused}: its name does not end in {REFUSED_SUFFIX}; expected --out "
+                "to say where the accepted bundle goes"
+            )
+        out = refused.with_name(refused.name[: -len(REFUSED_SUFFIX)])
+    if out.exists() and not overwrite:
+        raise MemVLNError(f"--out {out}: already exists; expected a new path (or pass --overwrite)")
+    manifest_path = refused / B.MANIFEST
+    data = json.loads(manifest_path.read_text(encoding="utf-8"))
+    data["parity"]["forced"] = True
+    data["parity"]["accepted_after_refusal"] = True
+    tmp = manifest_path.with_name(B.MANIFEST + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, manifest_path)  # the manifest is not among the digested files
+    B.load_manifest(refused)  # the runtime's own check, digests included
+    _replace(refused, out)
+    return out
 
 
 def _partial_prefix(out: Path) -> str:
@@ -189,6 +266,15 @@ def export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
         )
     )
     budget.check(plan)  # before any work: one line if it cannot fit
+    disk = budget.bundle_bytes(ckpt, opts.quant.precision, opts.text_head)
+    free = shutil.disk_usage(opts.out.parent if opts.out.parent.is_dir() else Path.cwd()).free
+    stage(
+        f"disk: the bundle takes about {disk / 1e9:.2f} GB beside --out ({free / 1e9:.1f} GB "
+        f"free); a bundle its parity gate refuses is kept at {refused_path(opts.out)}"
+    )
+    stale = remove_stale_refused(opts.out)
+    if stale is not None:
+        stage(f"removed {stale}, an earlier refused export to this --out")
     with atomic_dir(opts.out, opts.overwrite) as tmp:
         graphs, records, meta = build_graphs(
             ckpt,
@@ -222,12 +308,15 @@ def export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
             )
             parity = report.as_dict()
             parity["forced"] = bool(opts.force and not report.passed)
-            if not report.passed and not opts.force:
-                raise ParityError(
-                    report.first_failure() + " (no bundle written; --force writes it anyway)"
-                )
             manifest = dataclasses.replace(manifest, parity=parity)
             B.write_manifest(tmp / B.MANIFEST, manifest)
+            if not report.passed and not opts.force:
+                keep, size = keep_refused(tmp, opts.out)
+                raise ParityError(
+                    f"{report.first_failure()}; nothing written at {opts.out}: the refused "
+                    f"bundle ({size / 1e9:.2f} GB) is kept at {keep} with its parity report; "
+                    f"accept it with: memvln-export --accept {keep}"
+                )
         B.load_manifest(tmp)  # the runtime's own check, before the bundle becomes visible
     return ExportResult(opts.out, manifest, parity, time.perf_counter() - t0)
 

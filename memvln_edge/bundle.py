@@ -907,11 +907,30 @@ def load_manifest(path: str | Path, verify: bool = True) -> Manifest:
             f"{_shown(root)}: not a directory; expected a bundle written by memvln-export"
         )
     manifest = parse_manifest(_read_manifest(root))
+    _check_not_refused(root, manifest.parity)
     for ref in manifest.files():
         resolve_inside(root, ref.file)
     if verify:
         verify_files(root, manifest)
     return manifest
+
+
+def _check_not_refused(root: Path, parity: Any) -> None:
+    """A bundle its export's parity gate refused (kept as OUT.refused) runs only once accepted
+    (`memvln-export --accept`, which records parity.forced)."""
+    if not isinstance(parity, dict) or parity.get("passed") is not False or parity.get("forced"):
+        return
+    checks = parity.get("checks")
+    failed = (
+        [c.get("name") for c in checks if isinstance(c, dict) and c.get("passed") is False]
+        if isinstance(checks, list)
+        else []
+    )
+    what = f" ({', '.join(map(str, failed[:3]))} failed)" if failed else ""
+    raise BundleError(
+        f"{_shown(root)}: refused by its export's parity gate{what}; expected a bundle that "
+        f"passed or was accepted: memvln-export --accept {_shown(root)} accepts it"
+    )
 
 
 def write_manifest(path: Path, manifest: Manifest) -> None:

@@ -406,27 +406,61 @@ def _reuse_graphs(bundle_dir: Path):
     return build
 
 
-def test_failed_parity_exits_2_and_writes_nothing_unless_forced(
-    exports, ckpt, tmp_path, monkeypatch, capsys
-):
+def _impossible_fp32_gate(monkeypatch) -> None:
     from memvln_export import validate
 
-    monkeypatch.setattr(writer, "build_graphs", _reuse_graphs(exports("fp32")))
     strict = validate.Threshold("max_rel", "<=", 0.0, "impossible: exact equality")
     monkeypatch.setitem(
         validate.THRESHOLDS,
         "fp32",
         {"values": strict, "agreement": validate.THRESHOLDS["fp32"]["agreement"]},
     )
-    out = tmp_path / "b"
+
+
+def test_failed_parity_keeps_the_refused_bundle_and_accept_moves_it_in(
+    exports, ckpt, tmp_path, monkeypatch, capsys
+):
+    monkeypatch.setattr(writer, "build_graphs", _reuse_graphs(exports("fp32")))
+    _impossible_fp32_gate(monkeypatch)
+    out, refused = tmp_path / "b", tmp_path / "b.refused"
     argv = ["--ckpt", str(ckpt), "--out", str(out), "--fp32", "--quiet", "--steps", "2"]
     assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: parity check ") and "max_rel" in err[0], err
+    assert f"memvln-export --accept {refused}" in err[0], err
     assert not out.exists() and not list(tmp_path.glob(".b.partial-*"))
+    # The refused bundle is whole (digests check) but the runtime will not load it unaccepted.
+    with pytest.raises(B.BundleError, match="refused by its export's parity gate") as exc:
+        B.load_manifest(refused)
+    assert "\n" not in str(exc.value) and "memvln-export --accept" in str(exc.value)
+    assert cli.main(["--accept", str(refused)]) == 0
+    m = B.load_manifest(out)  # digests verified
+    assert m.parity["passed"] is False and m.parity["forced"] is True
+    assert not refused.exists()
+    assert cli.main(["--accept", str(refused)]) == 2  # nothing left to accept: one line
+    assert "not a bundle refused" in capsys.readouterr().err
+
+
+def test_a_later_export_removes_a_stale_refused_bundle_and_force_still_writes(
+    exports, ckpt, tmp_path, monkeypatch, capsys
+):
+    monkeypatch.setattr(writer, "build_graphs", _reuse_graphs(exports("fp32")))
+    _impossible_fp32_gate(monkeypatch)
+    out, refused = tmp_path / "b", tmp_path / "b.refused"
+    argv = ["--ckpt", str(ckpt), "--out", str(out), "--fp32", "--quiet", "--steps", "2"]
+    assert cli.main(argv) == 2 and refused.is_dir()
     assert cli.main([*argv, "--force"]) == 0
+    assert not refused.exists()  # the stale refusal is gone
     m = B.load_manifest(out)
     assert m.parity["passed"] is False and m.parity["forced"] is True
+    # A directory at OUT.refused that this exporter did not write is never deleted.
+    refused.mkdir()
+    (refused / "keep.txt").write_text("mine")
+    capsys.readouterr()
+    assert cli.main([*argv, "--overwrite"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not a bundle refused by memvln-export" in err[0], err
+    assert (refused / "keep.txt").read_text() == "mine"
 
 
 def test_real_thresholds_pass_on_reused_graphs(exports, ckpt, tmp_path, monkeypatch):
