@@ -85,6 +85,9 @@ class QuantConfig:
     # int8 only: 8-bit block-wise MatMulNBits with per-block int8 activations instead of
     # per-tensor dynamic activations (the "blockwise" recipe)
     blockwise: bool = False
+    # int8 only: one activation scale per token (row) instead of one per tensor
+    # (memvln_export.pertoken; the "token" recipe)
+    per_token: bool = False
 
     def validate(self) -> QuantConfig:
         if self.precision not in QUANTISERS:
@@ -105,6 +108,11 @@ class QuantConfig:
         if self.blockwise and (self.precision != "int8" or self.static):
             raise MemVLNError(
                 f"--int8-recipe blockwise applies to dynamic --int8 only; got --{self.precision}"
+                + (" --qdq" if self.static else "")
+            )
+        if self.per_token and (self.precision != "int8" or self.static or self.blockwise):
+            raise MemVLNError(
+                f"--int8-recipe token applies to dynamic --int8 only; got --{self.precision}"
                 + (" --qdq" if self.static else "")
             )
         if self.block_size not in BLOCK_SIZES:
@@ -298,6 +306,8 @@ def _int8(
 
     if config.blockwise:
         return _nbits(src, dst, graph, config, prefixes, bits=8, accuracy_level=4)
+    if config.per_token:
+        return _int8_per_token(src, dst, graph, prefixes)
     model = onnx.load(str(src), load_external_data=False)
     quantised, kept = split_nodes(model, prefixes)
     del model
@@ -320,6 +330,28 @@ def _int8(
         quantised_nodes=tuple(quantised),
         kept_fp=tuple(kept),
         options=options,
+    )
+
+
+def _int8_per_token(
+    src: Path, dst: Path, graph: TracedGraph, prefixes: tuple[str, ...]
+) -> Quantisation:
+    from memvln_export import pertoken
+
+    model = onnx.load(str(src))
+    quantised, kept = split_nodes(model, prefixes)
+    pertoken.rewrite(model, quantised, pertoken.WEIGHT_BITS)
+    _save(model, dst, graph.external_data)
+    return Quantisation(
+        method="per_token_int8",
+        weight_type="int8",
+        per_channel=True,
+        quantised_nodes=tuple(quantised),
+        kept_fp=tuple(kept),
+        options={
+            "activations": "uint8 per token (row-wise absmax, zero point 128)",
+            "weight_bits": pertoken.WEIGHT_BITS,
+        },
     )
 
 

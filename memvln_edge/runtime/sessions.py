@@ -75,6 +75,10 @@ def make_session(path: Path, config: SessionConfig):
         "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
     }[config.graph_optimization]
     opts.log_severity_level = 3
+    # 8-bit int8 weights (the per-token recipe) on an x86 CPU without VNNI: onnxruntime runs
+    # u8 x s8 MatMuls whose weights leave -64..63 as u8 x u8, so its int16 pair sums cannot
+    # saturate (it changes nothing elsewhere: VNNI CPUs, 7-bit weights, other providers).
+    opts.add_session_config_entry("session.x64quantprecision", "1")
     providers = resolve_providers(config.providers, config.strict)
     if any(p in GPU_PROVIDERS for p in providers):
         _preload_gpu_libraries(ort)

@@ -1,0 +1,143 @@
+"""Per-token int8: dynamic activation scales per row, per-channel weight scales (W8A8, SmoothQuant's
+per-token setting), in standard ONNX ops.
+
+Every MatMul with a constant weight W [K, N] becomes, for an activation X [..., K]:
+
+    X ─> Abs ─> ReduceMax(-1) ─> ×1/127 ─> Max(tiny) ─> s [..., 1]        (once per X: the
+    X ─> Div(s) ─> QuantizeLinear(1, 128) ─> Xq uint8 [..., K]              q/k/v and gate/up
+                                                                             projections share it)
+    Xq, Wq ─> MatMulInteger(a_zero_point 128) ─> Cast float ─> ×w_scale [N] ─> ×s ─> Y [..., N]
+
+Xq holds round(X / s) + 128 in 1..255: symmetric per row, with a scalar zero point so the
+standard MatMulInteger runs it (a per-row zero point is in the spec but not in onnxruntime's CPU
+kernel). Weights are symmetric 8-bit per output channel (-127..127). On x86 CPUs without VNNI
+onnxruntime's u8 x s8 kernel sums pairs in saturating int16 (2 x 255 x 127 > 32767); the runtime
+sets onnxruntime's `session.x64quantprecision`, which on exactly those CPUs (and only for weights
+outside -64..63) runs such a MatMul as u8 x u8 without saturation, at some cost in speed; CPUs
+with VNNI keep the fast kernel. int8 x int8 activations would avoid the offset, but onnxruntime
+has no fast s8 x s8 kernel on those CPUs (measured 4-60x slower: docs/export.md).
+
+One scale per token instead of one per tensor: a prefill mixes visual tokens and text tokens whose
+magnitudes differ by orders, and the inputs of o_proj and down_proj are not normalised, so one
+large row no longer costs every other row its resolution. The kernel is the same MatMulInteger
+as per-tensor dynamic int8; the extra work is a row-wise max and a multiply over the output.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+WEIGHT_BITS = 8  # symmetric weights (see the module docstring)
+ACT_QMAX = 127
+ACT_ZERO_POINT = 128
+_TINY = 1e-20  # an all-zero row gets a scale that divides it to zeros, not NaN
+
+
+def quantize_weight(w: np.ndarray, bits: int = WEIGHT_BITS) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric per-output-channel `bits`-bit: (int8 [K, N], float32 scales [N])."""
+    qmax = 2 ** (bits - 1) - 1
+    absmax = np.abs(w).max(axis=0).astype(np.float32)
+    scale = np.where(absmax > 0, absmax / qmax, 1.0).astype(np.float32)
+    q = np.clip(np.rint(w / scale), -qmax, qmax).astype(np.int8)
+    return q, scale
+
+
+def rewrite(
+    model: onnx.ModelProto, nodes: list[str], weight_bits: int = WEIGHT_BITS
+) -> onnx.ModelProto:
+    """Replace the named weight MatMuls of `model` by the per-token int8 form, in place (the
+    graph's topological order is kept: each replacement sits where its MatMul was)."""
+    g = model.graph
+    inits = {i.name: i for i in g.initializer}
+    wanted = set(nodes)
+    consts = {
+        "axes": np.array([-1], np.int64),
+        "inv_qmax": np.array(1.0 / ACT_QMAX, np.float32),
+        "tiny": np.array(_TINY, np.float32),
+        "one": np.array(1.0, np.float32),
+        "zp": np.array(ACT_ZERO_POINT, np.uint8),
+    }
+    prefix = "/pertoken/"
+    new_inits = [numpy_helper.from_array(v, prefix + k) for k, v in consts.items()]
+    c = {k: prefix + k for k in consts}
+    quantised: dict[str, tuple[str, str]] = {}  # activation -> (uint8 name, row scale name)
+    out_nodes: list[onnx.NodeProto] = []
+    used_weights: dict[str, int] = {}
+    for node in g.node:
+        if node.op_type == "MatMul" and node.input[1] in inits:
+            used_weights[node.input[1]] = used_weights.get(node.input[1], 0) + 1
+    for node in g.node:
+        if node.name not in wanted:
+            out_nodes.append(node)
+            continue
+        x, wname = node.input[0], node.input[1]
+        base = node.name.rsplit("/", 1)[0] + "/pertoken"
+        if x not in quantised:
+            tag = f"{base}/{len(quantised)}"
+            names = {k: f"{tag}/{k}" for k in ("abs", "max", "scale", "scale_safe", "div", "q")}
+            out_nodes += [
+                helper.make_node("Abs", [x], [names["abs"]], name=f"{tag}/Abs"),
+                helper.make_node(
+                    "ReduceMax",
+                    [names["abs"], c["axes"]],
+                    [names["max"]],
+                    keepdims=1,
+                    name=f"{tag}/ReduceMax",
+                ),
+                helper.make_node(
+                    "Mul", [names["max"], c["inv_qmax"]], [names["scale"]], name=f"{tag}/Scale"
+                ),
+                helper.make_node(
+                    "Max",
+                    [names["scale"], c["tiny"]],
+                    [names["scale_safe"]],
+                    name=f"{tag}/ScaleSafe",
+                ),
+                helper.make_node(
+                    "Div", [x, names["scale_safe"]], [names["div"]], name=f"{tag}/Div"
+                ),
+                helper.make_node(
+                    "QuantizeLinear",
+                    [names["div"], c["one"], c["zp"]],
+                    [names["q"]],
+                    name=f"{tag}/QuantizeLinear",
+                ),
+            ]
+            quantised[x] = (names["q"], names["scale_safe"])
+        xq, xs = quantised[x]
+        w = numpy_helper.to_array(inits[wname]).astype(np.float32)
+        wq, ws = quantize_weight(w, weight_bits)
+        wq_name, ws_name = wname + "_pertoken_int8", wname + "_pertoken_scale"
+        new_inits += [numpy_helper.from_array(wq, wq_name), numpy_helper.from_array(ws, ws_name)]
+        used_weights[wname] -= 1
+        y = node.output[0]
+        out_nodes += [
+            helper.make_node(
+                "MatMulInteger",
+                [xq, wq_name, c["zp"]],
+                [y + "/int32"],
+                name=node.name + "Integer",
+            ),
+            helper.make_node(
+                "Cast",
+                [y + "/int32"],
+                [y + "/float"],
+                to=TensorProto.FLOAT,
+                name=node.name + "/Cast",
+            ),
+            helper.make_node(
+                "Mul", [y + "/float", ws_name], [y + "/col"], name=node.name + "/WeightScale"
+            ),
+            helper.make_node("Mul", [y + "/col", xs], [y], name=node.name + "/RowScale"),
+        ]
+    missing = wanted - {n.name for n in g.node}
+    if missing:  # a bug in the caller, not user input
+        raise RuntimeError(f"per-token int8: no such MatMul nodes: {sorted(missing)[:3]}")
+    keep = [i for i in g.initializer if used_weights.get(i.name, 1) > 0]
+    del g.node[:]
+    g.node.extend(out_nodes)
+    del g.initializer[:]
+    g.initializer.extend(keep + new_inits)
+    return model

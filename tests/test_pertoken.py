@@ -1,0 +1,99 @@
+"""Per-token int8 (memvln_export.pertoken): the rewritten graph against numpy, on the CPU."""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto, helper, numpy_helper
+
+from memvln_export import pertoken
+
+
+def _two_matmuls(w1: np.ndarray, w2: np.ndarray) -> onnx.ModelProto:
+    """x -> MatMul(w1), x -> MatMul(w2): two weight MatMuls sharing one activation (q/k/v)."""
+    k = w1.shape[0]
+    graph = helper.make_graph(
+        [
+            helper.make_node("MatMul", ["x", "w1"], ["y1"], name="/layers.0/q_proj/MatMul"),
+            helper.make_node("MatMul", ["x", "w2"], ["y2"], name="/layers.0/k_proj/MatMul"),
+        ],
+        "g",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, "L", k])],
+        [
+            helper.make_tensor_value_info("y1", TensorProto.FLOAT, [1, "L", w1.shape[1]]),
+            helper.make_tensor_value_info("y2", TensorProto.FLOAT, [1, "L", w2.shape[1]]),
+        ],
+        [numpy_helper.from_array(w1, "w1"), numpy_helper.from_array(w2, "w2")],
+    )
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+
+
+def _sqnr(ref: np.ndarray, x: np.ndarray) -> float:
+    return float(10 * np.log10((ref**2).sum() / ((ref - x) ** 2).sum()))
+
+
+def _run(model: onnx.ModelProto, x: np.ndarray) -> list[np.ndarray]:
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.add_session_config_entry("session.x64quantprecision", "1")  # as the runtime does
+    sess = ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+    return sess.run(None, {"x": x})
+
+
+def test_the_rewrite_computes_per_token_int8_and_shares_the_activation_quantiser():
+    rng = np.random.default_rng(0)
+    w1 = (rng.standard_normal((64, 48)) * 0.02).astype(np.float32)
+    w2 = (rng.standard_normal((64, 32)) * 0.02).astype(np.float32)
+    x = rng.standard_normal((1, 20, 64)).astype(np.float32)
+    x[0, :5] *= 50  # a few tokens far above the rest (visual tokens beside text ones)
+    x[0, 7] = 0.0  # an all-zero row: zeros out, not NaN
+    model = pertoken.rewrite(
+        _two_matmuls(w1, w2), ["/layers.0/q_proj/MatMul", "/layers.0/k_proj/MatMul"]
+    )
+    onnx.checker.check_model(model)
+    ops = [n.op_type for n in model.graph.node]
+    assert ops.count("MatMulInteger") == 2 and "MatMul" not in ops
+    assert ops.count("QuantizeLinear") == 1  # one quantiser for the shared input
+    assert {i.name for i in model.graph.initializer}.isdisjoint({"w1", "w2"})  # fp32 copies gone
+    y1, y2 = _run(model, x)
+    # The same arithmetic in numpy: row scales, 8-bit symmetric weights per column.
+    s = np.maximum(np.abs(x).max(-1, keepdims=True) / 127, 1e-20)
+    xq = np.rint(x / s)
+    for w, y in ((w1, y1), (w2, y2)):
+        wq, ws = pertoken.quantize_weight(w)
+        expect = (xq @ wq.astype(np.float32)) * ws * s
+        np.testing.assert_allclose(y, expect, rtol=1e-5, atol=1e-6)
+        assert np.all(y[0, 7] == 0)
+        ref = x.astype(np.float64) @ w.astype(np.float64)
+        # Per token, the small rows keep their own resolution: each row is near 8-bit accurate.
+        small = _sqnr(ref[0, 5:], y[0, 5:].astype(np.float64))
+        assert small > 30, small
+
+
+def test_per_token_beats_one_scale_per_tensor_on_mixed_token_scales():
+    """The reason for the recipe: with rows 50x apart, one activation scale per tensor leaves
+    the small rows a few levels; per-token keeps them. (Control: the per-tensor SQNR of the
+    small rows is computed the same way and must be far lower.)"""
+    rng = np.random.default_rng(1)
+    w = (rng.standard_normal((64, 48)) * 0.02).astype(np.float32)
+    x = rng.standard_normal((1, 20, 64)).astype(np.float32)
+    x[0, :5] *= 50
+    model = pertoken.rewrite(_two_matmuls(w, w[:, :32].copy()), ["/layers.0/q_proj/MatMul"])
+    y = _run(model, x)[0]
+    ref = x.astype(np.float64) @ w.astype(np.float64)
+    lo, hi = min(x.min(), 0), max(x.max(), 0)  # DynamicQuantizeLinear: one uint8 scale
+    scale = (hi - lo) / 255
+    zp = np.rint(-lo / scale)
+    per_tensor = (np.clip(np.rint(x / scale) + zp, 0, 255) - zp) * scale
+    tensor_sqnr = _sqnr(ref[0, 5:], (per_tensor @ w)[0, 5:])
+    token_sqnr = _sqnr(ref[0, 5:], y[0, 5:].astype(np.float64))
+    assert token_sqnr > tensor_sqnr + 15, (token_sqnr, tensor_sqnr)
+
+
+def test_an_unknown_node_name_is_a_bug_not_silence():
+    rng = np.random.default_rng(2)
+    w = (rng.standard_normal((8, 8)) * 0.02).astype(np.float32)
+    with pytest.raises(RuntimeError, match="no such MatMul"):
+        pertoken.rewrite(_two_matmuls(w, w), ["/layers.0/v_proj/MatMul"])
