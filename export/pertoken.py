@@ -6,10 +6,10 @@ Every MatMul with a constant weight W [K, N] becomes, for an activation X [..., 
     X ─> Abs ─> ReduceMax(-1) ─> ×1/127 ─> Max(tiny) ─> s [..., 1]        (once per X: the
     X ─> Div(s) ─> QuantizeLinear(1, 128) ─> Xq uint8 [..., K]              q/k/v and gate/up
                                                                              projections share it)
-    Xq, Wq ─> MatMulInteger(a_zero_point 128) ─> Cast float ─> ×w_scale [N] ─> ×s ─> Y [..., N]
+    Xq, Wq ─> MatMulIntegerToFloat(a_zero_point 128, b_scale w_scale [N]) ─> ×s ─> Y [..., N]
 
 Xq holds round(X / s) + 128 in 1..255: symmetric per row, with a scalar zero point so the
-standard MatMulInteger runs it (a per-row zero point is in the spec but not in onnxruntime's CPU
+MatMulInteger kernels run it (a per-row zero point is in the spec but not in onnxruntime's CPU
 kernel). Weights are symmetric 8-bit per output channel (-127..127). On x86 CPUs without VNNI
 onnxruntime's u8 x s8 kernel sums pairs in saturating int16 (2 x 255 x 127 > 32767); the runtime
 sets onnxruntime's `session.x64quantprecision`, which on exactly those CPUs (and only for weights
@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 import onnx
-from onnx import TensorProto, helper, numpy_helper
+from onnx import helper, numpy_helper
 
 WEIGHT_BITS = 8  # symmetric weights (see the module docstring)
 ACT_QMAX = 127
@@ -114,21 +114,15 @@ def rewrite(
         used_weights[wname] -= 1
         y = node.output[0]
         out_nodes += [
+            # com.microsoft.MatMulIntegerToFloat: MatMulInteger, Cast and the column scales in
+            # one kernel (onnxruntime's CPU provider; the standard ops computed the same, with
+            # two more passes over the output)
             helper.make_node(
-                "MatMulInteger",
-                [xq, wq_name, c["zp"]],
-                [y + "/int32"],
-                name=node.name + "Integer",
-            ),
-            helper.make_node(
-                "Cast",
-                [y + "/int32"],
-                [y + "/float"],
-                to=TensorProto.FLOAT,
-                name=node.name + "/Cast",
-            ),
-            helper.make_node(
-                "Mul", [y + "/float", ws_name], [y + "/col"], name=node.name + "/WeightScale"
+                "MatMulIntegerToFloat",
+                [xq, wq_name, c["one"], ws_name, c["zp"]],
+                [y + "/col"],
+                name=node.name + "IntegerToFloat",
+                domain="com.microsoft",
             ),
             helper.make_node("Mul", [y + "/col", xs], [y], name=node.name + "/RowScale"),
         ]
@@ -140,4 +134,6 @@ def rewrite(
     g.node.extend(out_nodes)
     del g.initializer[:]
     g.initializer.extend(keep + new_inits)
+    if not any(o.domain == "com.microsoft" for o in model.opset_import):
+        model.opset_import.append(helper.make_opsetid("com.microsoft", 1))
     return model

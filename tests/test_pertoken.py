@@ -54,7 +54,7 @@ def test_the_rewrite_computes_per_token_int8_and_shares_the_activation_quantiser
     )
     onnx.checker.check_model(model)
     ops = [n.op_type for n in model.graph.node]
-    assert ops.count("MatMulInteger") == 2 and "MatMul" not in ops
+    assert ops.count("MatMulIntegerToFloat") == 2 and "MatMul" not in ops
     assert ops.count("QuantizeLinear") == 1  # one quantiser for the shared input
     assert {i.name for i in model.graph.initializer}.isdisjoint({"w1", "w2"})  # fp32 copies gone
     y1, y2 = _run(model, x)

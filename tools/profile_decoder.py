@@ -45,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     from memvln_edge.bundle import Bundle
     from memvln_edge.errors import MemVLNError
     from memvln_edge.runtime.decoder import DecoderRunner
+    from memvln_edge.runtime.sessions import EXACT_U8S8
 
     try:
         bundle = Bundle.open(args.bundle)
@@ -58,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     opts.enable_profiling = True
     opts.profile_file_prefix = str(Path(prof_dir) / "decoder")
     opts.log_severity_level = 3
+    opts.add_session_config_entry(*EXACT_U8S8)  # as the runtime's sessions (8-bit int8 weights)
     sess = ort.InferenceSession(
         str(bundle.graph_path("decoder")), opts, providers=["CPUExecutionProvider"]
     )

@@ -56,6 +56,10 @@ def resolve_providers(requested: tuple[str, ...], strict: bool = False) -> list[
     return chosen
 
 
+# onnxruntime's session config entry for exact u8 x s8 MatMuls on x86 CPUs without VNNI (above).
+EXACT_U8S8 = ("session.x64quantprecision", "1")
+
+
 def make_session(path: Path, config: SessionConfig):
     """An InferenceSession for one graph. Raises MemVLNError if the graph cannot be loaded."""
     import onnxruntime as ort
@@ -78,7 +82,7 @@ def make_session(path: Path, config: SessionConfig):
     # 8-bit int8 weights (the per-token recipe) on an x86 CPU without VNNI: onnxruntime runs
     # u8 x s8 MatMuls whose weights leave -64..63 as u8 x u8, so its int16 pair sums cannot
     # saturate (it changes nothing elsewhere: VNNI CPUs, 7-bit weights, other providers).
-    opts.add_session_config_entry("session.x64quantprecision", "1")
+    opts.add_session_config_entry(*EXACT_U8S8)
     providers = resolve_providers(config.providers, config.strict)
     if any(p in GPU_PROVIDERS for p in providers):
         _preload_gpu_libraries(ort)
