@@ -84,6 +84,20 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"int4 algorithm: one of {', '.join(INT4_ALGORITHMS)}",
     )
     p.add_argument(
+        "--int4-form",
+        default="mixed",
+        help="int4: 'mixed' (default: the MLP in 4 bits, the attention projections and the "
+        "vision graph in per-token int8) or 'pure' (every MatMul in 4 bits: smallest, least "
+        "faithful)",
+    )
+    p.add_argument(
+        "--int4-accuracy",
+        type=int,
+        default=4,
+        help="int4: MatMulNBits accuracy_level, 4 (default: int8 activations per block, "
+        "onnxruntime's int8 kernel) or 0 (float32 compute from the dequantised weights)",
+    )
+    p.add_argument(
         "--attention",
         choices=ATTENTION_KINDS,
         default=None,
@@ -112,6 +126,14 @@ def build_parser() -> argparse.ArgumentParser:
         "or 'dynamic' (plain per-tensor dynamic activations) or 'blockwise' (8-bit MatMulNBits "
         "blocks of --block-size with per-block int8 activations, after the SmoothQuant scales: "
         "for checkpoints with activation outliers; slower than dynamic int8 on CPUs)",
+    )
+    p.add_argument(
+        "--int8-weight-bits",
+        type=int,
+        default=8,
+        help="--int8-recipe token: the decoder's weight bits, 8 (default) or 7 (on x86 CPUs "
+        "without VNNI 7-bit weights keep onnxruntime's fastest u8 x s8 kernel; 8-bit ones run "
+        "exactly there as u8 x u8, slower). The vision graph's weights are always 8-bit",
     )
     p.add_argument(
         "--smooth-alpha", type=float, default=None, help="SmoothQuant migration strength (0.5)"
@@ -181,7 +203,14 @@ def _options(args: argparse.Namespace):
         smooth_alpha=_smooth_alpha(args, qdq),
         blockwise=args.int8_recipe == "blockwise",
         per_token=args.int8_recipe == "token",
+        int8_weight_bits=args.int8_weight_bits,
+        int4_form=args.int4_form,
+        accuracy_level=args.int4_accuracy,
     ).validate()
+    if args.precision != "int4" and (args.int4_form != "mixed" or args.int4_accuracy != 4):
+        raise MemVLNError(
+            f"--int4-form/--int4-accuracy apply to --int4 only; got --{args.precision}"
+        )
     if not qdq and args.calibration_steps is not None:
         raise MemVLNError("--calibration-steps applies to --int8 --qdq only")
     calibration_steps = 8 if args.calibration_steps is None else args.calibration_steps

@@ -47,7 +47,14 @@ from memvln_edge.errors import MemVLNError
 from memvln_export.trace import TracedGraph, quiet_loggers
 
 KEEP_FP_CHOICES = ("first", "last", "vision")
-INT4_ALGORITHMS = ("rtn", "hqq")
+INT4_ALGORITHMS = ("rtn", "rtn-asym", "hqq")
+# int4 forms: "mixed" = the MLP projections in 4 bits, the attention projections and every vision
+# MatMul in per-token int8 (memvln_export.pertoken); "pure" = every MatMul in 4 bits.
+INT4_FORMS = ("mixed", "pure")
+ATTENTION_PROJECTIONS = ("/q_proj/", "/k_proj/", "/v_proj/", "/o_proj/")
+# MatMulNBits accuracy_level: 0 computes in float32 from the dequantised blocks, 4 quantises the
+# activations to int8 per block (what onnxruntime-genai's CPU int4 and llama.cpp's Q4_0 do).
+ACCURACY_LEVELS = (0, 4)
 BLOCK_SIZES = (16, 32, 64, 128, 256)
 ALWAYS_FP_PREFIXES = ("/action_head/",)
 # Ops whose fp16 rounding costs parity (reductions, exponentials, trigonometry, index math).
@@ -88,6 +95,9 @@ class QuantConfig:
     # int8 only: one activation scale per token (row) instead of one per tensor
     # (memvln_export.pertoken; the "token" recipe)
     per_token: bool = False
+    int8_weight_bits: int = 8  # the "token" recipe's decoder weights (vision: always 8)
+    int4_form: str = "mixed"
+    accuracy_level: int = 4  # int4 only (MatMulNBits accuracy_level)
 
     def validate(self) -> QuantConfig:
         if self.precision not in QUANTISERS:
@@ -122,6 +132,19 @@ class QuantConfig:
         if self.algorithm not in INT4_ALGORITHMS:
             raise MemVLNError(
                 f"--int4-algorithm {self.algorithm!r}; expected one of {', '.join(INT4_ALGORITHMS)}"
+            )
+        if self.int8_weight_bits not in (7, 8):
+            raise MemVLNError(f"--int8-weight-bits {self.int8_weight_bits}; expected 7 or 8")
+        if self.int8_weight_bits != 8 and not self.per_token:
+            raise MemVLNError("--int8-weight-bits applies to --int8 --int8-recipe token only")
+        if self.int4_form not in INT4_FORMS:
+            raise MemVLNError(
+                f"--int4-form {self.int4_form!r}; expected one of {', '.join(INT4_FORMS)}"
+            )
+        if self.accuracy_level not in ACCURACY_LEVELS:
+            raise MemVLNError(
+                f"--int4-accuracy {self.accuracy_level}; expected one of "
+                f"{', '.join(map(str, ACCURACY_LEVELS))}"
             )
         bad = sorted(self.keep_fp - set(KEEP_FP_CHOICES))
         if bad:
@@ -196,6 +219,8 @@ def _quantize_graph(
         _copy_graph(src, dst, graph.external_data)
         kept = ("all",) if prefixes == ("/",) else ()
         return "fp32", Quantisation(kept_fp=kept)
+    if config.precision == "int4" and config.int4_form == "mixed" and graph.kind == "vision":
+        return "int8", _int8_per_token(src, dst, graph, prefixes)  # a ViT in 4 bits: ~10 dB
     if config.static:
         if not calibration:  # the writer calibrates every graph it traced: a bug, not input
             raise RuntimeError(f"static int8 needs calibration feeds for {graph.name}")
@@ -307,7 +332,8 @@ def _int8(
     if config.blockwise:
         return _nbits(src, dst, graph, config, prefixes, bits=8, accuracy_level=4)
     if config.per_token:
-        return _int8_per_token(src, dst, graph, prefixes)
+        bits = 8 if graph.kind == "vision" else config.int8_weight_bits
+        return _int8_per_token(src, dst, graph, prefixes, bits)
     model = onnx.load(str(src), load_external_data=False)
     quantised, kept = split_nodes(model, prefixes)
     del model
@@ -334,13 +360,13 @@ def _int8(
 
 
 def _int8_per_token(
-    src: Path, dst: Path, graph: TracedGraph, prefixes: tuple[str, ...]
+    src: Path, dst: Path, graph: TracedGraph, prefixes: tuple[str, ...], bits: int = 8
 ) -> Quantisation:
     from memvln_export import pertoken
 
     model = onnx.load(str(src))
     quantised, kept = split_nodes(model, prefixes)
-    pertoken.rewrite(model, quantised, pertoken.WEIGHT_BITS)
+    pertoken.rewrite(model, quantised, bits)
     _save(model, dst, graph.external_data)
     return Quantisation(
         method="per_token_int8",
@@ -350,7 +376,7 @@ def _int8_per_token(
         kept_fp=tuple(kept),
         options={
             "activations": "uint8 per token (row-wise absmax, zero point 128)",
-            "weight_bits": pertoken.WEIGHT_BITS,
+            "weight_bits": bits,
         },
     )
 
@@ -433,7 +459,7 @@ def _int8_static(
 def _int4(
     src: Path, dst: Path, graph: TracedGraph, config: QuantConfig, prefixes: tuple[str, ...]
 ) -> Quantisation:
-    return _nbits(src, dst, graph, config, prefixes, bits=4, accuracy_level=0)
+    return _nbits(src, dst, graph, config, prefixes, bits=4, accuracy_level=config.accuracy_level)
 
 
 def _nbits(
@@ -449,35 +475,50 @@ def _nbits(
     float32 from the dequantised blocks; 4 quantises the activations to int8 per block."""
     from onnxruntime.quantization import matmul_nbits_quantizer as nbits
 
+    from memvln_export import pertoken
+
     model = onnx.load(str(src))
     quantised, kept = split_nodes(model, prefixes)
+    as_int8: list[str] = []
+    if bits == 4 and config.int4_form == "mixed":
+        as_int8 = [n for n in quantised if any(p in n for p in ATTENTION_PROJECTIONS)]
+        pertoken.rewrite(model, as_int8, pertoken.WEIGHT_BITS)
     level = accuracy_level or None  # 0 is the op's default: not written
-    if config.algorithm == "hqq" and bits == 4:
+    algorithm = config.algorithm if bits == 4 else "rtn"
+    if algorithm == "hqq":
         algo = nbits.HQQWeightOnlyQuantConfig(
             block_size=config.block_size, bits=4, op_types_to_quantize=("MatMul",)
         )
     else:
         algo = nbits.DefaultWeightOnlyQuantConfig(
             block_size=config.block_size,
-            is_symmetric=True,
+            is_symmetric=algorithm == "rtn",
             bits=bits,
             accuracy_level=level,
             op_types_to_quantize=("MatMul",),
         )
     quantizer = nbits.MatMulNBitsQuantizer(model, nodes_to_exclude=kept, algo_config=algo)
     quantizer.process()
-    _save(quantizer.model.model, dst, graph.external_data)
+    out = quantizer.model.model
+    if level is not None:  # HQQ's config takes no accuracy_level: set it on the nodes
+        for node in out.graph.node:
+            if node.op_type == "MatMulNBits":
+                attrs = [a for a in node.attribute if a.name != "accuracy_level"]
+                del node.attribute[:]
+                node.attribute.extend([*attrs, onnx.helper.make_attribute("accuracy_level", level)])
+    _save(out, dst, graph.external_data)
+    options: dict = {"symmetric": algorithm == "rtn", "accuracy_level": accuracy_level}
+    if as_int8:
+        options["int4_form"] = "mixed"
+        options["per_token_int8_nodes"] = len(as_int8)
     return Quantisation(
         method="matmul_nbits",
         weight_type=f"int{bits}",
         block_size=config.block_size,
-        algorithm=config.algorithm if bits == 4 else "rtn",
+        algorithm=algorithm,
         quantised_nodes=tuple(quantised),
         kept_fp=tuple(kept),
-        options={
-            "symmetric": config.algorithm == "rtn" or bits != 4,
-            "accuracy_level": accuracy_level,
-        },
+        options=options,
     )
 
 

@@ -499,10 +499,18 @@ def _merged_record(records: list[tuple[str, Quantisation]]) -> tuple[str, Quanti
         kept = tuple(n for n in kept if n != "all")
     elif not quantised and any("all" in q.kept_fp for _, q in records):
         kept = ("all",)
+    options = dict(template.options)
+    for _, q in quantised[1:]:  # a part may add keys (the mixed int4 form's int8 nodes)
+        for key, value in q.options.items():
+            if key == "per_token_int8_nodes":
+                options[key] = options.get(key, 0) + value
+            else:
+                options.setdefault(key, value)
     return precision, dataclasses.replace(
         template,
         quantised_nodes=tuple(n for _, q in records for n in q.quantised_nodes),
         kept_fp=kept,
+        options=options,
     )
 
 
