@@ -16,14 +16,20 @@ from memvln_edge.actions import to_low_level, to_velocity
 from memvln_edge.errors import MemVLNError
 
 ExecutorMode = Literal["low_level", "velocity"]
+# Physical bounds on the top speeds (docs/profiles.md): 10 m/s is beyond any indoor robot base
+# and 10 rad/s beyond any turning one; below 0.01 a 0.25 m step or a 15 degree turn would take
+# minutes. Outside them a limit is a typo (1e300, 5e-324), and duration_s would be 0 or inf.
+LINEAR_RANGE = (0.01, 10.0)  # m/s
+ANGULAR_RANGE = (0.01, 10.0)  # rad/s
 
 
 @dataclass(frozen=True)
 class ExecutorConfig:
     """How actions are executed: mode, and the top speeds a velocity command may use.
 
-    max_linear is in m/s, max_angular in rad/s (both used only in ``velocity`` mode).
-    Raises MemVLNError naming the field for a bad mode or a non-positive limit.
+    max_linear is in m/s, max_angular in rad/s (both used only in ``velocity`` mode), each
+    within LINEAR_RANGE / ANGULAR_RANGE. Raises MemVLNError naming the field for a bad mode or a
+    limit that is not a finite number within its range.
     """
 
     mode: ExecutorMode = "low_level"
@@ -35,13 +41,17 @@ class ExecutorConfig:
             raise MemVLNError(
                 f"mode {self.mode!r} is not valid; expected one of {', '.join(_MODES)}"
             )
-        for key, unit in (("max_linear", "m/s"), ("max_angular", "rad/s")):
+        for key, unit, (low, high) in (
+            ("max_linear", "m/s", LINEAR_RANGE),
+            ("max_angular", "rad/s", ANGULAR_RANGE),
+        ):
             value = getattr(self, key)
             if isinstance(value, bool) or not (
-                isinstance(value, int | float) and math.isfinite(value) and value > 0
+                isinstance(value, int | float) and math.isfinite(value) and low <= value <= high
             ):
                 raise MemVLNError(
-                    f"{key} {value!r} is not valid; expected a positive finite number ({unit})"
+                    f"{key} {value!r} is not valid; expected a positive finite number from {low:g} to "
+                    f"{high:g} ({unit})"
                 )
 
 
