@@ -83,27 +83,47 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+MAX_TOKEN_BYTES = 4096
+
+
 def read_token(path: str, flag: str = "--token-file") -> str:
-    """The token in ``path`` (surrounding whitespace removed). Raises MemVLNError (one line)."""
-    try:
-        text = Path(path).read_text(encoding="utf-8").strip()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise MemVLNError(f"{flag} {path}: cannot be read ({exc.__class__.__name__})") from None
-    if not text or any(c.isspace() for c in text) or not text.isprintable():
-        raise MemVLNError(
-            f"{flag} {path}: holds no usable token; expected one line of printable, "
-            "non-space characters"
-        )
+    """The token in ``path`` (surrounding whitespace removed): printable ASCII without spaces
+    (what gRPC metadata can carry), in a file only its owner may read. Raises MemVLNError (one
+    line, never the token itself)."""
     try:
         mode = os.stat(path).st_mode
-        if mode & (stat.S_IRWXG | stat.S_IRWXO):
-            print(
-                f"memvln-edge: warning: {flag} {path} is readable by other users (chmod 600 it)",
-                file=sys.stderr,
+        if not stat.S_ISREG(mode):  # a FIFO would block the start
+            raise MemVLNError(
+                f"{flag} {path}: is not a regular file; expected a file with the token"
             )
-    except OSError:
-        pass
-    return text
+        with open(path, "rb") as f:
+            data = f.read(MAX_TOKEN_BYTES + 1)
+    except OSError as exc:
+        raise MemVLNError(f"{flag} {path}: cannot be read ({exc.__class__.__name__})") from None
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise MemVLNError(
+            f"{flag} {path}: is readable by group or others (mode {stat.S_IMODE(mode):04o}); "
+            "expected a file only its owner may read (chmod 600)"
+        )
+    text = data.strip()
+    bad = [i for i, c in enumerate(text) if not 0x21 <= c <= 0x7E]
+    if not text or len(data) > MAX_TOKEN_BYTES or bad:
+        why = (
+            "is empty or only whitespace"
+            if not text
+            else f"is over {MAX_TOKEN_BYTES} bytes"
+            if len(data) > MAX_TOKEN_BYTES
+            else f"has a byte that is not printable ASCII at offset {bad[0]}"
+        )
+        raise MemVLNError(
+            f"{flag} {path}: {why}; expected one line of printable ASCII without spaces "
+            "(what gRPC metadata can carry)"
+        )
+    return text.decode("ascii")
+
+
+def _bracket(host: str) -> str:
+    return f"[{host}]" if ":" in host and not host.startswith("[") else host
 
 
 def _read_pem(path: str, flag: str) -> bytes:

@@ -31,6 +31,12 @@ class ServeMetrics:
             ["code"],
             registry=self.registry,
         )
+        self.dropped = Counter(
+            "memvln_steps_dropped",
+            "Queued frames dropped before their step: the caller had gone (deadline, cancel)",
+            registry=self.registry,
+        )
+        self.streams = Gauge("memvln_streams", "Open StepStreams", registry=self.registry)
         self.superseded = Counter(
             "memvln_frames_superseded",
             "Queued frames replaced by a newer frame of their session",
@@ -45,11 +51,56 @@ class ServeMetrics:
     def fault(self, code: Any) -> None:
         self.faults.labels(getattr(code, "name", str(code))).inc()
 
-    def serve_http(self, port: int, host: str) -> Any:
-        """Starts the /metrics endpoint; returns (server, thread)."""
-        from prometheus_client import start_http_server
+    def serve_http(self, port: int, host: str, token: str | None = None) -> Any:
+        """Starts the /metrics endpoint in a daemon thread; returns (server, thread). With a
+        ``token``, a scrape without ``Authorization: Bearer <token>`` is 401 (Prometheus:
+        ``authorization: {credentials_file: F}``). Raises OSError when the port cannot bind."""
+        import hmac
+        import threading
+        from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
-        return start_http_server(port, addr=host, registry=self.registry)
+        from prometheus_client import CONTENT_TYPE_LATEST
+
+        expected = f"Bearer {token}".encode() if token is not None else None
+        metrics = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_GET(self) -> None:  # noqa: N802 - http.server's name
+                got = self.headers.get("Authorization", "").encode("utf-8", "replace")
+                if expected is not None and not hmac.compare_digest(got, expected):
+                    self._send(401, b"missing or wrong bearer token\n", "text/plain")
+                elif self.path.split("?")[0] not in ("/", "/metrics"):
+                    self._send(404, b"expected /metrics\n", "text/plain")
+                else:
+                    self._send(200, metrics.text().encode(), CONTENT_TYPE_LATEST)
+
+            def _send(self, code: int, body: bytes, kind: str) -> None:
+                self.send_response(code)
+                if code == 401:
+                    self.send_header("WWW-Authenticate", "Bearer")
+                self.send_header("Content-Type", kind)
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                self.wfile.write(body)
+
+            def log_message(self, *args: Any) -> None:  # scrapes are not worth a stderr line
+                pass
+
+        address = host.strip("[]")
+        cls = ThreadingHTTPServer
+        if ":" in address:  # an IPv6 address
+            import socket
+
+            cls = type(
+                "ThreadingHTTPServer6", (ThreadingHTTPServer,), {"address_family": socket.AF_INET6}
+            )
+        server = cls((address, port), Handler)
+        server.daemon_threads = True
+        thread = threading.Thread(
+            target=server.serve_forever, args=(0.1,), name="memvln-metrics", daemon=True
+        )
+        thread.start()
+        return server, thread
 
     def text(self) -> str:
         from prometheus_client import generate_latest
