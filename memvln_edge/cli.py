@@ -33,6 +33,12 @@ from memvln_edge.runtime.info import available_mb, bundle_info, profile_pyramid
 from memvln_edge.runtime.loop import ControlLoop, LoopConfig, describe
 from memvln_edge.serve.cli import add_run_options, add_serve
 from memvln_edge.serve.client import remote_policy
+from memvln_edge.serve.limits import (
+    DEFAULT_MAX_INSTRUCTION_TOKENS,
+    check_instruction_length,
+    check_limit,
+    echo,
+)
 from memvln_edge.serve.ros2 import add_ros2  # rclpy is imported when it runs
 from memvln_edge.sinks import make_sinks
 from memvln_edge.sources.rosbag import RosbagSource
@@ -59,6 +65,13 @@ def _add_run(sub: Any) -> None:
         "--instruction",
         default=None,
         help=f"navigation instruction (default: {DEFAULT_INSTRUCTION!r})",
+    )
+    p.add_argument(
+        "--max-instruction-tokens",
+        type=int,
+        default=DEFAULT_MAX_INSTRUCTION_TOKENS,
+        help=f"longest --instruction, in tokens (default {DEFAULT_MAX_INSTRUCTION_TOKENS}, as "
+        "`serve`)",
     )
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument(
@@ -271,8 +284,11 @@ def deadline_for(source: Any, profile: Any, override: float | None) -> float | N
 
 
 def cmd_run(args: Any) -> int:
+    check_limit(args.max_instruction_tokens, "--max-instruction-tokens", 1, 100_000)
     if args.instruction is not None:
         check_instruction(args.instruction, "--instruction")
+        # The bytes now (before anything loads), the tokens once the tokenizer is loaded.
+        check_instruction_length(None, args.instruction, args.max_instruction_tokens)
     if args.realtime and args.video is None:
         raise MemVLNError("--realtime is a --video option; expected it with --video FILE")
     if args.seed < 0:  # numpy and gymnasium seeds are non-negative
@@ -305,6 +321,10 @@ def cmd_run(args: Any) -> int:
     if instruction is None:
         instruction = getattr(source, "instruction", None) if no_source or args.sim else None
         instruction = instruction or DEFAULT_INSTRUCTION
+    # A remote policy's server applies its own bound; a local bundle's tokenizer counts here.
+    check_instruction_length(
+        getattr(policy, "assembler", None), instruction, args.max_instruction_tokens
+    )
     config = replace(
         config,
         instruction=instruction,
@@ -314,7 +334,7 @@ def cmd_run(args: Any) -> int:
     sink = make_sinks(args.sink or ["-"])
     deadline = f"{config.deadline_ms:g} ms" if config.deadline_ms is not None else "none"
     print(
-        f"memvln-edge: {policy.name} on {source.name}, instruction {instruction!r}, "
+        f"memvln-edge: {policy.name} on {source.name}, instruction {echo(instruction)}, "
         f"deadline {deadline}",
         file=sys.stderr,
     )

@@ -87,11 +87,23 @@ def stub(server):
 
 
 def start(stub, instruction, **fields):
-    return stub.StartEpisode(pb.StartEpisodeRequest(instruction=instruction, **fields)).session_id
+    """The StartEpisodeReply: its session_id and session_secret (``ids``) name the session."""
+    return stub.StartEpisode(pb.StartEpisodeRequest(instruction=instruction, **fields))
+
+
+def ids(session):
+    """Request fields naming ``session`` (a StartEpisodeReply, or a bare id: no secret)."""
+    if isinstance(session, str):
+        return {"session_id": session}
+    return {"session_id": session.session_id, "session_secret": session.session_secret}
+
+
+def end(stub, session):
+    return stub.EndEpisode(pb.EndEpisodeRequest(**ids(session)))
 
 
 def step(stub, sid, frame, fmt="raw", frame_id=0):
-    return stub.Step(pb.StepRequest(session_id=sid, frame_id=frame_id, **encode_frame(frame, fmt)))
+    return stub.Step(pb.StepRequest(**ids(sid), frame_id=frame_id, **encode_frame(frame, fmt)))
 
 
 def solo_runs(fp32_bundle, frames):
@@ -114,7 +126,7 @@ def test_three_interleaved_sessions_act_exactly_like_their_solo_local_runs(
     frames = frames[:7]
     solo = solo_runs(fp32_bundle, frames)
     sids = {instr: start(stub, instr) for instr in INSTRUCTIONS}
-    assert len(set(sids.values())) == 3
+    assert len({s.session_id for s in sids.values()}) == 3
     for i, f in enumerate(frames):
         # A different order each step, and the second session sends PNG: exact too.
         order = INSTRUCTIONS[i % 3 :] + INSTRUCTIONS[: i % 3]
@@ -132,14 +144,14 @@ def test_three_interleaved_sessions_act_exactly_like_their_solo_local_runs(
             assert {"decoder", "queue", "decode", "server"} <= set(reply.latency_ms)
     assert any(r.tokens_reused for r in solo[INSTRUCTIONS[0]][1:])  # the KV really is reused
     for sid in sids.values():
-        assert stub.EndEpisode(pb.EndEpisodeRequest(session_id=sid)).steps == len(frames)
+        assert end(stub, sid).steps == len(frames)
 
 
 def test_the_streaming_step_answers_every_frame_in_order(fp32_bundle, server, stub, frames):
     frames = frames[:4]
     sid = start(stub, INSTRUCTIONS[2], executor=pb.ExecutorSettings(mode="velocity"))
     requests = (
-        pb.StepRequest(session_id=sid, frame_id=i, capture_time=100.0 + i, **encode_frame(f))
+        pb.StepRequest(**ids(sid), frame_id=i, capture_time=100.0 + i, **encode_frame(f))
         for i, f in enumerate(frames)
     )
     replies = list(stub.StepStream(requests))
@@ -155,7 +167,7 @@ def test_the_streaming_step_answers_every_frame_in_order(fp32_bundle, server, st
     for r in decided:
         assert r.action_id == solo[r.step].action_id
         assert r.HasField("velocity") and not r.low_level
-    stub.EndEpisode(pb.EndEpisodeRequest(session_id=sid))
+    end(stub, sid)
 
 
 def status_of(call):
@@ -183,40 +195,38 @@ def test_bad_input_gets_a_precise_status_and_leaves_other_sessions_alone(
             "not open on this server",
         ),
         "undecodable image": (
-            lambda: stub.Step(pb.StepRequest(session_id=victim, encoded=b"GIF89a....")),
+            lambda: stub.Step(pb.StepRequest(**ids(victim), encoded=b"GIF89a....")),
             grpc.StatusCode.INVALID_ARGUMENT,
             "not a JPEG or PNG",
         ),
         "truncated PNG": (
             lambda: stub.Step(
                 pb.StepRequest(
-                    session_id=victim, **{"encoded": encode_frame(frames[0], "png")["encoded"][:60]}
+                    **ids(victim), **{"encoded": encode_frame(frames[0], "png")["encoded"][:60]}
                 )
             ),
             grpc.StatusCode.INVALID_ARGUMENT,
             "cannot be decoded",
         ),
         "too many pixels": (
-            lambda: stub.Step(pb.StepRequest(session_id=victim, encoded=big.getvalue())),
+            lambda: stub.Step(pb.StepRequest(**ids(victim), encoded=big.getvalue())),
             grpc.StatusCode.INVALID_ARGUMENT,
             "250x250 = 62,500 pixels; expected at most 40,000",
         ),
         "raw size mismatch": (
             lambda: stub.Step(
-                pb.StepRequest(
-                    session_id=victim, raw=pb.RawImage(rgb=b"\0" * 10, width=4, height=4)
-                )
+                pb.StepRequest(**ids(victim), raw=pb.RawImage(rgb=b"\0" * 10, width=4, height=4))
             ),
             grpc.StatusCode.INVALID_ARGUMENT,
             "expected width x height x 3",
         ),
         "no frame": (
-            lambda: stub.Step(pb.StepRequest(session_id=victim)),
+            lambda: stub.Step(pb.StepRequest(**ids(victim))),
             grpc.StatusCode.INVALID_ARGUMENT,
             "has no frame",
         ),
         "oversized message": (
-            lambda: stub.Step(pb.StepRequest(session_id=victim, encoded=b"\0" * (MAX_MESSAGE + 1))),
+            lambda: stub.Step(pb.StepRequest(**ids(victim), encoded=b"\0" * (MAX_MESSAGE + 1))),
             grpc.StatusCode.RESOURCE_EXHAUSTED,
             "",
         ),
@@ -248,7 +258,7 @@ def test_bad_input_gets_a_precise_status_and_leaves_other_sessions_alone(
         reply = step(stub, good, frames[i])
         np.testing.assert_array_equal(np.asarray(reply.logits, np.float32), solo[i].logits)
     for sid in (good, victim):
-        stub.EndEpisode(pb.EndEpisodeRequest(session_id=sid))
+        end(stub, sid)
 
 
 def test_past_max_sessions_start_episode_is_resource_exhausted(server, stub):
@@ -257,7 +267,7 @@ def test_past_max_sessions_start_episode_is_resource_exhausted(server, stub):
     code, details = status_of(lambda: start(stub, "go"))
     assert code == grpc.StatusCode.RESOURCE_EXHAUSTED and "--max-sessions" in details
     for sid in sids:
-        stub.EndEpisode(pb.EndEpisodeRequest(session_id=sid))
+        end(stub, sid)
     assert start(stub, "go")  # room again
 
 
@@ -299,8 +309,8 @@ def test_a_token_server_refuses_calls_without_the_right_token(base_policy, frame
             code, _ = status_of(lambda: list(stub.StepStream(iter([pb.StepRequest()]))))
             assert code == grpc.StatusCode.UNAUTHENTICATED
             md = (("authorization", "Bearer s3cret-token"),)
-            sid = stub.StartEpisode(request, metadata=md).session_id
-            stub.Step(pb.StepRequest(session_id=sid, **encode_frame(frames[0])), metadata=md)
+            sid = stub.StartEpisode(request, metadata=md)
+            stub.Step(pb.StepRequest(**ids(sid), **encode_frame(frames[0])), metadata=md)
     finally:
         s.stop(grace=0)
 

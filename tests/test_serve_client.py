@@ -161,7 +161,7 @@ def test_a_new_episode_when_the_server_lost_the_session(capsys):
         policy = RemotePolicy(f"127.0.0.1:{server.port}", delays=iter([0.01] * 9))
 
         def forget():
-            server.service.sessions.close(policy.session_id)
+            server.service.sessions.close(policy.session_id, policy._secret)
             return frame(2)
 
         sink = ListSink()
@@ -242,10 +242,15 @@ def test_serve_and_run_server_import_neither_torch_nor_transformers(fp32_bundle,
         status = json.loads(client.stderr.strip().splitlines()[-1])
         assert status == {"rc": 0, "torch": False, "tf": False}, client.stderr
         assert len(records(client.stdout)) == 3
+        import urllib.error
         import urllib.request
 
         url = re.search(r"metrics on (http://\S+/metrics)", listening)[1]
-        with urllib.request.urlopen(url, timeout=10) as response:
+        with pytest.raises(urllib.error.HTTPError) as refused:  # a token server's /metrics too
+            urllib.request.urlopen(url, timeout=10)
+        assert refused.value.code == 401
+        scrape = urllib.request.Request(url, headers={"Authorization": "Bearer tok-123456"})
+        with urllib.request.urlopen(scrape, timeout=10) as response:
             scraped = response.read().decode()
         assert 'memvln_steps_total{outcome="ok"} 3.0' in scraped
         assert 'memvln_stage_latency_seconds_count{stage="decoder"} 3.0' in scraped

@@ -137,12 +137,13 @@ class Sink:
         pass
 
 
-def holds(server_port: int, session_id: str) -> bool:
-    """Whether that server holds the session: a Step without a frame is INVALID_ARGUMENT there
-    (the session is found, the frame refused, nothing changes) and NOT_FOUND elsewhere."""
+def holds(server_port: int, policy: RemotePolicy) -> bool:
+    """Whether that server holds the robot's session: a Step without a frame is INVALID_ARGUMENT
+    there (the session is found, the frame refused, nothing changes) and NOT_FOUND elsewhere."""
+    request = pb.StepRequest(session_id=policy.session_id, session_secret=policy._secret)
     with grpc.insecure_channel(f"127.0.0.1:{server_port}") as ch:
         try:
-            pb_grpc.PolicyStub(ch).Step(pb.StepRequest(session_id=session_id), timeout=10)
+            pb_grpc.PolicyStub(ch).Step(request, timeout=10)
         except grpc.RpcError as exc:
             if exc.code() == grpc.StatusCode.INVALID_ARGUMENT:
                 return True
@@ -186,7 +187,7 @@ def test_nginx_routes_each_session_to_its_server_and_a_killed_server_stops_only_
         fleet = robots(port, 8, frames, paused, go)
         for _ in fleet:
             assert paused.acquire(timeout=120), "a robot never reached its pause"
-        placement = [[holds(p, policy.session_id) for _, p in servers] for policy, *_ in fleet]
+        placement = [[holds(p, policy) for _, p in servers] for policy, *_ in fleet]
         assert all(sum(on) == 1 for on in placement), placement  # each on exactly one server
         on_first = [on[0] for on in placement]
         if 0 < sum(on_first) < len(fleet):

@@ -3,6 +3,8 @@
     memvln-edge serve --bundle B [--profile P] [--host 127.0.0.1] [--port 50051]
                       [--token-file F] [--tls-cert C --tls-key K] [--max-sessions N]
                       [--max-concurrent N] [--session-ttl S] [--max-pixels N] [--metrics-port P]
+                      [--max-resolution PX] [--max-frames N] [--max-instruction-tokens N]
+                      [--max-streams N] [--stream-idle-s S]
 
 Argument parsing imports nothing heavy; grpc is imported when a command runs.
 """
@@ -19,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from memvln_edge.errors import MemVLNError
+from memvln_edge.serve.limits import BYTES_PER_TOKEN, DEFAULT_MAX_INSTRUCTION_TOKENS
 
 
 def add_serve(sub: Any) -> None:
@@ -52,7 +55,46 @@ def add_serve(sub: Any) -> None:
         default=16 * 1024 * 1024,
         help="largest gRPC message (default 16 MiB)",
     )
-    p.add_argument("--metrics-port", type=int, default=None, help="Prometheus /metrics port")
+    p.add_argument(
+        "--max-resolution",
+        type=int,
+        default=None,
+        help="largest pyramid side a session may ask, a multiple of 32 up to 768 (default: "
+        "the loaded pyramid's largest)",
+    )
+    p.add_argument(
+        "--max-frames",
+        type=int,
+        default=None,
+        help="most pyramid frames a session may ask (default: the loaded pyramid's count)",
+    )
+    p.add_argument(
+        "--max-instruction-tokens",
+        type=int,
+        default=DEFAULT_MAX_INSTRUCTION_TOKENS,
+        help=f"longest instruction, in tokens (default {DEFAULT_MAX_INSTRUCTION_TOKENS}; and "
+        f"at most {BYTES_PER_TOKEN} UTF-8 bytes a token)",
+    )
+    p.add_argument(
+        "--max-streams",
+        type=int,
+        default=None,
+        help="StepStreams open at once, one a session (default: --max-sessions); past it "
+        "RESOURCE_EXHAUSTED",
+    )
+    p.add_argument(
+        "--stream-idle-s",
+        type=float,
+        default=30.0,
+        help="a StepStream that sends no frame for this long ends (DEADLINE_EXCEEDED)",
+    )
+    p.add_argument(
+        "--metrics-port",
+        type=int,
+        default=None,
+        help="Prometheus /metrics port on --host; with --token-file a scrape needs the same "
+        "bearer token",
+    )
     p.add_argument("--strict-provider", action="store_true", help="refuse to fall back to CPU")
     p.set_defaults(func=cmd_serve)
 
@@ -163,6 +205,11 @@ def serve_config(args: Any) -> Any:
         max_message_bytes=args.max_message_bytes,
         token=token,
         tls=tls,
+        max_resolution=args.max_resolution,
+        max_frames=args.max_frames,
+        max_instruction_tokens=args.max_instruction_tokens,
+        max_streams=args.max_streams,
+        stream_idle_s=args.stream_idle_s,
     )
 
 
@@ -180,23 +227,30 @@ def load_base_policy(
 
 
 def cmd_serve(args: Any) -> int:
+    from dataclasses import replace
+
     from memvln_edge.profiles import load_profile
+    from memvln_edge.runtime.info import available_mb
     from memvln_edge.serve.server import PolicyServer
 
     config = serve_config(args)  # options first: nothing loads for a bad one
     profile = load_profile(args.profile)
+    # What the model and its sessions may hold, taken before the model loads (the start-up
+    # check uses the same figure); each StartEpisode's plan is counted against it.
+    config = replace(config, memory_mb=available_mb(profile))
     policy = load_base_policy(args.bundle, profile, args.strict_provider, args.max_sessions)
     server = PolicyServer(policy, config, profile.executor, bundle_name=str(args.bundle))
     metrics = ""
     if args.metrics_port is not None:
         try:
-            http, _ = server.metrics.serve_http(args.metrics_port, config.host)
+            http, _ = server.metrics.serve_http(args.metrics_port, config.host, config.token)
         except OSError as exc:
             raise MemVLNError(
                 f"--metrics-port {args.metrics_port}: cannot bind ({exc.strerror}); "
                 "expected a free port"
             ) from None
-        metrics = f", metrics on http://{config.host}:{http.server_port}/metrics"
+        auth = " (bearer token)" if config.token else ""
+        metrics = f", metrics on http://{_bracket(config.host)}:{http.server_port}/metrics{auth}"
     server.start()
     stop = threading.Event()
 

@@ -8,6 +8,11 @@
             --on-fault retry the next step reconnects with backoff (and starts a new episode
             if the server no longer holds the session: its memory is gone)
 
+Statuses: INVALID_ARGUMENT is this frame's fault (MemVLNError: the loop's bad_frame), INTERNAL the
+policy's (PolicyFault), anything else the server refusing or unreachable (ServerError, naming the
+status; UNAUTHENTICATED names the token). Every one of them is STOP first. The session's secret
+(from StartEpisode) goes with every call in the request body and appears in no record or sink.
+
 The same records and sinks as a local run, plus: session, frame_id, capture_time (camera, this
 clock), sent_time, reply_time (this clock), server_receive_time, server_reply_time (the server's
 clock) and network_ms = round trip - time inside the server (each difference on one clock).
@@ -34,6 +39,11 @@ from memvln_edge.sources.base import backoff_delays
 
 TARGET = re.compile(r"(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(?P<port>\d{1,5})")
 FIRST_STEP_TIMEOUT_S = 10.0  # the first step may warm a cold server's sessions
+
+
+class ServerError(Exception):
+    """The server refused a call or could not be reached (any status but INVALID_ARGUMENT and
+    INTERNAL): not a policy fault, and still a STOP."""
 
 
 @dataclass
@@ -99,6 +109,7 @@ class RemotePolicy:
         self._sleep = sleep
         self.name = f"remote {self.target}"
         self.session_id: str | None = None
+        self._secret = ""  # the session's capability: never logged, never in a record
         self.instruction: str | None = None
         self.capture_time: float | None = None  # set by RemoteLoop before each step
         self._channel = None
@@ -145,7 +156,24 @@ class RemotePolicy:
         code = exc.code()
         detail = (exc.details() or "").strip().splitlines()
         detail = detail[0][:300] if detail else ""
-        return f"server {self.target}: {code.name}: {detail}"
+        text = f"server {self.target}: {code.name}: {detail}"
+        if code.name == "UNAUTHENTICATED":
+            text += (
+                "; the server refused this robot's token: expected --token-file to hold the "
+                "token of the server's --token-file"
+            )
+        return text
+
+    def _failure(self, exc: Any, what: str = "") -> Exception:
+        """The exception for a failed call: MemVLNError (INVALID_ARGUMENT: this request),
+        PolicyFault (INTERNAL: the policy), ServerError (any other status)."""
+        name = exc.code().name
+        text = (what + ": " if what else "") + self._describe(exc)
+        if name == "INVALID_ARGUMENT":
+            return MemVLNError(text)
+        if name == "INTERNAL":
+            return PolicyFault(text)
+        return ServerError(text)
 
     @property
     def info(self) -> Any:
@@ -156,14 +184,10 @@ class RemotePolicy:
             try:
                 self._info = self._call("Info", _pb().InfoRequest(), FIRST_STEP_TIMEOUT_S)
             except grpc.RpcError as exc:
-                raise MemVLNError(
-                    f"{self._describe(exc)}; expected a memvln-edge serve listening there"
-                    + (
-                        " and the right --token-file"
-                        if exc.code().name == "UNAUTHENTICATED"
-                        else ""
-                    )
-                ) from None
+                detail = self._describe(exc)
+                if exc.code().name != "UNAUTHENTICATED":
+                    detail += "; expected a memvln-edge serve listening there"
+                raise MemVLNError(detail) from None
         return self._info
 
     @property
@@ -208,10 +232,9 @@ class RemotePolicy:
                 "StartEpisode", request, FIRST_STEP_TIMEOUT_S, session_id=request.session_id
             )
         except grpc.RpcError as exc:
-            if exc.code() == grpc.StatusCode.INVALID_ARGUMENT:
-                raise MemVLNError(self._describe(exc)) from None
-            raise PolicyFault(f"StartEpisode: {self._describe(exc)}") from None
+            raise self._failure(exc, "StartEpisode") from None
         self.session_id, self._lost, self._steps = reply.session_id, False, 0
+        self._secret = reply.session_secret
 
     def reset(self, instruction: str) -> None:
         """A new episode on the server. Raises MemVLNError for a bad instruction or an
@@ -230,11 +253,11 @@ class RemotePolicy:
         with contextlib.suppress(grpc.RpcError):
             self._call(
                 "EndEpisode",
-                _pb().EndEpisodeRequest(session_id=self.session_id),
+                _pb().EndEpisodeRequest(session_id=self.session_id, session_secret=self._secret),
                 self.deadline_s,
                 self.session_id,
             )
-        self.session_id = None
+        self.session_id, self._secret = None, ""
 
     def _recover(self) -> None:
         """After a failed call: reconnect with backoff, and start a new episode if the server
@@ -252,7 +275,7 @@ class RemotePolicy:
                 last = self._describe(exc)
                 self._sleep(next(delays))
         else:
-            raise PolicyFault(f"reconnect failed {self.reconnect_attempts} times ({last})")
+            raise ServerError(f"reconnect failed {self.reconnect_attempts} times ({last})")
         print(f"memvln-edge: {self.name} reconnected", file=self.log, flush=True)
         if self._lost:
             old = self.session_id
@@ -279,6 +302,7 @@ class RemotePolicy:
         self._frame_id += 1
         request = pb.StepRequest(
             session_id=self.session_id,
+            session_secret=self._secret,
             capture_time=self.capture_time or 0.0,
             frame_id=self._frame_id,
             **encode_frame(frame, self.frame_format),
@@ -293,15 +317,15 @@ class RemotePolicy:
         except grpc.RpcError as exc:
             code = exc.code()
             if code == grpc.StatusCode.INVALID_ARGUMENT:  # this frame only: the loop says bad_frame
-                raise MemVLNError(self._describe(exc)) from None
+                raise self._failure(exc) from None
             self._broken = code != grpc.StatusCode.ABORTED
             self._lost = code == grpc.StatusCode.NOT_FOUND
             if code == grpc.StatusCode.DEADLINE_EXCEEDED:
-                raise PolicyFault(
+                raise ServerError(
                     f"server {self.target}: no reply within {timeout * 1000:g} ms "
                     "(DEADLINE_EXCEEDED)"
                 ) from None
-            raise PolicyFault(self._describe(exc)) from None
+            raise self._failure(exc) from None
         round_trip = (time.perf_counter() - t0) * 1000.0
         reply_time = time.time()
         self._steps += 1

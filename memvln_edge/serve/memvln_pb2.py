@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1ememvln_edge/serve/memvln.proto\x12\tmemvln.v1\"?\n\x07Pyramid\x12\x0e\n\x06\x63ounts\x18\x01 \x03(\r\x12\x13\n\x0bresolutions\x18\x02 \x03(\r\x12\x0f\n\x07variant\x18\x03 \x01(\t\"I\n\x10\x45xecutorSettings\x12\x0c\n\x04mode\x18\x01 \x01(\t\x12\x12\n\nmax_linear\x18\x02 \x01(\x01\x12\x13\n\x0bmax_angular\x18\x03 \x01(\x01\"\r\n\x0bInfoRequest\"\xba\x01\n\tInfoReply\x12\x0e\n\x06policy\x18\x01 \x01(\t\x12\x0e\n\x06\x62undle\x18\x02 \x01(\t\x12#\n\x07pyramid\x18\x03 \x01(\x0b\x32\x12.memvln.v1.Pyramid\x12\x15\n\rexecutor_mode\x18\x04 \x01(\t\x12\x12\n\nmax_pixels\x18\x05 \x01(\x04\x12\x14\n\x0cmax_sessions\x18\x06 \x01(\r\x12\x10\n\x08sessions\x18\x07 \x01(\r\x12\x15\n\rsession_ttl_s\x18\x08 \x01(\x01\"\x92\x01\n\x13StartEpisodeRequest\x12\x13\n\x0binstruction\x18\x01 \x01(\t\x12#\n\x07pyramid\x18\x02 \x01(\x0b\x32\x12.memvln.v1.Pyramid\x12-\n\x08\x65xecutor\x18\x03 \x01(\x0b\x32\x1b.memvln.v1.ExecutorSettings\x12\x12\n\nsession_id\x18\x04 \x01(\t\"z\n\x11StartEpisodeReply\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12#\n\x07pyramid\x18\x02 \x01(\x0b\x32\x12.memvln.v1.Pyramid\x12\x15\n\rexecutor_mode\x18\x03 \x01(\t\x12\x15\n\rsession_ttl_s\x18\x04 \x01(\x01\"6\n\x08RawImage\x12\x0b\n\x03rgb\x18\x01 \x01(\x0c\x12\r\n\x05width\x18\x02 \x01(\r\x12\x0e\n\x06height\x18\x03 \x01(\r\"\x89\x01\n\x0bStepRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x11\n\x07\x65ncoded\x18\x02 \x01(\x0cH\x00\x12\"\n\x03raw\x18\x03 \x01(\x0b\x32\x13.memvln.v1.RawImageH\x00\x12\x14\n\x0c\x63\x61pture_time\x18\x04 \x01(\x01\x12\x10\n\x08\x66rame_id\x18\x05 \x01(\x04\x42\x07\n\x05image\"?\n\x08Velocity\x12\x0e\n\x06linear\x18\x01 \x01(\x01\x12\x0f\n\x07\x61ngular\x18\x02 \x01(\x01\x12\x12\n\nduration_s\x18\x03 \x01(\x01\"\xc5\x03\n\tStepReply\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x10\n\x08\x66rame_id\x18\x02 \x01(\x04\x12\x14\n\x0c\x63\x61pture_time\x18\x03 \x01(\x01\x12\x12\n\nsuperseded\x18\x04 \x01(\x08\x12\x11\n\taction_id\x18\x05 \x01(\r\x12\x0e\n\x06\x61\x63tion\x18\x06 \x01(\t\x12\x11\n\tlow_level\x18\x07 \x03(\t\x12%\n\x08velocity\x18\x08 \x01(\x0b\x32\x13.memvln.v1.Velocity\x12\x0e\n\x06logits\x18\t \x03(\x02\x12\x37\n\nlatency_ms\x18\n \x03(\x0b\x32#.memvln.v1.StepReply.LatencyMsEntry\x12\x19\n\x11tokens_recomputed\x18\x0b \x01(\r\x12\x15\n\rtokens_reused\x18\x0c \x01(\r\x12\x1b\n\x13server_receive_time\x18\r \x01(\x01\x12\x19\n\x11server_reply_time\x18\x0e \x01(\x01\x12\x0c\n\x04step\x18\x0f \x01(\x04\x12\x18\n\x10tokens_rerotated\x18\x10 \x01(\r\x1a\x30\n\x0eLatencyMsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"\'\n\x11\x45ndEpisodeRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\" \n\x0f\x45ndEpisodeReply\x12\r\n\x05steps\x18\x01 \x01(\x04\x32\xca\x02\n\x06Policy\x12\x34\n\x04Info\x12\x16.memvln.v1.InfoRequest\x1a\x14.memvln.v1.InfoReply\x12L\n\x0cStartEpisode\x12\x1e.memvln.v1.StartEpisodeRequest\x1a\x1c.memvln.v1.StartEpisodeReply\x12\x34\n\x04Step\x12\x16.memvln.v1.StepRequest\x1a\x14.memvln.v1.StepReply\x12>\n\nStepStream\x12\x16.memvln.v1.StepRequest\x1a\x14.memvln.v1.StepReply(\x01\x30\x01\x12\x46\n\nEndEpisode\x12\x1c.memvln.v1.EndEpisodeRequest\x1a\x1a.memvln.v1.EndEpisodeReplyb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1ememvln_edge/serve/memvln.proto\x12\tmemvln.v1\"?\n\x07Pyramid\x12\x0e\n\x06\x63ounts\x18\x01 \x03(\r\x12\x13\n\x0bresolutions\x18\x02 \x03(\r\x12\x0f\n\x07variant\x18\x03 \x01(\t\"I\n\x10\x45xecutorSettings\x12\x0c\n\x04mode\x18\x01 \x01(\t\x12\x12\n\nmax_linear\x18\x02 \x01(\x01\x12\x13\n\x0bmax_angular\x18\x03 \x01(\x01\"\r\n\x0bInfoRequest\"\x9b\x02\n\tInfoReply\x12\x0e\n\x06policy\x18\x01 \x01(\t\x12\x0e\n\x06\x62undle\x18\x02 \x01(\t\x12#\n\x07pyramid\x18\x03 \x01(\x0b\x32\x12.memvln.v1.Pyramid\x12\x15\n\rexecutor_mode\x18\x04 \x01(\t\x12\x12\n\nmax_pixels\x18\x05 \x01(\x04\x12\x14\n\x0cmax_sessions\x18\x06 \x01(\r\x12\x10\n\x08sessions\x18\x07 \x01(\r\x12\x15\n\rsession_ttl_s\x18\x08 \x01(\x01\x12\x16\n\x0emax_resolution\x18\t \x01(\r\x12\x12\n\nmax_frames\x18\n \x01(\r\x12\x1e\n\x16max_instruction_tokens\x18\x0b \x01(\r\x12\x13\n\x0bmax_streams\x18\x0c \x01(\r\"\x92\x01\n\x13StartEpisodeRequest\x12\x13\n\x0binstruction\x18\x01 \x01(\t\x12#\n\x07pyramid\x18\x02 \x01(\x0b\x32\x12.memvln.v1.Pyramid\x12-\n\x08\x65xecutor\x18\x03 \x01(\x0b\x32\x1b.memvln.v1.ExecutorSettings\x12\x12\n\nsession_id\x18\x04 \x01(\t\"\x92\x01\n\x11StartEpisodeReply\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12#\n\x07pyramid\x18\x02 \x01(\x0b\x32\x12.memvln.v1.Pyramid\x12\x15\n\rexecutor_mode\x18\x03 \x01(\t\x12\x15\n\rsession_ttl_s\x18\x04 \x01(\x01\x12\x16\n\x0esession_secret\x18\x05 \x01(\t\"6\n\x08RawImage\x12\x0b\n\x03rgb\x18\x01 \x01(\x0c\x12\r\n\x05width\x18\x02 \x01(\r\x12\x0e\n\x06height\x18\x03 \x01(\r\"\xa1\x01\n\x0bStepRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x11\n\x07\x65ncoded\x18\x02 \x01(\x0cH\x00\x12\"\n\x03raw\x18\x03 \x01(\x0b\x32\x13.memvln.v1.RawImageH\x00\x12\x14\n\x0c\x63\x61pture_time\x18\x04 \x01(\x01\x12\x10\n\x08\x66rame_id\x18\x05 \x01(\x04\x12\x16\n\x0esession_secret\x18\x06 \x01(\tB\x07\n\x05image\"?\n\x08Velocity\x12\x0e\n\x06linear\x18\x01 \x01(\x01\x12\x0f\n\x07\x61ngular\x18\x02 \x01(\x01\x12\x12\n\nduration_s\x18\x03 \x01(\x01\"\xc5\x03\n\tStepReply\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x10\n\x08\x66rame_id\x18\x02 \x01(\x04\x12\x14\n\x0c\x63\x61pture_time\x18\x03 \x01(\x01\x12\x12\n\nsuperseded\x18\x04 \x01(\x08\x12\x11\n\taction_id\x18\x05 \x01(\r\x12\x0e\n\x06\x61\x63tion\x18\x06 \x01(\t\x12\x11\n\tlow_level\x18\x07 \x03(\t\x12%\n\x08velocity\x18\x08 \x01(\x0b\x32\x13.memvln.v1.Velocity\x12\x0e\n\x06logits\x18\t \x03(\x02\x12\x37\n\nlatency_ms\x18\n \x03(\x0b\x32#.memvln.v1.StepReply.LatencyMsEntry\x12\x19\n\x11tokens_recomputed\x18\x0b \x01(\r\x12\x15\n\rtokens_reused\x18\x0c \x01(\r\x12\x1b\n\x13server_receive_time\x18\r \x01(\x01\x12\x19\n\x11server_reply_time\x18\x0e \x01(\x01\x12\x0c\n\x04step\x18\x0f \x01(\x04\x12\x18\n\x10tokens_rerotated\x18\x10 \x01(\r\x1a\x30\n\x0eLatencyMsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"?\n\x11\x45ndEpisodeRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x16\n\x0esession_secret\x18\x02 \x01(\t\" \n\x0f\x45ndEpisodeReply\x12\r\n\x05steps\x18\x01 \x01(\x04\x32\xca\x02\n\x06Policy\x12\x34\n\x04Info\x12\x16.memvln.v1.InfoRequest\x1a\x14.memvln.v1.InfoReply\x12L\n\x0cStartEpisode\x12\x1e.memvln.v1.StartEpisodeRequest\x1a\x1c.memvln.v1.StartEpisodeReply\x12\x34\n\x04Step\x12\x16.memvln.v1.StepRequest\x1a\x14.memvln.v1.StepReply\x12>\n\nStepStream\x12\x16.memvln.v1.StepRequest\x1a\x14.memvln.v1.StepReply(\x01\x30\x01\x12\x46\n\nEndEpisode\x12\x1c.memvln.v1.EndEpisodeRequest\x1a\x1a.memvln.v1.EndEpisodeReplyb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -40,25 +40,25 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_INFOREQUEST']._serialized_start=185
   _globals['_INFOREQUEST']._serialized_end=198
   _globals['_INFOREPLY']._serialized_start=201
-  _globals['_INFOREPLY']._serialized_end=387
-  _globals['_STARTEPISODEREQUEST']._serialized_start=390
-  _globals['_STARTEPISODEREQUEST']._serialized_end=536
-  _globals['_STARTEPISODEREPLY']._serialized_start=538
-  _globals['_STARTEPISODEREPLY']._serialized_end=660
-  _globals['_RAWIMAGE']._serialized_start=662
-  _globals['_RAWIMAGE']._serialized_end=716
-  _globals['_STEPREQUEST']._serialized_start=719
-  _globals['_STEPREQUEST']._serialized_end=856
-  _globals['_VELOCITY']._serialized_start=858
-  _globals['_VELOCITY']._serialized_end=921
-  _globals['_STEPREPLY']._serialized_start=924
-  _globals['_STEPREPLY']._serialized_end=1377
-  _globals['_STEPREPLY_LATENCYMSENTRY']._serialized_start=1329
-  _globals['_STEPREPLY_LATENCYMSENTRY']._serialized_end=1377
-  _globals['_ENDEPISODEREQUEST']._serialized_start=1379
-  _globals['_ENDEPISODEREQUEST']._serialized_end=1418
-  _globals['_ENDEPISODEREPLY']._serialized_start=1420
-  _globals['_ENDEPISODEREPLY']._serialized_end=1452
-  _globals['_POLICY']._serialized_start=1455
-  _globals['_POLICY']._serialized_end=1785
+  _globals['_INFOREPLY']._serialized_end=484
+  _globals['_STARTEPISODEREQUEST']._serialized_start=487
+  _globals['_STARTEPISODEREQUEST']._serialized_end=633
+  _globals['_STARTEPISODEREPLY']._serialized_start=636
+  _globals['_STARTEPISODEREPLY']._serialized_end=782
+  _globals['_RAWIMAGE']._serialized_start=784
+  _globals['_RAWIMAGE']._serialized_end=838
+  _globals['_STEPREQUEST']._serialized_start=841
+  _globals['_STEPREQUEST']._serialized_end=1002
+  _globals['_VELOCITY']._serialized_start=1004
+  _globals['_VELOCITY']._serialized_end=1067
+  _globals['_STEPREPLY']._serialized_start=1070
+  _globals['_STEPREPLY']._serialized_end=1523
+  _globals['_STEPREPLY_LATENCYMSENTRY']._serialized_start=1475
+  _globals['_STEPREPLY_LATENCYMSENTRY']._serialized_end=1523
+  _globals['_ENDEPISODEREQUEST']._serialized_start=1525
+  _globals['_ENDEPISODEREQUEST']._serialized_end=1588
+  _globals['_ENDEPISODEREPLY']._serialized_start=1590
+  _globals['_ENDEPISODEREPLY']._serialized_end=1622
+  _globals['_POLICY']._serialized_start=1625
+  _globals['_POLICY']._serialized_end=1955
 # @@protoc_insertion_point(module_scope)

@@ -1,14 +1,21 @@
 """The gRPC policy server: one loaded bundle, one session per robot (memvln.proto).
 
-    StartEpisode ──> SessionManager.open ──> base.fork() (own memory, vision cache, KV)
-    Step ──> decode + check frame ──> SessionManager.submit ──> wait ──> StepReply
-    StepStream: a reader thread submits every frame as it arrives (a newer one replaces the
-                queued one), the handler yields the replies in frame order
+    StartEpisode ──> limits (pyramid, instruction, memory plan) ──> SessionManager.open
+                     ──> base.fork() (own memory, vision cache, KV) ──> id + session_secret
+    Step ──> id + secret ──> decode + check frame ──> SessionManager.submit ──> wait ──> StepReply
+    StepStream: one of --max-streams slots, bound to the session of its first frame; a reader
+                thread submits every frame as it arrives (a newer one replaces the queued one),
+                the handler yields the replies in frame order and ends a stream idle for
+                --stream-idle-s. Its handler thread comes from a pool sized so that the slots
+                never take the threads unary calls (Info, health, StartEpisode, Step) need.
 
 Every refusal is a precise status with a one-line message and touches only the calling session:
-UNAUTHENTICATED (token), NOT_FOUND (session), INVALID_ARGUMENT (frame, instruction, settings),
-RESOURCE_EXHAUSTED (--max-sessions; oversized messages are refused by gRPC itself), ABORTED (a
-frame replaced by a newer one), INTERNAL (a policy fault: NaN logits, a provider error).
+UNAUTHENTICATED (token), NOT_FOUND (session, or not its secret), INVALID_ARGUMENT (undecodable
+request, frame, instruction, pyramid, settings), RESOURCE_EXHAUSTED (--max-sessions,
+--max-streams, pyramid slots, the memory budget; oversized messages are refused by gRPC itself),
+DEADLINE_EXCEEDED (an idle stream), ABORTED (a frame replaced by a newer one), CANCELLED (a frame
+whose caller left before its step ran: dropped, not computed), INTERNAL (a policy fault only: NaN
+logits, a provider error).
 """
 
 from __future__ import annotations
@@ -32,8 +39,18 @@ from memvln_edge.policy import PolicyFault
 from memvln_edge.serve import memvln_pb2 as pb
 from memvln_edge.serve import memvln_pb2_grpc as pb_grpc
 from memvln_edge.serve.frames import FrameRejected, decode_request
+from memvln_edge.serve.limits import (
+    DEFAULT_MAX_INSTRUCTION_TOKENS,
+    MAX_RESOLUTION,
+    MemoryBudget,
+    OverBudget,
+    check_instruction_length,
+    check_limit,
+    check_pyramid,
+)
 from memvln_edge.serve.metrics import ServeMetrics
 from memvln_edge.serve.sessions import (
+    CallerGone,
     SessionClosed,
     SessionExists,
     SessionManager,
@@ -45,7 +62,8 @@ from memvln_edge.spec import PyramidConfig
 
 SERVICE_NAME = "memvln.v1.Policy"
 SESSION_METADATA = "x-session-id"  # what a load balancer hashes on (docs/deployment.md)
-MAX_PYRAMIDS = 4  # distinct pyramids at once (each a fork of the loaded sessions: a bound on state)
+MAX_PYRAMIDS = 4  # live custom pyramids (each a fork of the loaded sessions: a bound on state)
+STREAM_IDLE_S = 30.0  # a camera stream sends frames many times a second
 
 
 @dataclass(frozen=True)
@@ -61,6 +79,15 @@ class ServeConfig:
     max_message_bytes: int = 16 * 1024 * 1024
     token: str | None = None
     tls: tuple[bytes, bytes] | None = None  # (certificate chain, private key), PEM
+    # None: the loaded pyramid's largest side / frame count (a session may not ask for more).
+    max_resolution: int | None = None
+    max_frames: int | None = None
+    max_instruction_tokens: int = DEFAULT_MAX_INSTRUCTION_TOKENS
+    max_streams: int | None = None  # None: --max-sessions
+    stream_idle_s: float = STREAM_IDLE_S
+    # MiB for the model and every session (the profile's memory_mb or the host's available
+    # memory at start); None: sessions' memory plans are not counted.
+    memory_mb: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("max_sessions", "max_concurrent", "max_pixels", "max_message_bytes"):
@@ -69,6 +96,19 @@ class ServeConfig:
                 raise MemVLNError(
                     f"--{name.replace('_', '-')} {value!r} is not valid; expected a positive integer"
                 )
+        check_limit(self.max_instruction_tokens, "--max-instruction-tokens", 1, 100_000)
+        if self.max_resolution is not None:
+            check_limit(self.max_resolution, "--max-resolution", 32, MAX_RESOLUTION)
+        for name in ("max_frames", "max_streams"):
+            if getattr(self, name) is not None:
+                check_limit(getattr(self, name), f"--{name.replace('_', '-')}", 1, 100_000)
+        if not (self.stream_idle_s > 0 and self.stream_idle_s < float("inf")):
+            raise MemVLNError(
+                f"--stream-idle-s {self.stream_idle_s} is not valid; expected a positive number "
+                "of s"
+            )
+        if self.memory_mb is not None and not (0 < self.memory_mb < float("inf")):
+            raise MemVLNError(f"memory_mb {self.memory_mb} is not valid; expected positive MiB")
         if not (0 <= self.port <= 65535):
             raise MemVLNError(f"--port {self.port} is not valid; expected 0..65535 (0 = any free)")
         if not (self.session_ttl_s > 0 and self.session_ttl_s < float("inf")):
@@ -77,7 +117,7 @@ class ServeConfig:
             )
 
 
-# -- authentication --------------------------------------------------------------------------
+# -- authentication and decoding ---------------------------------------------------------------
 class TokenInterceptor(grpc.ServerInterceptor):
     """Every call (health included) must carry ``authorization: Bearer <token>``."""
 
@@ -88,7 +128,9 @@ class TokenInterceptor(grpc.ServerInterceptor):
     def intercept_service(self, continuation, details):
         metadata = dict(details.invocation_metadata or ())
         got = metadata.get("authorization", "")
-        if hmac.compare_digest(str(got).encode(), self._expected):
+        if isinstance(got, bytes):  # a binary header: never the token
+            got = got.decode("latin-1")
+        if hmac.compare_digest(got.encode("utf-8", "replace"), self._expected):
             return continuation(details)
         self._on_refuse()
         why = "wrong bearer token" if got else "no bearer token"
@@ -97,6 +139,78 @@ class TokenInterceptor(grpc.ServerInterceptor):
         if handler is None:
             return None
         return _refusing(handler, grpc.StatusCode.UNAUTHENTICATED, message)
+
+
+class _Undecodable:
+    """What a request that is not its message type deserialises to; the handler refuses it."""
+
+    def __init__(self, message: str) -> None:
+        self.message = message
+
+
+class BadRequest(Exception):
+    """An undecodable message inside a request stream (its reader ends the stream)."""
+
+
+class DecodeInterceptor(grpc.ServerInterceptor):
+    """Bytes that do not parse as the method's request are INVALID_ARGUMENT naming the type, not
+    gRPC's INTERNAL "Exception deserializing request" (INTERNAL is a policy fault here)."""
+
+    def __init__(self, on_refuse: Any = None) -> None:
+        self._on_refuse = on_refuse or (lambda: None)
+
+    def intercept_service(self, continuation, details):
+        handler = continuation(details)
+        if handler is None or handler.request_deserializer is None:
+            return handler
+        parse, method = handler.request_deserializer, details.method
+        on_refuse = self._on_refuse
+
+        def safe(data: bytes) -> Any:
+            try:
+                return parse(data)
+            except Exception as exc:  # DecodeError, invalid UTF-8 in a string field, ...
+                return _Undecodable(
+                    f"{method}: the request's {len(data):,} bytes do not parse as its message "
+                    f"({type(exc).__name__}); expected a serialized request of memvln.proto"
+                )
+
+        def refuse(request: Any, context: Any) -> None:
+            on_refuse()
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
+
+        def unary(behavior):
+            def run(request, context):
+                if isinstance(request, _Undecodable):
+                    refuse(request, context)
+                return behavior(request, context)
+
+            return run
+
+        def streamed(behavior):
+            def checked(requests):
+                for request in requests:
+                    if isinstance(request, _Undecodable):
+                        on_refuse()
+                        raise BadRequest(request.message)
+                    yield request
+
+            def run(requests, context):
+                return behavior(checked(requests), context)
+
+            return run
+
+        kind = (
+            "stream_stream"
+            if handler.request_streaming and handler.response_streaming
+            else "stream_unary"
+            if handler.request_streaming
+            else "unary_stream"
+            if handler.response_streaming
+            else "unary_unary"
+        )
+        wrap = streamed if handler.request_streaming else unary
+        return handler._replace(request_deserializer=safe, **{kind: wrap(getattr(handler, kind))})
 
 
 def _refusing(handler: Any, code: grpc.StatusCode, message: str) -> Any:
@@ -125,9 +239,55 @@ def _pyramid_message(p: Any) -> pb.Pyramid:
     return pb.Pyramid(counts=list(p.counts), resolutions=list(p.resolutions), variant=p.variant)
 
 
+class _Pyramids:
+    """The loaded policy per pyramid: the server's own (always), and a fork per custom pyramid
+    that live sessions ask, counted: the last session of one frees it. Thread-safe."""
+
+    def __init__(self, base: Any, limit: int) -> None:
+        self.base, self.limit = base, limit
+        self._own = json.dumps(base.pyramid.as_dict())
+        self._held: dict[str, list] = {}  # key -> [policy, sessions]
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._held)
+
+    def acquire(self, pyramid: PyramidConfig) -> tuple[Any, Any]:
+        """(policy, release) for ``pyramid``. Raises TooManySessions past ``limit`` live custom
+        pyramids."""
+        key = json.dumps(pyramid.as_dict())
+        if key == self._own:
+            return self.base, lambda: None
+        with self._lock:
+            entry = self._held.get(key)
+            if entry is None:
+                if len(self._held) >= self.limit:
+                    raise TooManySessions(
+                        f"{len(self._held)} custom pyramids are in use by open sessions (at most "
+                        f"{self.limit}); expected one of theirs, or the server's own (leave "
+                        "pyramid unset)"
+                    )
+                entry = self._held[key] = [with_pyramid(self.base, pyramid), 0]
+            entry[1] += 1
+        done = threading.Event()
+
+        def release() -> None:
+            if done.is_set():
+                return
+            done.set()
+            with self._lock:
+                entry[1] -= 1
+                if entry[1] == 0 and self._held.get(key) is entry:
+                    del self._held[key]
+
+        return entry[0], release
+
+
 class PolicyService(pb_grpc.PolicyServicer):
     """``policy`` is the loaded base policy (OnnxPolicy: ``fork()``, ``pyramid``, ``name``);
-    ``executor`` the profile's ExecutorConfig, the default of every session."""
+    ``executor`` the profile's ExecutorConfig, the default of every session. Raises MemVLNError
+    when the config's limits refuse the loaded pyramid itself."""
 
     def __init__(
         self,
@@ -142,15 +302,30 @@ class PolicyService(pb_grpc.PolicyServicer):
         self.executor = executor or ExecutorConfig()
         self.metrics = metrics or ServeMetrics()
         self.bundle_name = bundle_name
-        self._bases = {json.dumps(policy.pyramid.as_dict()): policy}
-        self._bases_lock = threading.Lock()
+        own = policy.pyramid
+        self.max_resolution = config.max_resolution or max(own.resolutions)
+        self.max_frames = config.max_frames or sum(own.counts)
+        self.max_streams = config.max_streams or config.max_sessions
+        bundle = getattr(policy, "bundle", None)  # None: a stand-in policy (tests)
+        self.factor = bundle.geometry.factor if bundle is not None else 32
+        try:
+            check_pyramid(own, self.max_resolution, self.max_frames, self.factor)
+        except MemVLNError as exc:
+            raise MemVLNError(f"the loaded bundle's own {exc}") from None
+        self.pyramids = _Pyramids(policy, MAX_PYRAMIDS)
+        self.budget = None
+        if config.memory_mb is not None:
+            self.budget = MemoryBudget(config.memory_mb, self._plan, own)
         self._reset_lock = threading.Lock()
+        self._streams = 0
+        self._streams_lock = threading.Lock()
         self.sessions = SessionManager(
             config.max_sessions,
             config.max_concurrent,
             config.session_ttl_s,
             on_change=self.metrics.sessions.set,
             on_superseded=self.metrics.superseded.inc,
+            on_dropped=self.metrics.dropped.inc,
         )
 
     # -- helpers -----------------------------------------------------------------------------
@@ -158,49 +333,50 @@ class PolicyService(pb_grpc.PolicyServicer):
         self.metrics.fault(code)
         context.abort(code, message)
 
-    def _base_for(self, request_pyramid: Any) -> Any:
-        """The loaded policy for a session's pyramid: the server's, or one loaded for it
-        (sessions asking the same pyramid share it). Raises MemVLNError, TooManySessions."""
-        base = self.base
+    def _plan(self, pyramid: Any) -> dict[str, Any]:
+        from memvln_edge.runtime import memplan
+
+        b = self.base.bundle
+        return memplan.plan(
+            memplan.bundle_shapes(b),
+            memplan.bundle_weights_mb(b),
+            0.0,
+            pyramid,
+            getattr(self.base, "decoder_chunk", 0) or 0,
+        )
+
+    def _pyramid_of(self, request_pyramid: Any) -> PyramidConfig:
+        """The session's pyramid: the server's, with the request's fields over it, within the
+        server's limits. Raises MemVLNError naming the field and the limit."""
+        own = self.base.pyramid
         if not request_pyramid.ListFields():
-            return base
+            return own
         p = request_pyramid
         for name in ("counts", "resolutions"):
             if len(getattr(p, name)) not in (0, 3):
                 raise MemVLNError(
-                    f"pyramid.{name} {list(getattr(p, name))} is not valid; expected 3 values "
+                    f"pyramid.{name} has {len(getattr(p, name))} values; expected 3 values "
                     "(immediate, short-term, long-term) or none"
                 )
         merged = PyramidConfig(
-            counts=tuple(p.counts) or base.pyramid.counts,
-            resolutions=tuple(p.resolutions) or base.pyramid.resolutions,
-            variant=p.variant or base.pyramid.variant,
-            long_term_sampling=base.pyramid.long_term_sampling,
-        ).validate("pyramid", multiple=base.bundle.geometry.factor)
-        key = json.dumps(merged.as_dict())
-        with self._bases_lock:
-            if key in self._bases:
-                return self._bases[key]
-            if len(self._bases) >= MAX_PYRAMIDS:
-                raise TooManySessions(
-                    f"{len(self._bases)} pyramids are loaded (at most {MAX_PYRAMIDS}); expected "
-                    "one of theirs, or the server's own (leave pyramid unset)"
-                )
-            variant = with_pyramid(base, merged)
-            self._bases[key] = variant
-            return variant
+            counts=tuple(p.counts) or own.counts,
+            resolutions=tuple(p.resolutions) or own.resolutions,
+            variant=p.variant[:40] or own.variant,
+            long_term_sampling=own.long_term_sampling,
+        )
+        return check_pyramid(merged, self.max_resolution, self.max_frames, self.factor)
 
     def _executor_for(self, settings: Any) -> ExecutorConfig:
         d = self.executor
         return ExecutorConfig(
-            mode=settings.mode or d.mode,
+            mode=settings.mode[:40] or d.mode,
             max_linear=settings.max_linear or d.max_linear,
             max_angular=settings.max_angular or d.max_angular,
         )
 
-    def _session(self, session_id: str, context: Any) -> Any:
+    def _session(self, session_id: str, secret: str, context: Any) -> Any:
         try:
-            return self.sessions.get(session_id)
+            return self.sessions.get(session_id, secret)
         except SessionNotFound as exc:
             self._abort(context, grpc.StatusCode.NOT_FOUND, str(exc))
 
@@ -215,23 +391,54 @@ class PolicyService(pb_grpc.PolicyServicer):
             max_sessions=self.config.max_sessions,
             sessions=len(self.sessions),
             session_ttl_s=self.config.session_ttl_s,
+            max_resolution=self.max_resolution,
+            max_frames=self.max_frames,
+            max_instruction_tokens=self.config.max_instruction_tokens,
+            max_streams=self.max_streams,
         )
 
     def StartEpisode(self, request, context):  # noqa: N802
         from memvln_edge.assembler import check_instruction
 
-        def make() -> tuple[Any, Any, Any]:
+        def make() -> tuple[Any, Any, Any, Any]:
+            # Everything bounded first: nothing is tokenised, forked or reserved for a request
+            # that asks more than the server was started with.
             check_instruction(request.instruction, "instruction")
-            base = self._base_for(request.pyramid)
+            check_instruction_length(
+                getattr(self.base, "assembler", None),
+                request.instruction,
+                self.config.max_instruction_tokens,
+                "the server's --max-instruction-tokens",
+            )
+            pyramid = self._pyramid_of(request.pyramid)
             executor = Executor(self._executor_for(request.executor))
-            policy = base.fork()
-            with self._reset_lock:  # the shared tokenizer, once per episode
-                policy.reset(request.instruction)
-            return policy, executor, policy.pyramid
+            free_memory = (
+                # len - 1: this session's own slot is reserved already
+                self.budget.reserve(pyramid, len(self.sessions) - 1) if self.budget else _nothing
+            )
+            try:
+                base, free_pyramid = self.pyramids.acquire(pyramid)
+            except BaseException:
+                free_memory()
+                raise
+
+            def release() -> None:
+                free_pyramid()
+                free_memory()
+
+            try:
+                policy = base.fork()
+                with self._reset_lock:  # the shared tokenizer, once per episode
+                    policy.reset(request.instruction)
+            except BaseException:
+                release()
+                raise
+
+            return policy, executor, policy.pyramid, release
 
         try:
             s = self.sessions.open(make, request.instruction, request.session_id)
-        except TooManySessions as exc:
+        except (TooManySessions, OverBudget) as exc:
             self._abort(context, grpc.StatusCode.RESOURCE_EXHAUSTED, str(exc))
         except SessionExists as exc:
             self._abort(context, grpc.StatusCode.ALREADY_EXISTS, str(exc))
@@ -242,19 +449,23 @@ class PolicyService(pb_grpc.PolicyServicer):
             pyramid=_pyramid_message(s.pyramid),
             executor_mode=s.executor.config.mode,
             session_ttl_s=self.config.session_ttl_s,
+            session_secret=s.secret,
         )
 
     def EndEpisode(self, request, context):  # noqa: N802
         try:
-            s = self.sessions.close(request.session_id)
+            s = self.sessions.close(request.session_id, request.session_secret)
         except SessionNotFound as exc:
             self._abort(context, grpc.StatusCode.NOT_FOUND, str(exc))
         return pb.EndEpisodeReply(steps=s.steps)
 
-    def _submit(self, request, context) -> tuple[Any, Any, float, float]:
-        """Decode, check and queue one frame: (session, job, receive time, decode ms)."""
+    def _submit(self, request, context, alive, bind=None) -> tuple[Any, Any, float, float]:
+        """Decode, check and queue one frame: (session, job, receive time, decode ms).
+        ``bind(session)`` may refuse the session first (a stream's)."""
         received = time.time()
-        s = self._session(request.session_id, context)
+        s = self._session(request.session_id, request.session_secret, context)
+        if bind is not None:
+            bind(s)
         t0 = time.perf_counter()
         try:
             image = decode_request(request, self.config.max_pixels)
@@ -262,7 +473,7 @@ class PolicyService(pb_grpc.PolicyServicer):
             self._abort(context, grpc.StatusCode.INVALID_ARGUMENT, f"session {s.id}: {exc}")
         decode_ms = (time.perf_counter() - t0) * 1000.0
         try:
-            job = self.sessions.submit(s, image, request.frame_id)
+            job = self.sessions.submit(s, image, request.frame_id, alive)
         except SessionNotFound as exc:
             self._abort(context, grpc.StatusCode.NOT_FOUND, str(exc))
         return s, job, received, decode_ms
@@ -303,6 +514,8 @@ class PolicyService(pb_grpc.PolicyServicer):
             self._abort(context, grpc.StatusCode.DEADLINE_EXCEEDED, f"session {s.id}: step late")
         except Superseded as exc:
             self._abort(context, grpc.StatusCode.ABORTED, str(exc))
+        except CallerGone as exc:  # nobody reads this status; the metrics count it
+            self._abort(context, grpc.StatusCode.CANCELLED, str(exc))
         except (SessionClosed, SessionNotFound) as exc:
             self._abort(context, grpc.StatusCode.NOT_FOUND, str(exc))
         except MemVLNError as exc:
@@ -317,30 +530,124 @@ class PolicyService(pb_grpc.PolicyServicer):
             )
 
     def Step(self, request, context):  # noqa: N802
-        s, job, received, decode_ms = self._submit(request, context)
+        def alive() -> bool:
+            left = _remaining(context)
+            return context.is_active() and (left is None or left > 0)
+
+        s, job, received, decode_ms = self._submit(request, context, alive)
         self._wait(job, s, context)
         return self._reply(request, s, job, received, decode_ms)
 
+    # -- streams -----------------------------------------------------------------------------
+    def _take_stream(self) -> Any:
+        """A stream slot's release function, or None when --max-streams are open."""
+        with self._streams_lock:
+            if self._streams >= self.max_streams:
+                return None
+            self._streams += 1
+            self.metrics.streams.set(self._streams)
+        done = threading.Event()
+
+        def release() -> None:
+            if not done.is_set():
+                done.set()
+                with self._streams_lock:
+                    self._streams -= 1
+                    self.metrics.streams.set(self._streams)
+
+        return release
+
     def StepStream(self, request_iterator, context):  # noqa: N802
+        release = self._take_stream()
+        if release is None:
+            self._abort(
+                context,
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"{self.max_streams} streams are open, this server's --max-streams; expected "
+                "unary Step, or a stream once another ends",
+            )
+        bound: list[Any] = []  # the session of the stream's first frame
+
+        def unbind() -> None:
+            release()
+            if bound:
+                with bound[0].lock:
+                    bound[0].streams -= 1
+                bound.clear()
+
+        # A cancelled or broken call may never resume this generator: free its slot then too.
+        context.add_callback(unbind)
+        try:
+            yield from self._stream(request_iterator, context, bound)
+        finally:
+            unbind()
+
+    def _bind(self, bound: list, s: Any, context: Any) -> None:
+        if bound:
+            if bound[0] is not s:
+                self._abort(
+                    context,
+                    grpc.StatusCode.INVALID_ARGUMENT,
+                    f"this stream is bound to session {bound[0].id} (its first frame's); "
+                    "expected every frame of a stream to name it",
+                )
+            return
+        with s.lock:
+            if s.streams >= 1:
+                busy = True
+            else:
+                busy, s.streams = False, s.streams + 1
+        if busy:
+            self._abort(
+                context,
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"session {s.id} has a stream open already; expected one stream a session (or "
+                f"unary Step; an abandoned stream ends after --stream-idle-s "
+                f"{self.config.stream_idle_s:g} s)",
+            )
+        bound.append(s)
+
+    def _stream(self, request_iterator, context, bound: list):
         pending: queue.Queue = queue.Queue()
         failure: list[tuple[grpc.StatusCode, str]] = []
+        collect = _Collect(failure)
 
         def read() -> None:
             try:
                 for request in request_iterator:
-                    pending.put((request, *self._submit(request, _Collect(failure))))
+                    item = self._submit(
+                        request,
+                        collect,
+                        context.is_active,
+                        bind=lambda s: self._bind(bound, s, collect),
+                    )
+                    pending.put((request, *item))
             except _Refused:
                 pass
+            except BadRequest as exc:
+                failure.append((grpc.StatusCode.INVALID_ARGUMENT, str(exc)))
             except Exception:  # the client went away: nothing left to answer
                 pass
             pending.put(None)
 
+        context.add_callback(lambda: pending.put(_GONE))
         threading.Thread(target=read, name="memvln-stream", daemon=True).start()
+        idle = self.config.stream_idle_s
         while True:
-            item = pending.get()
+            try:
+                item = pending.get(timeout=idle)
+            except queue.Empty:
+                self._abort(
+                    context,
+                    grpc.StatusCode.DEADLINE_EXCEEDED,
+                    f"stream sent no frame for {idle:g} s (the server's --stream-idle-s); "
+                    "expected frames at least that often, or a new stream later",
+                )
+            if item is _GONE:
+                return
             if item is None:
-                if failure:
-                    self._abort(context, *failure[0])
+                if failure:  # counted where it was refused
+                    context.abort(*failure[0])
                 return
             request, s, job, received, decode_ms = item
             try:
@@ -358,6 +665,13 @@ class PolicyService(pb_grpc.PolicyServicer):
             except Exception:
                 self._wait(job, s, context)  # the same statuses as the unary Step
             yield self._reply(request, s, job, received, decode_ms)
+
+
+_GONE = object()  # the stream's call ended (cancelled, disconnected)
+
+
+def _nothing() -> None:
+    pass
 
 
 def _remaining(context: Any) -> float | None:
@@ -399,7 +713,8 @@ class PolicyServer:
         self.config = config
         self.metrics = ServeMetrics()
         self.service = PolicyService(policy, config, executor, self.metrics, bundle_name)
-        interceptors = []
+        # The token first: a caller without it learns nothing, not even that its bytes are bad.
+        interceptors: list[Any] = []
         if config.token is not None:
             interceptors.append(
                 TokenInterceptor(
@@ -407,13 +722,18 @@ class PolicyServer:
                     lambda: self.metrics.fault(grpc.StatusCode.UNAUTHENTICATED),
                 )
             )
+        interceptors.append(
+            DecodeInterceptor(lambda: self.metrics.fault(grpc.StatusCode.INVALID_ARGUMENT))
+        )
         options = [
             ("grpc.max_receive_message_length", config.max_message_bytes),
             ("grpc.max_send_message_length", config.max_message_bytes),
             ("grpc.so_reuseport", 0),  # a second server on the same port must fail, not share
         ]
-        # Handlers block while their step runs; a stream holds one for its lifetime.
-        workers = 2 * config.max_sessions + config.max_concurrent + 4
+        # Handlers block while their step runs; a stream holds one for its lifetime, so the pool
+        # is the stream slots plus room for every session's unary calls and Info/health: no
+        # number of open streams (they are capped) can queue a unary call behind them.
+        workers = self.service.max_streams + 2 * config.max_sessions + config.max_concurrent + 4
         self._server = grpc.server(
             ThreadPoolExecutor(workers, thread_name_prefix="memvln-rpc"),
             interceptors=interceptors,

@@ -6,11 +6,15 @@
                  worker pool of --max-concurrent threads ──> policy.step(frame) ──> Job done
 
 A drain task runs ONE frame and then re-queues itself behind the other sessions' tasks, so a busy
-session cannot starve the rest. Knows nothing of gRPC: the server maps these errors to statuses.
+session cannot starve the rest. A frame whose caller has gone (deadline passed, cancelled) is
+dropped when its turn comes, before it costs a step. A session is found by its id AND its secret
+(compared in constant time): a caller with the id alone gets the same SessionNotFound as for an
+unknown id. Knows nothing of gRPC: the server maps these errors to statuses.
 """
 
 from __future__ import annotations
 
+import hmac
 import re
 import secrets
 import threading
@@ -49,12 +53,17 @@ class SessionClosed(SessionError):
     """The session ended (EndEpisode or expiry) while the frame waited."""
 
 
+class CallerGone(SessionError):
+    """The frame's caller left (deadline passed, cancelled, disconnected) before its step ran."""
+
+
 @dataclass(eq=False)
 class Job:
     """One submitted frame; ``wait`` blocks for the step's output or raises its error."""
 
     image: np.ndarray
     frame_id: int = 0
+    alive: Callable[[], bool] | None = None  # False once nobody waits for the output
     submitted: float = field(default_factory=time.perf_counter)
     started: float | None = None
     output: Any = None
@@ -92,7 +101,10 @@ class Session:
     executor: Any  # memvln_edge.executor.Executor
     pyramid: Any
     last_used: float
+    secret: str = field(default="", repr=False)  # the capability StartEpisode hands out
+    release: Callable[[], None] | None = None  # frees what the server reserved for it, once
     steps: int = 0
+    streams: int = 0  # StepStreams bound to it
     pending: Job | None = None
     scheduled: bool = False  # a drain task is queued or running
     closed: bool = False
@@ -111,6 +123,7 @@ class SessionManager:
         clock: Callable[[], float] = time.monotonic,
         on_change: Callable[[int], None] | None = None,
         on_superseded: Callable[[], None] | None = None,
+        on_dropped: Callable[[], None] | None = None,
     ) -> None:
         self.max_sessions, self.max_concurrent, self.ttl_s = max_sessions, max_concurrent, ttl_s
         self.clock = clock
@@ -119,6 +132,7 @@ class SessionManager:
         self._pool = ThreadPoolExecutor(max_concurrent, thread_name_prefix="memvln-step")
         self._on_change = on_change or (lambda n: None)
         self._on_superseded = on_superseded or (lambda: None)
+        self._on_dropped = on_dropped or (lambda: None)
         self._reaper: threading.Thread | None = None
         self._stopping = threading.Event()
 
@@ -129,13 +143,14 @@ class SessionManager:
     # -- table -----------------------------------------------------------------------------
     def open(
         self,
-        make: Callable[[], tuple[Any, Any, Any]],
+        make: Callable[[], tuple[Any, Any, Any, Callable[[], None] | None]],
         instruction: str,
         session_id: str = "",
     ) -> Session:
-        """A new session whose (policy, executor, pyramid) ``make()`` builds (called only when
-        there is room; it may raise). Raises TooManySessions, SessionExists, ValueError (a
-        malformed proposed id)."""
+        """A new session whose (policy, executor, pyramid, release) ``make()`` builds (called
+        only when there is room; it may raise, and then has released what it took). ``release``
+        (or None) is called once when the session ends or expires. Raises TooManySessions,
+        SessionExists, ValueError (a malformed proposed id)."""
         if session_id and not SESSION_ID.fullmatch(session_id):
             raise ValueError(
                 f"session id {session_id[:80]!r} is not valid; expected 8-64 characters of "
@@ -154,9 +169,12 @@ class SessionManager:
             sid = session_id or secrets.token_hex(16)
             # Reserve the slot before the (possibly slow) build, so two racing opens cannot
             # both pass the limit.
-            self._sessions[sid] = placeholder = Session(sid, None, instruction, None, None, 0.0)
+            placeholder = Session(
+                sid, None, instruction, None, None, 0.0, secret=secrets.token_urlsafe(24)
+            )
+            self._sessions[sid] = placeholder
         try:
-            policy, executor, pyramid = make()
+            policy, executor, pyramid, release = make()
         except BaseException:
             with self._lock:
                 self._sessions.pop(sid, None)
@@ -167,28 +185,34 @@ class SessionManager:
                 executor,
                 pyramid,
             )
+            placeholder.release = release
             placeholder.last_used = self.clock()
             n = len(self._sessions)
         self._on_change(n)
         return placeholder
 
-    def get(self, session_id: str) -> Session:
-        """The live session. Raises SessionNotFound (unknown, ended or expired)."""
+    def get(self, session_id: str, secret: str) -> Session:
+        """The live session ``session_id`` if ``secret`` is its secret. Raises SessionNotFound
+        (unknown, ended, expired, or the wrong secret: one message for all, so a caller without
+        the secret learns nothing)."""
         self.expire()
         with self._lock:
             s = self._sessions.get(session_id)
-        if s is None or s.policy is None:
+        # compare_digest takes ASCII str only; a non-ASCII guess is simply wrong.
+        given = secret.encode("utf-8", "replace")
+        if s is None or s.policy is None or not hmac.compare_digest(given, s.secret.encode()):
             raise SessionNotFound(
-                f"session {session_id[:80]!r} is not open on this server (never started here, "
-                f"ended, expired after --session-ttl {self.ttl_s:g} s idle, or its server "
-                "restarted); expected an id from StartEpisode"
+                f"session {session_id[:80]!r} is not open on this server for this caller "
+                f"(never started here, ended, expired after --session-ttl {self.ttl_s:g} s idle, "
+                "its server restarted, or not its session_secret); expected the id and "
+                "session_secret from StartEpisode"
             )
         return s
 
-    def close(self, session_id: str) -> Session:
+    def close(self, session_id: str, secret: str) -> Session:
         """Ends a session: its queued frame fails with SessionClosed, its memory is dropped.
         Raises SessionNotFound."""
-        s = self.get(session_id)
+        s = self.get(session_id, secret)
         self._drop([s], "ended")
         return s
 
@@ -220,12 +244,22 @@ class SessionManager:
         for s in sessions:
             # The session object may live on in a handler's frame; its memory must not.
             s.policy = None
+            release, s.release = s.release, None
+            if release is not None:
+                release()
         self._on_change(n)
 
     # -- frames ----------------------------------------------------------------------------
-    def submit(self, session: Session, image: np.ndarray, frame_id: int = 0) -> Job:
-        """Queue ``image`` for ``session``; a frame still queued for it is Superseded."""
-        job = Job(image, frame_id)
+    def submit(
+        self,
+        session: Session,
+        image: np.ndarray,
+        frame_id: int = 0,
+        alive: Callable[[], bool] | None = None,
+    ) -> Job:
+        """Queue ``image`` for ``session``; a frame still queued for it is Superseded. When its
+        turn comes, a job whose ``alive()`` is False fails with CallerGone without a step."""
+        job = Job(image, frame_id, alive)
         with session.lock:
             if session.closed:
                 raise SessionNotFound(f"session {session.id} has ended")
@@ -253,13 +287,22 @@ class SessionManager:
                 session.scheduled = False
                 return
         job.started = time.perf_counter()
-        try:
-            job.step_index = session.steps
-            output = policy.step(job.image)
-            session.steps += 1
-            job.finish(output)
-        except BaseException as exc:  # noqa: BLE001 - handed to the waiting call
-            job.finish(error=exc)
+        if job.alive is not None and not _alive(job.alive):
+            self._on_dropped()
+            job.finish(
+                error=CallerGone(
+                    f"frame {job.frame_id} of session {session.id}: its caller left before "
+                    "the step ran"
+                )
+            )
+        else:
+            try:
+                job.step_index = session.steps
+                output = policy.step(job.image)
+                session.steps += 1
+                job.finish(output)
+            except BaseException as exc:  # noqa: BLE001 - handed to the waiting call
+                job.finish(error=exc)
         with session.lock:
             session.last_used = self.clock()
             again = session.pending is not None and not session.closed
@@ -286,3 +329,10 @@ class SessionManager:
             sessions = list(self._sessions.values())
         self._drop(sessions, "closed by server shutdown")
         self._pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _alive(check: Callable[[], bool]) -> bool:
+    try:
+        return bool(check())
+    except Exception:  # noqa: BLE001 - a context that cannot say is one nobody waits on
+        return False
