@@ -567,13 +567,16 @@ class PolicyService(pb_grpc.PolicyServicer):
                 "unary Step, or a stream once another ends",
             )
         bound: list[Any] = []  # the session of the stream's first frame
+        once = threading.Lock()
 
-        def unbind() -> None:
+        def unbind() -> None:  # from the callback or the generator's end, whichever is first
+            if not once.acquire(blocking=False):
+                return
             release()
             if bound:
                 with bound[0].lock:
-                    bound[0].streams -= 1
-                bound.clear()
+                    if bound[0].stream is context:
+                        bound[0].stream = None
 
         # A cancelled or broken call may never resume this generator: free its slot then too.
         context.add_callback(unbind)
@@ -582,7 +585,10 @@ class PolicyService(pb_grpc.PolicyServicer):
         finally:
             unbind()
 
-    def _bind(self, bound: list, s: Any, context: Any) -> None:
+    def _bind(self, bound: list, s: Any, context: Any, call: Any) -> None:
+        """Binds the stream ``call`` to session ``s`` on its first frame; refuses a frame of
+        another session, or a session whose stream is still open. An ended stream's binding
+        (its call no longer active) is taken over, so none can leak."""
         if bound:
             if bound[0] is not s:
                 self._abort(
@@ -593,10 +599,9 @@ class PolicyService(pb_grpc.PolicyServicer):
                 )
             return
         with s.lock:
-            if s.streams >= 1:
-                busy = True
-            else:
-                busy, s.streams = False, s.streams + 1
+            busy = s.stream is not None and s.stream is not call and _active(s.stream)
+            if not busy:
+                s.stream = call
         if busy:
             self._abort(
                 context,
@@ -619,7 +624,7 @@ class PolicyService(pb_grpc.PolicyServicer):
                         request,
                         collect,
                         context.is_active,
-                        bind=lambda s: self._bind(bound, s, collect),
+                        bind=lambda s: self._bind(bound, s, collect, context),
                     )
                     pending.put((request, *item))
             except _Refused:
@@ -668,6 +673,13 @@ class PolicyService(pb_grpc.PolicyServicer):
 
 
 _GONE = object()  # the stream's call ended (cancelled, disconnected)
+
+
+def _active(context: Any) -> bool:
+    try:
+        return bool(context.is_active())
+    except Exception:  # noqa: BLE001 - a finished call may refuse to say
+        return False
 
 
 def _nothing() -> None:

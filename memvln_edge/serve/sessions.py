@@ -104,7 +104,7 @@ class Session:
     secret: str = field(default="", repr=False)  # the capability StartEpisode hands out
     release: Callable[[], None] | None = None  # frees what the server reserved for it, once
     steps: int = 0
-    streams: int = 0  # StepStreams bound to it
+    stream: Any = None  # the call of the StepStream bound to it (server-side context)
     pending: Job | None = None
     scheduled: bool = False  # a drain task is queued or running
     closed: bool = False
