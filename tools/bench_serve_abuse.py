@@ -1,0 +1,368 @@
+"""memvln-edge serve under an abusive client: 4 robots stepping over loopback, first alone, then
+while one more client does everything hostile the server must shrug off.
+
+    python tools/bench_serve_abuse.py [--size tiny|bench] [--robots 4] [--steps 40]
+                                      [--abuse-rate R] [--max-concurrent 2] [--work DIR]
+                                      [--max-seconds 600]
+
+Builds (cached in --work) and starts ONE `memvln-edge serve --token-file` subprocess (profile cpu)
+with --max-sessions robots + 2 and --max-streams robots + 2. Run A: the robots (RemotePolicy
+threads, each its own session, instruction and frames) make --steps decisions each; the first (a
+cold session) is not timed. Run B: the same while the abuser loops until the robots are done:
+opens idle StepStreams up to --max-streams (and one past it), StartEpisode with an instruction
+one byte past the server's bound and one exactly at its token bound, pyramids past
+--max-resolution / --max-frames and at them, raw garbage bytes on every method, and Steps and
+EndEpisodes naming the robots' session ids with wrong secrets; --abuse-rate R rounds a second
+(0, the default: as fast as one client can, a flood of a few hundred calls a second). The abuser
+is a process of its own (another machine's client), robots are threads. Run C: the robots alone
+again. Reports per run the robots' steps/s (timed steps / wall time of the slowest robot) and
+p50/p99 round trip, the abuser's calls by status, and the server's peak RSS (VmHWM) against its
+memory plan (weights, base, activations and --max-sessions sessions' KV). Bounded: --steps per
+robot, --max-seconds overall. Ends with one JSON line on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from bench_serve import INSTRUCTIONS, build_bundle  # tools/ is first on sys.path
+
+TOKEN = "bench-abuse-token-0123456789"
+
+
+def status_mb(pid: int, key: str) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return int(line.split()[1]) / 1024.0
+    raise RuntimeError(f"no {key} for pid {pid}")
+
+
+def start_server(bundle: Path, token_file: Path, sessions: int, streams: int, concurrent: int):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "memvln_edge.cli", "serve", "--bundle", str(bundle), "--port", "0",
+         "--token-file", str(token_file), "--max-sessions", str(sessions),
+         "--max-streams", str(streams), "--max-concurrent", str(concurrent)],
+        stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )  # fmt: skip
+    for line in proc.stderr:
+        m = re.search(r"listening on 127\.0\.0\.1:(\d+)", line)
+        if m:
+            threading.Thread(target=proc.stderr.read, daemon=True).start()
+            return proc, int(m[1])
+    raise RuntimeError(f"serve exited ({proc.wait()}) before listening")
+
+
+def robot(target: str, index: int, steps: int, shape, out: dict, barrier) -> None:
+    from memvln_edge.serve.client import RemotePolicy
+
+    rng = np.random.default_rng(index)
+    policy = RemotePolicy(target, token=TOKEN, deadline_ms=60_000)
+    policy.reset(INSTRUCTIONS[index % len(INSTRUCTIONS)])
+    policy.step(rng.integers(0, 256, shape, dtype=np.uint8))  # cold session: untimed
+    out.setdefault("sessions", []).append(policy.session_id)
+    barrier.wait()
+    t0 = time.perf_counter()
+    rtt = []
+    for _ in range(steps - 1):
+        rtt.append(
+            policy.step(rng.integers(0, 256, shape, dtype=np.uint8)).latency_ms["round_trip"]
+        )
+    out[index] = {"wall_s": time.perf_counter() - t0, "rtt": rtt}
+    policy.close()
+
+
+class Abuser:
+    """One client doing every hostile thing in a loop until ``stop`` is set."""
+
+    def __init__(self, target: str, info: Any, sessions: list[str], stop: threading.Event) -> None:
+        import grpc
+
+        from memvln_edge.serve import memvln_pb2 as pb
+        from memvln_edge.serve import memvln_pb2_grpc as pb_grpc
+
+        self.grpc, self.pb = grpc, pb
+        self.channel = grpc.insecure_channel(target)
+        self.stub = pb_grpc.PolicyStub(self.channel)
+        self.md = (("authorization", f"Bearer {TOKEN}"),)
+        self.info, self.sessions, self.stop = info, sessions, stop
+        self.calls: Counter = Counter()
+        self.held: list[Any] = []
+
+    def _call(self, what: str, fn) -> Any:
+        try:
+            result = fn()
+            self.calls[f"{what}:OK"] += 1
+            return result
+        except self.grpc.RpcError as exc:
+            self.calls[f"{what}:{exc.code().name}"] += 1
+            return None
+
+    def _idle_streams(self) -> None:
+        gate = self.stop
+
+        def nothing():
+            gate.wait(600)
+            return
+            yield  # pragma: no cover - a generator that sends nothing
+
+        self.held = [c for c in self.held if not c.done()]  # ended by --stream-idle-s
+        for _ in range(int(self.info.max_streams) + 1 - len(self.held)):
+            call = self.stub.StepStream(nothing(), metadata=self.md)
+            self.held.append(call)
+            threading.Thread(target=lambda c=call: self._drain(c), daemon=True).start()
+
+    def _drain(self, call) -> None:
+        try:
+            for _ in call:
+                pass
+            self.calls["stream:OK"] += 1
+        except self.grpc.RpcError as exc:
+            self.calls[f"stream:{exc.code().name}"] += 1
+
+    def round(self) -> None:
+        pb, info, md = self.pb, self.info, self.md
+        limit = int(info.max_instruction_tokens)
+        self._idle_streams()
+        for instruction in ("x" * (limit * 16 + 1), "go " * limit):
+            reply = self._call(
+                "instruction",
+                lambda i=instruction: self.stub.StartEpisode(
+                    pb.StartEpisodeRequest(instruction=i), metadata=md, timeout=30
+                ),
+            )
+            self._end(reply)
+        side, frames = int(info.max_resolution), int(info.max_frames)
+        for counts, sides in (
+            ([frames + 1, 0, 0], [side] * 3),
+            ([1, 0, 0], [side + 32] * 3),
+            ([1, 0, 0], [8192] * 3),
+            ([frames, 0, 0], [side] * 3),  # the most a session may ask: admitted or over budget
+        ):
+            reply = self._call(
+                "pyramid",
+                lambda c=counts, s=sides: self.stub.StartEpisode(
+                    pb.StartEpisodeRequest(
+                        instruction="go", pyramid=pb.Pyramid(counts=c, resolutions=s)
+                    ),
+                    metadata=md,
+                    timeout=30,
+                ),
+            )
+            self._end(reply)
+        for method in ("StartEpisode", "Step", "EndEpisode", "Info"):
+            call = self.channel.unary_unary(f"/memvln.v1.Policy/{method}")
+            self._call("garbage", lambda c=call: c(b"\xff" * 64, metadata=md, timeout=30))
+        for sid in list(self.sessions):
+            wrong = pb.StepRequest(session_id=sid, session_secret="x" * 32)
+            self._call("wrong_secret", lambda r=wrong: self.stub.Step(r, metadata=md, timeout=30))
+            end = pb.EndEpisodeRequest(session_id=sid, session_secret="")
+            self._call(
+                "wrong_secret", lambda r=end: self.stub.EndEpisode(r, metadata=md, timeout=30)
+            )
+
+    def _end(self, reply) -> None:
+        if reply is not None:
+            self.stub.EndEpisode(
+                self.pb.EndEpisodeRequest(
+                    session_id=reply.session_id, session_secret=reply.session_secret
+                ),
+                metadata=self.md,
+                timeout=30,
+            )
+
+    def run(self, rate: float = 0.0) -> None:
+        period = 1.0 / rate if rate > 0 else 0.0
+        while not self.stop.is_set():
+            t0 = time.perf_counter()
+            self.round()
+            self.stop.wait(max(0.0, period - (time.perf_counter() - t0)))
+
+    def close(self) -> None:
+        for call in self.held:
+            call.cancel()
+        self.channel.close()
+
+
+def abuser_main(target: str, rate: float) -> int:
+    """The abuser as its own process (another machine's client, not a thread sharing the robots'
+    interpreter): session ids on stdin, one JSON line of its calls by status on stdout once
+    stdin closes."""
+    import grpc
+
+    from memvln_edge.serve import memvln_pb2 as pb
+    from memvln_edge.serve import memvln_pb2_grpc as pb_grpc
+
+    sessions = sys.stdin.readline().split()
+    with grpc.insecure_channel(target) as ch:
+        md = (("authorization", f"Bearer {TOKEN}"),)
+        info = pb_grpc.PolicyStub(ch).Info(pb.InfoRequest(), metadata=md, timeout=30)
+    stop = threading.Event()
+    abuser = Abuser(target, info, sessions, stop)
+    abuser.round()  # streams held from here on
+    print("ready", flush=True)
+    thread = threading.Thread(target=abuser.run, args=(rate,), daemon=True)
+    thread.start()
+    sys.stdin.read()  # until the robots are done
+    stop.set()
+    thread.join(120)
+    abuser.close()
+    print(json.dumps(dict(sorted(abuser.calls.items()))), flush=True)
+    return 0
+
+
+def run_robots(target: str, n: int, steps: int, shape, abuse: bool, rate: float = 0.0) -> dict:
+    out: dict[Any, Any] = {}
+    barrier = threading.Barrier(n + 1)
+    threads = [
+        threading.Thread(target=robot, args=(target, i, steps, shape, out, barrier))
+        for i in range(n)
+    ]
+    for t in threads:
+        t.start()
+    abuser = None
+    if abuse:  # up before the robots' timed steps: its idle streams are open throughout
+        while len(out.get("sessions", ())) < n and any(t.is_alive() for t in threads):
+            time.sleep(0.01)
+        abuser = subprocess.Popen(
+            [sys.executable, __file__, "--abuser", target, "--abuse-rate", str(rate)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        abuser.stdin.write(" ".join(out["sessions"]) + "\n")
+        abuser.stdin.flush()
+        if abuser.stdout.readline().strip() != "ready":
+            raise RuntimeError("the abuser did not start (see stderr)")
+    barrier.wait(timeout=300)  # every robot's cold step done
+    for t in threads:
+        t.join()
+    calls = {}
+    if abuser is not None:
+        out_text, _ = abuser.communicate(timeout=120)
+        calls = json.loads(out_text.strip().splitlines()[-1])
+    if sum(1 for k in out if isinstance(k, int)) < n:
+        raise RuntimeError("a robot failed (see stderr)")
+    rtt = np.concatenate([out[i]["rtt"] for i in range(n)])
+    wall = max(out[i]["wall_s"] for i in range(n))
+    return {
+        "abuse": abuse,
+        "timed_steps": int(rtt.size),
+        "steps_per_s": rtt.size / wall,
+        "latency_ms_p50": float(np.percentile(rtt, 50)),
+        "latency_ms_p99": float(np.percentile(rtt, 99)),
+        "abuser_calls": calls,
+    }
+
+
+def memory_plan_mb(bundle: Path, sessions: int) -> float:
+    from memvln_edge.bundle import Bundle
+    from memvln_edge.runtime import memplan
+
+    b = Bundle.open(bundle, verify=False)
+    plan = memplan.plan(memplan.bundle_shapes(b), memplan.bundle_weights_mb(b), 0.0, b.spec.pyramid)
+    return plan["total_mb"] + (sessions - 1) * plan["kv_cache_mb"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--size", default="tiny", choices=("tiny", "bench"))
+    p.add_argument("--robots", type=int, default=4)
+    p.add_argument("--steps", type=int, default=40, help="decisions per robot (>= 2)")
+    p.add_argument("--max-concurrent", type=int, default=2)
+    p.add_argument("--frame", default="120x160", help="camera frame HxW")
+    p.add_argument("--work", default="runs/bench_serve")
+    p.add_argument("--max-seconds", type=float, default=600.0)
+    p.add_argument("--abuse-rate", type=float, default=0.0, help="abuser rounds/s (0: flat out)")
+    p.add_argument("--abuser", metavar="TARGET", help=argparse.SUPPRESS)  # the child process
+    args = p.parse_args(argv)
+    if args.abuser:
+        return abuser_main(args.abuser, args.abuse_rate)
+    try:
+        h, w = (int(x) for x in args.frame.split("x"))
+        if args.robots < 1 or args.steps < 2 or h <= 0 or w <= 0 or not args.abuse_rate >= 0:
+            raise ValueError
+    except ValueError:
+        print(
+            f"error: --robots {args.robots} / --steps {args.steps} / --frame {args.frame!r}; "
+            "expected robots >= 1, steps >= 2, HxW and --abuse-rate >= 0",
+            file=sys.stderr,
+        )
+        return 2
+    from memvln_edge.hostinfo import host_description
+
+    t_start = time.perf_counter()
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    bundle = build_bundle(work, args.size, "fp32")
+    token_file = work / "abuse-token"
+    token_file.write_text(TOKEN + "\n")
+    token_file.chmod(0o600)
+    sessions = streams = args.robots + 2
+    proc, port = start_server(bundle, token_file, sessions, streams, args.max_concurrent)
+    target = f"127.0.0.1:{port}"
+    runs = []
+    try:
+        shape = (h, w, 3)
+        run_robots(target, args.robots, 3, shape, False)  # warm-up: onnxruntime's first runs
+        for abuse in (False, True, False):  # undisturbed on both sides of the abused run
+            if time.perf_counter() - t_start > args.max_seconds:
+                print("skipped a run (over --max-seconds)", file=sys.stderr)
+                continue
+            r = run_robots(target, args.robots, args.steps, shape, abuse, args.abuse_rate)
+            runs.append(r)
+            print(
+                f"{'abused' if abuse else 'alone '}: {r['steps_per_s']:.2f} steps/s, round trip "
+                f"p50 {r['latency_ms_p50']:.1f} ms p99 {r['latency_ms_p99']:.1f} ms",
+                file=sys.stderr,
+            )
+        peak = status_mb(proc.pid, "VmHWM")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    alone = [r for r in runs if not r["abuse"]]
+    abused = [r for r in runs if r["abuse"]]
+    base_rate = float(np.mean([r["steps_per_s"] for r in alone])) if alone else None
+    base_p99 = float(np.mean([r["latency_ms_p99"] for r in alone])) if alone else None
+    plan = memory_plan_mb(bundle, sessions)
+    summary = {
+        "bench": "serve_abuse",
+        "command": "python tools/bench_serve_abuse.py " + " ".join(argv or sys.argv[1:]),
+        "size": args.size,
+        "robots": args.robots,
+        "steps_per_robot": args.steps,
+        "max_concurrent": args.max_concurrent,
+        "abuse_rate": args.abuse_rate,
+        "max_sessions": sessions,
+        "max_streams": streams,
+        "frame": [h, w],
+        "runs": runs,
+        "abused_rate_vs_alone": (
+            abused[0]["steps_per_s"] / base_rate if abused and base_rate else None
+        ),
+        "abused_p99_vs_alone": (
+            abused[0]["latency_ms_p99"] / base_p99 if abused and base_p99 else None
+        ),
+        "server_peak_rss_mb": peak,
+        "memory_plan_mb": plan,
+        "host": host_description(),
+        "wall_s": time.perf_counter() - t_start,
+    }
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
