@@ -34,6 +34,20 @@ class SourceError(MemVLNError):
     """A frame source that cannot be opened or read."""
 
 
+def one_line(exc: BaseException, limit: int = 300) -> str:
+    """An exception as one line for a report or a status: a MemVLNError's message (one line
+    already), else its type and the first non-empty line of its message (the type alone for an
+    empty one), cut to ``limit`` characters. Never raises, whatever ``str(exc)`` holds."""
+    try:
+        text = str(exc)
+    except Exception:  # noqa: BLE001 - a broken __str__ is still an exception to report
+        text = ""
+    if not isinstance(exc, MemVLNError):
+        first = next((line.strip() for line in text.splitlines() if line.strip()), "")
+        text = f"{type(exc).__name__}: {first}" if first else type(exc).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def where(path: str | Path, field: str | None = None) -> str:
     """Format a location for an error message: ``path`` or ``path: field``."""
     return f"{path}: {field}" if field else str(path)

@@ -74,11 +74,6 @@ class ExpertPolicy:
         return StepOutput(action, np.eye(NUM_ACTIONS, dtype=np.float32)[action], {"total": 0.1})
 
 
-class FaultyPolicy(RandomPolicy):
-    def step(self, frame: np.ndarray) -> StepOutput:
-        raise PolicyFault("non-finite action logits")
-
-
 @pytest.fixture(scope="module")
 def env():
     e, _ = make_env("miniworld:hallway", resolution=32)
@@ -126,10 +121,18 @@ def test_expert_succeeds_and_random_fails(env, hallway):
     assert rand == [0.0, 0.0, 0.0]
 
 
-def test_policy_fault_is_a_stop(env, hallway):
-    r = run_policy_episode(env, hallway[0], FaultyPolicy())
+@pytest.mark.parametrize(
+    "error", [PolicyFault("non-finite action logits"), RuntimeError(""), IndexError("bug")]
+)
+def test_any_exception_in_a_step_is_a_fault_and_a_stop(env, hallway, error):
+    class Faulty(RandomPolicy):
+        def step(self, frame):
+            raise error
+
+    r = run_policy_episode(env, hallway[0], Faulty())
     assert r.stop_called and len(r.steps) == 1 and r.steps[0].fault
     assert r.steps[0].logits is None and r.metrics["steps"] == 1.0
+    assert run_policy_episode(env, hallway[1], RandomPolicy(seed=1), max_steps=5).steps  # goes on
 
 
 # -- profile end to end on the tiny checkpoint -------------------------------------------------

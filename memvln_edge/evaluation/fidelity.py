@@ -25,7 +25,7 @@ import numpy as np
 
 from memvln_edge.actions import LowLevel
 from memvln_edge.evaluation.records import EpisodeFidelity, EpisodeResult
-from memvln_edge.policy import Policy, PolicyFault
+from memvln_edge.policy import Policy
 from memvln_edge.sim import Episode, NavEnv
 
 
@@ -83,7 +83,7 @@ def replay_episode(
         fid.pose_error_max_m = max(fid.pose_error_max_m, drift)
         try:
             logits = np.asarray(policy.step(frame).logits)
-        except PolicyFault:
+        except Exception:  # noqa: BLE001 - any step's exception is its fault, as in the runner
             logits = None
         if rec.logits is not None:
             compare_step(fid, rec.logits, logits)

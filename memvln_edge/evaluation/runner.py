@@ -7,7 +7,7 @@ One decision (``run_policy_episode``):
                tokens, ten logits)
 
 Episodes end at STOP or after ``max_steps`` low-level steps (VLN-CE's 500; STOP counts as one);
-metrics come from ``memvln_edge.metrics.run_episode``. A ``PolicyFault`` inside a step is what the
+metrics come from ``memvln_edge.metrics.run_episode``. Any exception inside a step is what the
 deployed control loop turns into STOP, and so does the runner (the step is marked ``fault``).
 
 Several models (``run_models``) run in a fixed order on the same episodes: the reference first,
@@ -42,7 +42,7 @@ from memvln_edge.evaluation.records import (
 )
 from memvln_edge.evaluation.store import ResultStore
 from memvln_edge.metrics import VLNCE_MAX_STEPS, run_episode
-from memvln_edge.policy import Policy, PolicyFault
+from memvln_edge.policy import Policy
 from memvln_edge.sim import Episode, NavEnv, Pose, StepResult, make_env
 
 FAST_ACTION_TOKENS = (1, 5, 10)
@@ -109,8 +109,10 @@ def run_policy_episode(
 ) -> EpisodeResult:
     """Reset ``policy`` with the instruction and drive ``env`` until STOP or ``max_steps``.
 
-    Blocks for the whole episode. Raises MemVLNError for a bad ``max_steps``; exceptions from the
-    policy other than ``PolicyFault`` propagate (KeyboardInterrupt included).
+    Blocks for the whole episode. Raises MemVLNError for a bad ``max_steps``. Any exception from
+    a step (a PolicyFault, a provider error, a bug) is that step's fault, as the deployed loop
+    treats it: STOP, the episode ends, the step is recorded with ``fault``; KeyboardInterrupt
+    and SystemExit propagate.
     """
     recorder = _RecordingEnv(env)
     records: list[StepRecord] = []
@@ -120,7 +122,7 @@ def run_policy_episode(
         pose = _pose(env.pose)
         try:
             out = policy.step(frame)
-        except PolicyFault:
+        except Exception:  # noqa: BLE001 - see the docstring: a fault, never an abort
             rec = StepRecord(STOP_ID, None, {}, 0, 0, [int(LowLevel.STOP)], pose, fault=True)
         else:
             rec = StepRecord(

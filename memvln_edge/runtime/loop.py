@@ -33,6 +33,7 @@ import numpy as np
 
 from memvln_edge.actions import ACTIONS, STOP_ID
 from memvln_edge.errors import MemVLNError, SourceError
+from memvln_edge.errors import one_line as describe  # the name the loop's callers use
 from memvln_edge.executor import Executor, ExecutorConfig
 from memvln_edge.sinks import SinkError, to_json
 from memvln_edge.sources import (
@@ -128,16 +129,6 @@ class Fault(Exception):
         super().__init__(f"{kind}: {detail}")
         self.kind = kind
         self.fatal = fatal
-
-
-def describe(exc: BaseException) -> str:
-    """One line for an exception: a MemVLNError's message (already one line), else the type and
-    the first line of its message, so the report never spills a multi-line error."""
-    if isinstance(exc, MemVLNError):
-        return str(exc)
-    lines = str(exc).strip().splitlines()
-    text = f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
-    return text if len(text) <= 300 else text[:297] + "..."
 
 
 @dataclass

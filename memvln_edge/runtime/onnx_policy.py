@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from memvln_edge.assembler import EpisodePrompt, TokenSequence
-from memvln_edge.errors import BundleError
+from memvln_edge.errors import BundleError, one_line
 from memvln_edge.memory import TIER_NAMES, EpisodicMemory
 from memvln_edge.policy import PolicyFault, StepOutput, argmax_action
 from memvln_edge.preprocess import preprocess_frame
@@ -292,9 +292,7 @@ class OnnxPolicy:
                     {"pixel_values": patches.astype(self.float_type), **self.vision_tables[res]},
                 )
             except Exception as exc:
-                raise PolicyFault(
-                    f"vision graph for {res}px failed: {str(exc).splitlines()[0]}"
-                ) from exc
+                raise PolicyFault(f"vision graph for {res}px failed: {one_line(exc)}") from exc
             key = f"vision_{tier_of[res]}"
             timings[key] = timings.get(key, 0.0) + _ms(t0)
             for i, e in enumerate(entries):
@@ -386,7 +384,7 @@ class OnnxPolicy:
                 self.counters.decoder_runs += out.runs
         except Exception as exc:
             self._prev, self._kv = None, None
-            raise PolicyFault(f"decoder failed: {str(exc).splitlines()[0]}") from exc
+            raise PolicyFault(f"decoder failed: {one_line(exc)}") from exc
         self._kv = past
         self.last_hidden = out.last_hidden
         self.counters.decoder_calls += 1

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import memvln_edge
-from memvln_edge.errors import MemVLNError
+from memvln_edge.errors import MemVLNError, one_line
 
 GRAPH_OPTIMIZATION = ("disable", "basic", "extended", "all")
 _warned: set[str] = set()
@@ -81,7 +81,7 @@ def make_session(path: Path, config: SessionConfig):
     try:
         session = ort.InferenceSession(str(path), sess_options=opts, providers=providers)
     except Exception as exc:  # onnxruntime raises its own exception types for bad graphs
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        first = one_line(exc)
         raise MemVLNError(
             f"{path}: cannot be loaded by onnxruntime ({first}); expected a valid ONNX graph"
         ) from None

@@ -32,7 +32,7 @@ from typing import Any
 import grpc
 
 from memvln_edge.actions import ACTIONS
-from memvln_edge.errors import MemVLNError
+from memvln_edge.errors import MemVLNError, one_line
 from memvln_edge.executor import Executor, ExecutorConfig
 from memvln_edge.factory import with_pyramid
 from memvln_edge.policy import PolicyFault
@@ -526,7 +526,7 @@ class PolicyService(pb_grpc.PolicyServicer):
             self._abort(
                 context,
                 grpc.StatusCode.INTERNAL,
-                f"session {s.id}: policy fault: {type(exc).__name__}: {str(exc)[:200]}",
+                f"session {s.id}: policy fault: {one_line(exc, 200)}",
             )
 
     def Step(self, request, context):  # noqa: N802
