@@ -31,7 +31,7 @@ import numpy as np
 
 from memvln_edge.assembler import EpisodePrompt, TokenSequence
 from memvln_edge.errors import BundleError, one_line
-from memvln_edge.memory import TIER_NAMES, EpisodicMemory
+from memvln_edge.memory import TIER_NAMES, EpisodicMemory, tokens_per_frame
 from memvln_edge.policy import PolicyFault, StepOutput, argmax_action
 from memvln_edge.preprocess import preprocess_frame
 from memvln_edge.runtime.decoder import KV, DecoderOutput, DecoderRunner
@@ -293,6 +293,7 @@ class OnnxPolicy:
                 )
             except Exception as exc:
                 raise PolicyFault(f"vision graph for {res}px failed: {one_line(exc)}") from exc
+            self._check_vision(res, len(entries), embeds, deepstack)
             key = f"vision_{tier_of[res]}"
             timings[key] = timings.get(key, 0.0) + _ms(t0)
             for i, e in enumerate(entries):
@@ -300,6 +301,24 @@ class OnnxPolicy:
                 e.deepstack[res] = deepstack[i]
             self.counters.vision_calls += 1
             self.counters.vision_frames += len(entries)
+
+    def _check_vision(self, res: int, frames: int, embeds: Any, deepstack: Any) -> None:
+        """The vision graph's outputs hold ``frames`` frames of the manifest's tokens per frame
+        at ``res`` (and its hidden size); anything else is a fault, never sliced to fit: a graph
+        swapped for one with the same names and another output length would misplace every
+        frame."""
+        d = self.bundle.dims
+        tokens = tokens_per_frame(res, d.patch_size, d.merge_size)
+        want = (frames, tokens, d.hidden_size)
+        got_e = tuple(getattr(embeds, "shape", ()))
+        got_d = tuple(getattr(deepstack, "shape", ()))
+        if got_e != want or len(got_d) != 4 or (got_d[0], *got_d[2:]) != want:
+            raise PolicyFault(
+                f"vision graph for {res}px returned image_embeds {list(got_e)} and "
+                f"deepstack_embeds {list(got_d)}; expected [{frames}, {tokens}, {d.hidden_size}] "
+                f"and [{frames}, n, {tokens}, {d.hidden_size}] (the manifest's {tokens} tokens "
+                f"a {res}px frame)"
+            )
 
     def _plan(self, seq: TokenSequence) -> ReusePlan:
         """What this step takes from the previous KV (reuse_plan.plan_step). Under approximate
