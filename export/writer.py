@@ -7,15 +7,23 @@ An exception, Ctrl-C or SIGTERM removes the temp dir; a SIGKILL or power loss le
 next export to the same --out removes temp dirs whose writer process is gone. --out is never a
 half-written bundle: it either does not exist, is the previous bundle, or is the complete new one
 (with --overwrite the old bundle is moved aside, the new one renamed in, then the old one deleted).
+
+One export at a time per --out: <out parent>/.<out name>.lock is held (flock) from before --out
+is checked until the rename, so a second export to the same path exits 2 in one line while the
+first runs (with or without --overwrite: two writers never interleave), and finds --out existing
+after it. The lock file is removed by its holder; a killed holder's lock is released by the
+kernel.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import os
 import shutil
 import tempfile
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -69,13 +77,71 @@ def clean_stale(out: Path) -> list[Path]:
     return removed
 
 
+_HELD: set[tuple[str, int]] = set()  # (lock path, thread) this process holds: re-entrant
+
+
+@contextlib.contextmanager
+def out_lock(out: Path) -> Iterator[None]:
+    """Holds the lock of ``out`` (see the module docstring); re-entrant in one thread. Raises
+    MemVLNError when another process holds it. Holds nothing when ``out``'s parent does not
+    exist yet (atomic_dir creates it and locks then) or without fcntl (not POSIX)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        yield
+        return
+    path = Path(out).parent / f".{Path(out).name}.lock"
+    key = (str(path.absolute()), threading.get_ident())
+    if key in _HELD or not path.parent.is_dir():
+        yield
+        return
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            if exc.errno not in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EACCES):
+                raise
+            raise MemVLNError(
+                f"--out {out}: another memvln-export (pid {holder}) is writing it; expected a "
+                "different --out, or that export to end first"
+            ) from None
+        try:  # the file we locked is still the lock file (its holder may have just removed it)
+            same = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    _HELD.add(key)
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        yield
+    finally:
+        _HELD.discard(key)
+        with contextlib.suppress(OSError):
+            os.unlink(path)  # while still holding it: a waiter then retries on a new file
+        os.close(fd)
+
+
 @contextlib.contextmanager
 def atomic_dir(out: Path, overwrite: bool = False) -> Iterator[Path]:
-    """Yield a temp dir beside `out`; on clean exit rename it to `out`, else delete it."""
+    """Yield a temp dir beside `out`; on clean exit rename it to `out`, else delete it. Holds
+    `out`'s lock throughout (MemVLNError when another export holds it)."""
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise MemVLNError(f"--out {out}: already exists; expected a new path (or pass --overwrite)")
     out.parent.mkdir(parents=True, exist_ok=True)
+    with out_lock(out):
+        if out.exists() and not overwrite:
+            raise MemVLNError(
+                f"--out {out}: already exists; expected a new path (or pass --overwrite)"
+            )
+        yield from _atomic_dir(out)
+
+
+def _atomic_dir(out: Path) -> Iterator[Path]:
     clean_stale(out)
     tmp = Path(tempfile.mkdtemp(prefix=_partial_prefix(out), dir=out.parent))
     try:
@@ -168,8 +234,14 @@ def check_paths(ckpt: Path, out: Path) -> None:
 
 
 def export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
-    """Export, quantise, validate and write a bundle atomically. Raises MemVLNError (bad input),
-    ParityError (a failed check, unless opts.force)."""
+    """Export, quantise, validate and write a bundle atomically, holding --out's lock from the
+    start (another export to it is refused before anything loads). Raises MemVLNError (bad
+    input, --out being written), ParityError (a failed check, unless opts.force)."""
+    with out_lock(opts.out):
+        return _export_bundle(opts, on_stage)
+
+
+def _export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
     t0 = time.perf_counter()
     opts.quant.validate()
     check_paths(opts.ckpt, opts.out)
