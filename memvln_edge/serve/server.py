@@ -336,14 +336,12 @@ class PolicyService(pb_grpc.PolicyServicer):
     def _plan(self, pyramid: Any) -> dict[str, Any]:
         from memvln_edge.runtime import memplan
 
-        b = self.base.bundle
-        return memplan.plan(
-            memplan.bundle_shapes(b),
-            memplan.bundle_weights_mb(b),
-            0.0,
-            pyramid,
-            getattr(self.base, "decoder_chunk", 0) or 0,
-        )
+        if not hasattr(self, "_plan_inputs"):  # the bundle's files are read once
+            b = self.base.bundle
+            self._plan_inputs = (memplan.bundle_shapes(b), memplan.bundle_weights_mb(b))
+        shapes, weights = self._plan_inputs
+        chunk = getattr(self.base, "decoder_chunk", 0) or 0
+        return memplan.plan(shapes, weights, 0.0, pyramid, chunk)
 
     def _pyramid_of(self, request_pyramid: Any) -> PyramidConfig:
         """The session's pyramid: the server's, with the request's fields over it, within the
