@@ -1,19 +1,25 @@
-"""`memvln-edge ros2` below rclpy: the topic source (newest image only), the cmd_vel sink (STOP is
-zero), the control loop between them, and the one-line error without rclpy. The rclpy node
-itself (cmd_ros2) is not tested here: rclpy is not installed in this project's environment."""
+"""`memvln-edge ros2` below rclpy: the topic source (newest image only, waiting for the first),
+the cmd_vel sink (STOP is zero, only zeros after a halt), the control loop between them, the
+policy built as `run` builds it, and one-line errors. The node itself, over rclpy in a private
+network namespace, is tests/test_ros2_node.py."""
 
 from __future__ import annotations
 
+import sys
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from memvln_edge.cli import main
+from memvln_edge.cli import build_parser, main
 from memvln_edge.executor import ExecutorConfig
 from memvln_edge.policy import StepOutput
+from memvln_edge.profiles import load_profile
 from memvln_edge.runtime.loop import ControlLoop, LoopConfig
-from memvln_edge.serve.ros2 import CmdVelSink, TopicSource
+from memvln_edge.serve import ros2
+from memvln_edge.serve.client import RemotePolicy, remote_policy
+from memvln_edge.serve.ros2 import CmdVelSink, TopicSource, make_policy
 from memvln_edge.sources import SourceTimeout
 
 
@@ -28,15 +34,30 @@ class Img:
 
 def test_the_topic_source_hands_out_the_newest_image_once():
     src = TopicSource("/camera/color/image_raw")
-    with pytest.raises(SourceTimeout, match="no image for 0.01 s"):
-        src.read(0.01)
     for v in (1, 2, 3):
         src.push(Img(v))
     frame = src.read(0.01)
     assert frame.image.shape == (3, 4, 3) and frame.image[0, 0, 0] == 3 and frame.index == 2
     assert src.dropped == 2
-    with pytest.raises(SourceTimeout):
-        src.read(0.01)  # nothing new since
+    with pytest.raises(SourceTimeout, match="no image for 0.01 s"):
+        src.read(0.01)  # nothing new since: a stale camera
+
+
+def test_the_first_read_waits_for_the_first_image_past_its_timeout():
+    src, got = TopicSource("/cam"), []
+    reader = threading.Thread(target=lambda: got.append(src.read(0.01)))
+    reader.start()
+    reader.join(0.2)  # twenty timeouts: a read that did not wait has raised by now
+    assert reader.is_alive() and not got
+    src.push(Img(7))
+    reader.join(10)
+    assert got[0].image[0, 0, 0] == 7
+    waiting = TopicSource("/cam")
+    stopper = threading.Thread(target=waiting.interrupt)
+    stopper.start()
+    with pytest.raises(KeyboardInterrupt):  # a signal ends the wait
+        waiting.read(0.01)
+    stopper.join(10)
 
 
 def test_cmd_vel_is_the_action_velocity_and_stop_is_zero():
@@ -48,6 +69,9 @@ def test_cmd_vel_is_the_action_velocity_and_stop_is_zero():
     assert sent[0][0] > 0 and sent[0][1] == 0
     assert sent[1] == (0.0, 0.7)
     assert sent[2] == (0.0, 0.0)
+    sink.halt()  # a signal: zero at once, and a decision already made moves nothing
+    sink.write({"action_id": 2})
+    assert sent[3:] == [(0.0, 0.0), (0.0, 0.0)]
 
 
 class Policy:
@@ -101,13 +125,70 @@ def test_interrupting_the_node_stops_the_loop_with_a_stop():
     assert sent == [(0.0, 0.0)] and loop.summary.ended == "interrupted"
 
 
-def test_without_rclpy_the_node_is_one_line_and_exit_2(capsys):
-    try:
-        import rclpy  # noqa: F401
-    except ImportError:
-        pass
-    else:
-        pytest.skip("rclpy is importable here: the one-line error cannot happen")
+def test_without_rclpy_the_node_is_one_line_and_exit_2(capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "rclpy", None)  # `import rclpy` raises ImportError
     assert main(["ros2", "--instruction", "go"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "needs rclpy" in err[0]
+    assert len(err) == 1 and "needs rclpy" in err[0] and "memvln-edge[ros2]" in err[0]
+
+
+def ros2_args(*argv):
+    return build_parser().parse_args(["ros2", "--instruction", "go", *argv])
+
+
+@pytest.fixture
+def server_files(tmp_path):
+    ca, token = tmp_path / "ca.pem", tmp_path / "token"
+    ca.write_bytes(b"-----BEGIN CERTIFICATE-----\nMIIB\n-----END CERTIFICATE-----\n")
+    token.write_text("s3cret\n")
+    token.chmod(0o600)
+    return str(ca), str(token)
+
+
+def test_ros2_server_builds_the_remote_policy_run_server_builds(server_files):
+    """TLS (--server-ca), the token, the deadline and the frame format reach the policy exactly
+    as for `run --server`: ros2 once built its own and dropped --server-ca (plaintext)."""
+    pytest.importorskip("grpc")
+    ca, token = server_files
+    flags = ["--server", "127.0.0.1:50051", "--server-ca", ca, "--token-file", token,
+             "--deadline-ms", "750", "--frame-format", "png"]  # fmt: skip
+    policy = make_policy(ros2_args(*flags), load_profile("cpu"))
+    run = remote_policy(build_parser().parse_args(["run", *flags]), load_profile("cpu"))
+    assert isinstance(policy, RemotePolicy)
+    assert policy.ca == Path(ca).read_bytes() and policy.token == "s3cret"
+    mine = (policy.target, policy.ca, policy.token, policy.deadline_s, policy.frame_format)
+    assert mine == (run.target, run.ca, run.token, run.deadline_s, run.frame_format)
+    assert policy.executor == run.executor and policy.pyramid_override == run.pyramid_override
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--server-ca", "CA"], "--server-ca is a --server option"),
+        (["--token-file", "TOKEN"], "--token-file is a --server option"),
+        (["--server", "127.0.0.1:1", "--server-ca", "TOKEN"], "is not PEM"),
+        (["--server", "127.0.0.1:1", "--bundle", "B"], "--bundle and --server exclude"),
+        (["--server", "nope"], "--server 'nope' is not valid"),
+        (["--read-timeout", "0"], "--read-timeout 0.0 is not valid"),
+        (["--sink", "tcp:x"], "sink scheme 'tcp'"),
+    ],
+)
+def test_bad_ros2_options_are_one_line_before_rclpy_starts(
+    flags, message, server_files, capsys, monkeypatch
+):
+    pytest.importorskip("grpc")
+    ca, token = server_files
+    flags = [{"CA": ca, "TOKEN": token}.get(f, f) for f in flags]
+    monkeypatch.setattr(ros2, "_rclpy", lambda: None)  # the options fail before rclpy is used
+    assert main(["ros2", "--instruction", "go", *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+
+
+def test_ros2_help_shows_the_launch_options(capsys):
+    with pytest.raises(SystemExit):
+        main(["ros2", "--help"])
+    out = capsys.readouterr().out
+    for flag in ("--image-topic", "--compressed", "--cmd-vel", "--stamped", "--frame-id",
+                 "--server-ca", "--token-file", "--ros-args", "keep last 1"):  # fmt: skip
+        assert flag in out

@@ -1,35 +1,69 @@
 """`memvln-edge ros2`: a ROS 2 node, sensor_msgs/Image in, geometry_msgs/Twist on cmd_vel out.
 
-    /camera/color/image_raw ──(sensor-data QoS, newest only)──> TopicSource ──> ControlLoop
-        (local --bundle, or --server H:P) ──> CmdVelSink ──> cmd_vel (Twist, or TwistStamped)
+    /camera/color/image_raw ──(best effort, volatile, keep last 1)──> TopicSource ──> ControlLoop
+        (a local --bundle, or --server H:P built exactly as `run --server` builds it: TLS with
+        --server-ca, the bearer token, the deadline, reconnects)
+        ──> CmdVelSink ──> cmd_vel (Twist, or TwistStamped; reliable, keep last 10)
+        ──> --sink outputs (the step records, JSON lines on stdout by default)
 
 The ordinary control loop drives it, so every fault (a late frame, a lost server, ...) publishes a
-zero Twist first. rclpy is imported only by ``cmd_ros2`` (it comes from a ROS 2 installation, or
-the ros-rclpy wheels); everything else here is plain Python and tested without it.
+zero Twist first. SIGINT and SIGTERM publish a zero Twist at once and only zeros after it; however
+the loop ends, the node publishes a last zero Twist and waits for cmd_vel's subscribers to
+acknowledge it before it leaves the graph. rclpy is imported only by ``cmd_ros2`` (it comes from
+a ROS 2 installation, or the `ros2` extra's wheels); everything else here is plain Python and
+tested without it.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+import signal
 import sys
 import threading
 import time
 from collections.abc import Callable
+from types import SimpleNamespace
 from typing import Any
 
 from memvln_edge.actions import to_velocity
 from memvln_edge.errors import MemVLNError
 from memvln_edge.executor import ExecutorConfig
 from memvln_edge.sources.base import Frame, FrameSource, SourceTimeout, check_timeout
-from memvln_edge.sources.rosbag import COMPRESSED, compressed_to_rgb, image_to_rgb
+from memvln_edge.sources.rosbag import COMPRESSED, IMAGE, compressed_to_rgb, image_to_rgb
+
+NODE_NAME = "memvln_edge"
+IMAGE_DEPTH = 1  # newest image only: a decision on an old frame steers by the past
+CMD_VEL_DEPTH = 10
+ACK_TIMEOUT_S = 2.0  # the last zero Twist: how long to wait for subscribers to acknowledge it
+JOIN_TIMEOUT_S = 10.0  # after a signal: how long the loop may take to emit its STOP and end
+# `run` options the policy is built from (run's own builders read them; every other run option
+# keeps run's default).
+POLICY_OPTIONS = (
+    "bundle",
+    "server",
+    "token_file",
+    "server_ca",
+    "frame_format",
+    "deadline_ms",
+    "strict_provider",
+    "reuse",
+    "refresh",
+)
 
 
 class TopicSource(FrameSource):
     """Frames pushed by a subscription callback; ``read`` hands out the newest one not yet read
-    (older ones are dropped, like the camera source). Live: the loop's deadline applies."""
+    (older ones are dropped, like the camera source). Live: the loop's deadline applies.
+
+    The first read waits for the first image however long it takes (until ``interrupt``): a
+    node started before its camera driver has sent nothing yet, so there is nothing to stop.
+    From then on a read that gets no image within its timeout raises SourceTimeout (a stale
+    camera: the loop's STOP)."""
 
     is_live = True
 
-    def __init__(self, topic: str, msgtype: str = "sensor_msgs/msg/Image") -> None:
+    def __init__(self, topic: str, msgtype: str = IMAGE) -> None:
         self.topic, self.msgtype = topic, msgtype
         self._cond = threading.Condition()
         self._msg: Any = None
@@ -52,7 +86,7 @@ class TopicSource(FrameSource):
             self._cond.notify_all()
 
     def interrupt(self) -> None:
-        """Ctrl-C in the spinning thread: the loop's next read raises KeyboardInterrupt."""
+        """A signal in the spinning thread: the loop's next read raises KeyboardInterrupt."""
         with self._cond:
             self._interrupted = True
             self._cond.notify_all()
@@ -63,6 +97,8 @@ class TopicSource(FrameSource):
     def read(self, timeout: float = 1.0) -> Frame:
         timeout = check_timeout(timeout, self.name)
         with self._cond:
+            if self._received == 0:
+                self._cond.wait_for(lambda: self._msg is not None or self._interrupted)
             ready = self._cond.wait_for(lambda: self._msg is not None or self._interrupted, timeout)
             if self._interrupted:  # the loop turns this into STOP, then ends
                 raise KeyboardInterrupt
@@ -82,7 +118,8 @@ class TopicSource(FrameSource):
 class CmdVelSink:
     """Publishes each record as a velocity: the record's ``velocity`` if it has one, else the
     action's velocity under ``executor``; a STOP (action 0, any fault) is zero. ``publish(linear,
-    angular)`` builds and sends the message (rclpy-side)."""
+    angular)`` builds and sends the message (rclpy-side). After ``halt()`` every record is
+    published as zero: nothing the loop decided before a signal moves the robot after it."""
 
     def __init__(
         self, publish: Callable[[float, float], None], executor: ExecutorConfig | None = None
@@ -91,6 +128,8 @@ class CmdVelSink:
         self.executor = executor or ExecutorConfig(mode="velocity")
         self.name = "cmd_vel"
         self.sent = 0
+        self.halted = False
+        self._lock = threading.Lock()  # the loop's thread and the spinning one both publish
 
     def write(self, record: dict[str, Any]) -> None:
         velocity = record.get("velocity")
@@ -99,127 +138,303 @@ class CmdVelSink:
                 int(record["action_id"]), self.executor.max_linear, self.executor.max_angular
             )
             velocity = v.as_dict()
-        self.publish(float(velocity["linear"]), float(velocity["angular"]))
-        self.sent += 1
+        with self._lock:
+            if self.halted:
+                self.publish(0.0, 0.0)
+            else:
+                self.publish(float(velocity["linear"]), float(velocity["angular"]))
+            self.sent += 1
+
+    def halt(self) -> None:
+        """Publishes a zero velocity now, and only zeros from then on (any thread)."""
+        with self._lock:
+            self.halted = True
+            self.publish(0.0, 0.0)
 
     def close(self) -> None:
         pass
 
 
 def add_ros2(sub: Any) -> None:
+    from memvln_edge.cli import add_bundle_flags
     from memvln_edge.serve.cli import add_run_options
 
-    p = sub.add_parser("ros2", help="a ROS 2 node: sensor_msgs/Image in, Twist on cmd_vel out")
-    model = p.add_mutually_exclusive_group()
-    model.add_argument("--bundle", help="exported bundle directory (local policy)")
-    p.add_argument("--image-topic", default="/camera/color/image_raw")
-    p.add_argument("--compressed", action="store_true", help="subscribe CompressedImage")
-    p.add_argument("--cmd-vel", default="cmd_vel", help="Twist topic (default cmd_vel)")
-    p.add_argument("--stamped", action="store_true", help="publish TwistStamped")
+    p = sub.add_parser(
+        "ros2",
+        help="a ROS 2 node: sensor_msgs/Image in, Twist on cmd_vel out",
+        description="A ROS 2 node named memvln_edge. Subscribes the image topic with best "
+        "effort, volatile, keep last 1 (the newest image only); publishes the executor's "
+        "velocity for each decision on cmd_vel (reliable, keep last 10), zero for STOP and "
+        "for every fault, first. SIGINT/SIGTERM: a zero Twist at once, exit 0. Step records "
+        "go to --sink (stdout by default), logs and the summary to stderr. Needs rclpy with "
+        "sensor_msgs and geometry_msgs (a sourced ROS 2, or pip install memvln-edge[ros2]).",
+        epilog="example: memvln-edge ros2 --bundle B --instruction 'go to the kitchen' "
+        "--image-topic /camera/color/image_raw --cmd-vel cmd_vel --ros-args -r __ns:=/robot1",
+    )
+    p.add_argument("--bundle", help="exported bundle directory (local policy)")
     p.add_argument("--instruction", required=True)
-    p.add_argument("--profile", default="cpu")
+    p.add_argument(
+        "--image-topic",
+        default="/camera/color/image_raw",
+        help="sensor_msgs/Image topic (rgb8, bgr8, rgba8, bgra8, mono8, mono16)",
+    )
+    p.add_argument(
+        "--compressed",
+        action="store_true",
+        help="subscribe sensor_msgs/CompressedImage (JPEG/PNG) instead",
+    )
+    p.add_argument("--cmd-vel", default="cmd_vel", help="velocity topic (default cmd_vel)")
+    p.add_argument("--stamped", action="store_true", help="publish geometry_msgs/TwistStamped")
+    p.add_argument(
+        "--frame-id",
+        default="base_link",
+        help="--stamped: header.frame_id of each TwistStamped (default base_link)",
+    )
+    p.add_argument("--profile", default="cpu", help="device profile name or .toml path")
     p.add_argument("--max-steps", type=int, default=None)
-    p.add_argument("--deadline-ms", type=float, default=None)
-    p.add_argument("--read-timeout", type=float, default=2.0)
+    p.add_argument(
+        "--deadline-ms",
+        type=float,
+        default=None,
+        help="a step slower than this is a fault (STOP); default: the profile's",
+    )
+    p.add_argument(
+        "--read-timeout",
+        type=float,
+        default=2.0,
+        help="seconds without an image before a STOP (default 2)",
+    )
     p.add_argument("--on-fault", default="stop", choices=("stop", "retry"))
+    p.add_argument(
+        "--sink",
+        action="append",
+        default=None,
+        help="where step records go: '-' (stdout, the default), file:PATH or udp:HOST:PORT",
+    )
+    add_bundle_flags(p)
     add_run_options(p)
+    p.add_argument(
+        "--ros-args",
+        nargs=argparse.REMAINDER,
+        default=[],
+        help="the rest goes to rclpy as ROS arguments, e.g. --ros-args -r __ns:=/robot1 "
+        "-r cmd_vel:=/diff_drive/cmd_vel",
+    )
     p.set_defaults(func=cmd_ros2)
 
 
-def _rclpy() -> Any:
+def make_policy(args: Any, profile: Any) -> Any:
+    """The policy `memvln-edge run` builds from the same options: over --server through
+    ``remote_policy`` (TLS with --server-ca, the token, the deadline, reconnects), else the
+    bundle through ``make_policy``. Raises MemVLNError (one line) for a bad combination."""
+    from memvln_edge import cli
+    from memvln_edge.serve.client import remote_policy
+
+    run_args = cli.build_parser().parse_args(["run"])
+    for name in POLICY_OPTIONS:
+        setattr(run_args, name, getattr(args, name))
+    if args.server is not None:
+        return remote_policy(run_args, profile)
+    for flag, given in (
+        ("--token-file", args.token_file),
+        ("--server-ca", args.server_ca),
+        ("--frame-format", args.frame_format != "raw"),
+    ):
+        if given:
+            raise MemVLNError(f"{flag} is a --server option; expected it with --server HOST:PORT")
+    return cli.make_policy(run_args, profile)
+
+
+def _rclpy() -> SimpleNamespace:
+    """What the node uses of rclpy; raises MemVLNError (one line) without it."""
     try:
         import rclpy
         from geometry_msgs.msg import Twist, TwistStamped
-        from rclpy.qos import qos_profile_sensor_data
+        from rclpy.duration import Duration
+        from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+        from rclpy.signals import SignalHandlerOptions
         from sensor_msgs.msg import CompressedImage, Image
     except ImportError as exc:
         raise MemVLNError(
             f"memvln-edge ros2 needs rclpy and the sensor_msgs/geometry_msgs messages ({exc}); "
-            "expected a ROS 2 environment (source /opt/ros/<distro>/setup.bash) or the "
-            "ros-rclpy wheels"
+            "expected a ROS 2 environment (source /opt/ros/<distro>/setup.bash) or "
+            "`pip install memvln-edge[ros2]`"
         ) from None
-    return rclpy, Twist, TwistStamped, Image, CompressedImage, qos_profile_sensor_data
+    image_qos = QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=IMAGE_DEPTH,
+        reliability=ReliabilityPolicy.BEST_EFFORT,  # matches reliable and best-effort cameras
+        durability=DurabilityPolicy.VOLATILE,
+    )
+    cmd_vel_qos = QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=CMD_VEL_DEPTH,
+        reliability=ReliabilityPolicy.RELIABLE,  # a lost STOP is not an option
+        durability=DurabilityPolicy.VOLATILE,
+    )
+    return SimpleNamespace(
+        rclpy=rclpy,
+        Twist=Twist,
+        TwistStamped=TwistStamped,
+        Image=Image,
+        CompressedImage=CompressedImage,
+        Duration=Duration,
+        PublisherEventCallbacks=PublisherEventCallbacks,
+        SubscriptionEventCallbacks=SubscriptionEventCallbacks,
+        SignalHandlerOptions=SignalHandlerOptions,
+        image_qos=image_qos,
+        cmd_vel_qos=cmd_vel_qos,
+    )
+
+
+def describe_qos(qos: Any) -> str:
+    """``best_effort, volatile, keep_last 1``: a QoS profile as the node's log line says it."""
+    history = qos.history.name.lower()
+    depth = f" {qos.depth}" if history == "keep_last" else ""
+    return f"{qos.reliability.name.lower()}, {qos.durability.name.lower()}, {history}{depth}"
+
+
+def _log(text: str) -> None:
+    # One write per line: the loop's thread logs to stderr too.
+    sys.stderr.write(f"memvln-edge ros2: {text}\n")
+    sys.stderr.flush()
+
+
+class Node:
+    """The rclpy side: one node with the image subscription and the cmd_vel publisher. Raises
+    MemVLNError (one line) when rclpy cannot start (bad --ros-args, no RMW)."""
+
+    def __init__(self, ros: SimpleNamespace, args: Any, source: TopicSource) -> None:
+        self.ros, self.args = ros, args
+        rclpy = ros.rclpy
+        try:
+            # Signals are the node's own (below): rclpy's handlers would shut the context down
+            # before the last zero Twist is out.
+            rclpy.init(
+                args=["memvln-edge", "--ros-args", *args.ros_args],
+                signal_handler_options=ros.SignalHandlerOptions.NO,
+            )
+            self.node = rclpy.create_node(NODE_NAME)
+        except Exception as exc:
+            rclpy.try_shutdown()
+            raise MemVLNError(
+                f"ROS 2 did not start ({type(exc).__name__}: {str(exc).strip()[:200]}); "
+                "expected valid --ros-args and an RMW implementation"
+            ) from None
+        self.out_type = ros.TwistStamped if args.stamped else ros.Twist
+        self.pub = self.node.create_publisher(
+            self.out_type,
+            args.cmd_vel,
+            ros.cmd_vel_qos,
+            event_callbacks=ros.PublisherEventCallbacks(
+                matched=lambda info: self._matched(self.pub.topic_name, "subscriber", info)
+            ),
+        )
+        self.sub = self.node.create_subscription(
+            ros.CompressedImage if args.compressed else ros.Image,
+            args.image_topic,
+            source.push,
+            ros.image_qos,
+            event_callbacks=ros.SubscriptionEventCallbacks(
+                matched=lambda info: self._matched(self.sub.topic_name, "publisher", info)
+            ),
+        )
+
+    @staticmethod
+    def _matched(topic: str, what: str, info: Any) -> None:
+        if info.current_count_change:
+            _log(f"{topic}: {info.current_count} {what}(s) matched")
+
+    def describe(self) -> str:
+        image = "CompressedImage" if self.args.compressed else "Image"
+        return (
+            f"node {self.node.get_fully_qualified_name()}; {self.sub.topic_name} ({image}, "
+            f"{describe_qos(self.sub.qos_profile)}) -> {self.pub.topic_name} "
+            f"({self.out_type.__name__}, {describe_qos(self.pub.qos_profile)})"
+        )
+
+    def publish(self, linear: float, angular: float) -> None:
+        msg = self.out_type()
+        twist = msg.twist if self.args.stamped else msg
+        if self.args.stamped:
+            msg.header.stamp = self.node.get_clock().now().to_msg()
+            msg.header.frame_id = self.args.frame_id
+        twist.linear.x, twist.angular.z = linear, angular
+        self.pub.publish(msg)
+
+    def spin_once(self) -> None:
+        self.ros.rclpy.spin_once(self.node, timeout_sec=0.1)
+
+    def close(self) -> None:
+        """Waits (bounded) until cmd_vel's subscribers have the last message, then leaves."""
+        try:
+            self.pub.wait_for_all_acked(self.ros.Duration(seconds=ACK_TIMEOUT_S))
+        finally:
+            self.node.destroy_node()
+            self.ros.rclpy.try_shutdown()
 
 
 def cmd_ros2(args: Any) -> int:
-    """Spins the node in this thread, the control loop in another; ends with the loop."""
-    from memvln_edge import cli
+    """Spins the node in this thread, the control loop in another; ends with the loop, or with
+    SIGINT/SIGTERM (exit 0). Exit 1: the loop ended by a fault; 2: bad options (one line)."""
     from memvln_edge.assembler import check_instruction
     from memvln_edge.profiles import load_profile
     from memvln_edge.runtime.loop import ControlLoop, LoopConfig
+    from memvln_edge.sinks import MultiSink, make_sinks
 
     check_instruction(args.instruction, "--instruction")
-    rclpy, Twist, TwistStamped, Image, CompressedImage, sensor_qos = _rclpy()
+    ros = _rclpy()
     profile = load_profile(args.profile)
-    if args.server is not None:
-        from memvln_edge.serve.cli import read_token
-        from memvln_edge.serve.client import RemotePolicy, parse_target
-
-        if args.bundle is not None:
-            raise MemVLNError("--bundle and --server exclude each other; expected one of them")
-        parse_target(args.server)
-        policy: Any = RemotePolicy(
-            args.server,
-            token=read_token(args.token_file) if args.token_file else None,
-            deadline_ms=args.deadline_ms or profile.deadline_ms,
-            executor=profile.executor,
-            pyramid=profile.pyramid,
-            frame_format=args.frame_format,
-        )
-    else:
-        run_args = cli.build_parser().parse_args(
-            ["run"] + (["--bundle", args.bundle] if args.bundle else [])
-        )
-        policy = cli.make_policy(run_args, profile)
-    msgtype = "sensor_msgs/msg/CompressedImage" if args.compressed else "sensor_msgs/msg/Image"
-    source = TopicSource(args.image_topic, msgtype)
-    rclpy.init()
-    node = rclpy.create_node("memvln_edge")
-    out_type = TwistStamped if args.stamped else Twist
-    pub = node.create_publisher(out_type, args.cmd_vel, 10)
-
-    def publish(linear: float, angular: float) -> None:
-        msg = out_type()
-        twist = msg.twist if args.stamped else msg
-        if args.stamped:
-            msg.header.stamp = node.get_clock().now().to_msg()
-        twist.linear.x, twist.angular.z = linear, angular
-        pub.publish(msg)
-
-    node.create_subscription(
-        CompressedImage if args.compressed else Image, args.image_topic, source.push, sensor_qos
-    )
-    config = LoopConfig(
+    config = LoopConfig(  # checks the numbers before any model loads
         instruction=args.instruction,
         max_steps=args.max_steps,
-        deadline_ms=args.deadline_ms or profile.deadline_ms,
+        deadline_ms=args.deadline_ms if args.deadline_ms is not None else profile.deadline_ms,
         read_timeout_s=args.read_timeout,
         on_fault=args.on_fault,
         executor=profile.executor,
     )
-    loop_class = getattr(policy, "control_loop", ControlLoop)
+    records = make_sinks(args.sink or ["-"])
+    policy = make_policy(args, profile)
+    source = TopicSource(args.image_topic, COMPRESSED if args.compressed else IMAGE)
+    node = Node(ros, args, source)
+    cmd_vel = CmdVelSink(node.publish, profile.executor)
+    # cmd_vel first: on a fault the robot gets its STOP before any record is written.
+    sink = MultiSink([cmd_vel, *getattr(records, "sinks", (records,))])
+    loop = getattr(policy, "control_loop", ControlLoop)(policy, source, sink, config)
     result: dict[str, Any] = {}
-
-    def run() -> None:
-        sink = CmdVelSink(publish, profile.executor)
-        result["summary"] = loop_class(policy, source, sink, config).run()
-
-    worker = threading.Thread(target=run, name="memvln-loop")
-    worker.start()
-    print(
-        f"memvln-edge ros2: {policy.name}, {args.image_topic} -> {args.cmd_vel}",
-        file=sys.stderr,
-        flush=True,
+    worker = threading.Thread(
+        target=lambda: result.setdefault("summary", loop.run()), name="memvln-loop", daemon=True
     )
+    stopping = threading.Event()
+    signals = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
+
+    def on_signal(signum: int, frame: Any) -> None:
+        if not stopping.is_set():
+            stopping.set()
+            cmd_vel.halt()  # zero now, even while a step is still running
+            source.interrupt()
+            _log(f"{signals.get(signum, signum)}: stopping")
+
+    previous = {s: signal.signal(s, on_signal) for s in signals}
+    _log(f"{policy.name}; {node.describe()}; waiting for the first image")
     try:
-        while worker.is_alive():
-            rclpy.spin_once(node, timeout_sec=0.1)
-    except KeyboardInterrupt:
-        publish(0.0, 0.0)  # at once, then the loop's own STOP record
-        source.interrupt()
+        worker.start()
+        while worker.is_alive() and not stopping.is_set():
+            node.spin_once()
+        worker.join(JOIN_TIMEOUT_S if stopping.is_set() else None)
     finally:
-        worker.join(10)
-        node.destroy_node()
-        rclpy.try_shutdown()
+        cmd_vel.halt()  # the last word on cmd_vel, however the loop ended
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        node.close()
+        try:
+            records.close()
+        except Exception as exc:  # the records' fault; the robot has its zero already
+            _log(f"records: {type(exc).__name__}: {exc}")
     summary = result.get("summary")
-    return summary.exit_code if summary is not None else 1
+    if summary is None:
+        _log(f"the loop did not end within {JOIN_TIMEOUT_S:g} s of the signal; exiting")
+        return 0 if stopping.is_set() else 1
+    print("summary: " + json.dumps(summary.as_dict()), file=sys.stderr, flush=True)
+    return 0 if stopping.is_set() else summary.exit_code
