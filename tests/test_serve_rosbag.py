@@ -120,3 +120,87 @@ def test_run_on_a_rosbag(fp32_bundle, frames, tmp_path, capsys):
     assert main(["run", "--bundle", str(fp32_bundle), "--rosbag", str(bag)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no --topic given" in err[0]
+
+
+def test_a_rosbag_run_never_imports_rclpy(fp32_bundle, frames, tmp_path):
+    """The plain runtime path (here `run --rosbag`, the ros2 subcommand's parser built too)
+    imports no rclpy, even where the ros2 extra is installed."""
+    import subprocess
+    import sys
+
+    bag = write_bag(tmp_path / "bag", frames[:1])
+    code = (
+        "import sys\nfrom memvln_edge.cli import main\n"
+        f"rc = main(['run', '--bundle', {str(fp32_bundle)!r}, '--rosbag', {str(bag)!r}, "
+        f"'--topic', {TOPIC!r}, '--ignore-stop'])\n"
+        "print(rc, sorted(m for m in sys.modules if m.split('.')[0] in "
+        "('rclpy', 'sensor_msgs', 'geometry_msgs')), file=sys.stderr)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.stderr.strip().splitlines()[-1] == "0 []", done.stderr[-2000:]
+
+
+def png_header(width, height):
+    """A PNG that declares width x height pixels in a few dozen bytes (no pixel data)."""
+    import struct
+    import zlib
+
+    def chunk(kind, data):
+        crc = zlib.crc32(kind + data) & 0xFFFFFFFF
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", crc)
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(b""))
+        + (chunk(b"IEND", b""))
+    )
+
+
+def write_compressed_bag(path, blobs):
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    Compressed = ts.types["sensor_msgs/msg/CompressedImage"]
+    with Writer(path, version=9) as writer:
+        conn = writer.add_connection("/camera/compressed", Compressed.__msgtype__, typestore=ts)
+        for i, blob in enumerate(blobs):
+            msg = Compressed(
+                header=ts.types["std_msgs/msg/Header"](
+                    stamp=ts.types["builtin_interfaces/msg/Time"](sec=i, nanosec=0), frame_id="c"
+                ),
+                format="png",
+                data=np.frombuffer(blob, np.uint8),
+            )
+            writer.write(conn, (i + 1) * 1000, ts.serialize_cdr(msg, Compressed.__msgtype__))
+    return path
+
+
+@pytest.mark.parametrize("side", [9500, 20000])  # over Pillow's warning limit, over its error one
+def test_a_compressed_decompression_bomb_is_a_malformed_frame_from_its_header(side, capfd):
+    from memvln_edge.serve.ros2 import TopicSource
+    from memvln_edge.sources.rosbag import COMPRESSED, compressed_to_rgb
+
+    class Msg:
+        format, data = "png", png_header(side, side)
+
+    with pytest.raises(FrameInvalid, match=f"of {side * side} pixels is over the decompression"):
+        compressed_to_rgb(Msg(), "ros2 topic /cam")
+    src = TopicSource("/cam", COMPRESSED)  # the ROS 2 node's path
+    src.push(Msg())
+    with pytest.raises(FrameInvalid, match="decompression-bomb limit"):
+        src.read(1.0)
+    assert capfd.readouterr().err == ""  # no Pillow warning
+
+
+def test_a_bomb_in_a_rosbag_is_stop_malformed_frame(fp32_bundle, tmp_path, capfd):
+    bag = write_compressed_bag(tmp_path / "bag", [png_header(12000, 12000)])
+    assert main(["run", "--bundle", str(fp32_bundle), "--rosbag", str(bag),
+                 "--topic", "/camera/compressed"]) == 1  # fmt: skip
+    out, err = capfd.readouterr()
+    record = json.loads(out.strip().splitlines()[0])
+    assert record["action_id"] == 0 and record["reason"].startswith("malformed_frame")
+    assert "144000000 pixels is over the decompression-bomb limit" in record["reason"]
+    assert "Warning" not in err and "DecompressionBomb" not in err

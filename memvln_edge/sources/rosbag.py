@@ -9,7 +9,9 @@ SourceEnded. Rows padded beyond width x channels (``step``) are cropped.
 from __future__ import annotations
 
 import io
+import re
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -60,12 +62,29 @@ def image_to_rgb(msg: Any, where: str = "image") -> np.ndarray:
 
 
 def compressed_to_rgb(msg: Any, where: str = "image") -> np.ndarray:
-    from PIL import Image, UnidentifiedImageError
+    """A sensor_msgs/CompressedImage (JPEG or PNG) as HxWx3 uint8 RGB, 16-bit grey scaled as the
+    images source scales it. Raises FrameInvalid for data that does not decode and, from the
+    header alone (before any pixel is decoded), for an image over Pillow's decompression-bomb
+    limit, as the images source does: a small PNG can declare gigabytes. Pillow writes nothing
+    to stderr."""
+    from PIL import Image
+
+    from memvln_edge.sources.images import to_rgb8
 
     try:
-        with Image.open(io.BytesIO(bytes(msg.data)), formats=("JPEG", "PNG")) as img:
-            return np.ascontiguousarray(np.asarray(img.convert("RGB"), dtype=np.uint8))
-    except (UnidentifiedImageError, OSError, ValueError) as exc:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            with Image.open(io.BytesIO(bytes(msg.data)), formats=("JPEG", "PNG")) as img:
+                return np.ascontiguousarray(to_rgb8(img), dtype=np.uint8)
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
+        size = re.search(r"\((\d+) pixels\)", str(exc))  # Pillow names the size, not w x h
+        raise FrameInvalid(
+            f"{where}: compressed image ({msg.format!r}) of "
+            f"{size.group(1) if size else 'too many'} pixels is over the decompression-bomb "
+            f"limit; expected at most {Image.MAX_IMAGE_PIXELS} pixels "
+            "(PIL.Image.MAX_IMAGE_PIXELS)"
+        ) from None
+    except Exception as exc:  # Pillow's decoders raise many types on malformed data
         raise FrameInvalid(
             f"{where}: compressed image ({msg.format!r}) cannot be decoded "
             f"({type(exc).__name__}); expected JPEG or PNG"
