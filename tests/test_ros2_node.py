@@ -96,7 +96,7 @@ def peer(config_path: str) -> None:
 
     node.create_subscription(
         TwistStamped if stamped else Twist,
-        "cmd_vel",
+        cfg["cmd_vel"],
         on_twist,
         QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE),
     )
@@ -156,7 +156,13 @@ def peer(config_path: str) -> None:
             return "publisher(s) matched" in text and "subscriber(s) matched" in text
 
         spin_until(matched, "matched node")  # both ways: no frame or Twist is lost to discovery
-        infos = node.get_subscriptions_info_by_topic(TOPIC)
+        infos: list = []
+
+        def in_graph() -> bool:  # endpoints can be known before their node's name is
+            infos[:] = node.get_subscriptions_info_by_topic(TOPIC)
+            return any(i.node_name == "memvln_edge" for i in infos)
+
+        spin_until(in_graph, "the node's subscription in the graph")
         result["graph_qos"] = [
             [i.node_name, i.qos_profile.reliability.name, i.qos_profile.durability.name]
             for i in infos
@@ -267,8 +273,11 @@ def node_argv(bundle_or_server: list[str], *extra: str) -> list[str]:
     ]  # fmt: skip
 
 
-def run_peer(netns, tmp_path: Path, messages, node, plan, server=None, stamped=False) -> dict:
-    cfg = {"messages": messages, "node": node, "plan": plan, "server": server, "stamped": stamped}
+def run_peer(
+    netns, tmp_path: Path, messages, node, plan, server=None, stamped=False, cmd_vel="/cmd_vel"
+) -> dict:
+    cfg = {"messages": messages, "node": node, "plan": plan, "server": server}
+    cfg.update(stamped=stamped, cmd_vel=cmd_vel)
     path = tmp_path / "peer.pickle"
     path.write_bytes(pickle.dumps(cfg))
     env = dict(
@@ -285,7 +294,11 @@ def run_peer(netns, tmp_path: Path, messages, node, plan, server=None, stamped=F
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert "stuck" not in result, (result["stuck"], result.get("node_stderr"))
+    assert "stuck" not in result, (
+        result["stuck"],
+        result.get("node_stderr"),
+        result.get("server_stderr", [])[-5:],
+    )
     return result
 
 
@@ -394,14 +407,16 @@ def test_raw_images_to_cmd_vel_a_stale_camera_and_sigint(netns, fp32_bundle, tmp
 
 
 def test_compressed_images_stamped_and_sigterm(netns, fp32_bundle, tmp_path, capsys):
-    """PNG and JPEG CompressedImage in, TwistStamped out (header.frame_id as asked); SIGTERM
-    is a clean exit with a last zero, like SIGINT."""
+    """PNG and JPEG CompressedImage in, TwistStamped out (header.frame_id as asked) on cmd_vel
+    in the namespace --ros-args gives; SIGTERM is a clean exit with a last zero, like SIGINT."""
     pairs = [compressed_message(f, ("png", "jpeg")[i % 2]) for i, f in enumerate(solid_frames(4))]
     messages, decoded = [m for m, _ in pairs], [d for _, d in pairs]
-    node = node_argv(["--bundle", str(fp32_bundle)], "--compressed", "--stamped",
-                     "--frame-id", "base_footprint")  # fmt: skip
+    node = node_argv(["--bundle", str(fp32_bundle)], "--compressed", "--stamped", "--frame-id",
+                     "base_footprint", "--ros-args", "-r", "__ns:=/robot1")  # fmt: skip
     plan = [["frames", [0, 1, 2, 3]], ["signal", "SIGTERM"], ["exit"]]
-    result = run_peer(netns, tmp_path, messages, node, plan, stamped=True)
+    result = run_peer(
+        netns, tmp_path, messages, node, plan, stamped=True, cmd_vel="/robot1/cmd_vel"
+    )
     records = records_of(result)
     want = expected_actions(fp32_bundle, decoded)
     assert [r["action_id"] for r in records[:4]] == want

@@ -380,7 +380,7 @@ def cmd_ros2(args: Any) -> int:
     SIGINT/SIGTERM (exit 0). Exit 1: the loop ended by a fault; 2: bad options (one line)."""
     from memvln_edge.assembler import check_instruction
     from memvln_edge.profiles import load_profile
-    from memvln_edge.runtime.loop import ControlLoop, LoopConfig
+    from memvln_edge.runtime.loop import ControlLoop, LoopConfig, describe
     from memvln_edge.sinks import MultiSink, make_sinks
 
     check_instruction(args.instruction, "--instruction")
@@ -418,12 +418,18 @@ def cmd_ros2(args: Any) -> int:
 
     previous = {s: signal.signal(s, on_signal) for s in signals}
     _log(f"{policy.name}; {node.describe()}; waiting for the first image")
+    fault = None
     try:
         worker.start()
         while worker.is_alive() and not stopping.is_set():
             node.spin_once()
-        worker.join(JOIN_TIMEOUT_S if stopping.is_set() else None)
+    except Exception as exc:  # rclpy itself failed: STOP first, then the report
+        fault = describe(exc)
+        cmd_vel.halt()
+        source.interrupt()
+        _log(f"fault: {fault}")
     finally:
+        worker.join(JOIN_TIMEOUT_S if stopping.is_set() or fault else None)
         cmd_vel.halt()  # the last word on cmd_vel, however the loop ended
         for s, handler in previous.items():
             signal.signal(s, handler)
@@ -431,10 +437,12 @@ def cmd_ros2(args: Any) -> int:
         try:
             records.close()
         except Exception as exc:  # the records' fault; the robot has its zero already
-            _log(f"records: {type(exc).__name__}: {exc}")
+            _log(f"records: {describe(exc)}")
     summary = result.get("summary")
-    if summary is None:
+    if summary is not None:
+        print("summary: " + json.dumps(summary.as_dict()), file=sys.stderr, flush=True)
+    elif not fault:
         _log(f"the loop did not end within {JOIN_TIMEOUT_S:g} s of the signal; exiting")
-        return 0 if stopping.is_set() else 1
-    print("summary: " + json.dumps(summary.as_dict()), file=sys.stderr, flush=True)
-    return 0 if stopping.is_set() else summary.exit_code
+    if fault is not None or (summary is None and not stopping.is_set()):
+        return 1
+    return 0 if stopping.is_set() else summary.exit_code  # a signal is how a node ends
