@@ -188,7 +188,49 @@ def test_bad_ros2_options_are_one_line_before_rclpy_starts(
 def test_ros2_help_shows_the_launch_options(capsys):
     with pytest.raises(SystemExit):
         main(["ros2", "--help"])
-    out = capsys.readouterr().out
+    out = " ".join(capsys.readouterr().out.split())  # whatever the terminal's width
     for flag in ("--image-topic", "--compressed", "--cmd-vel", "--stamped", "--frame-id",
                  "--server-ca", "--token-file", "--ros-args", "keep last 1"):  # fmt: skip
         assert flag in out
+
+
+def test_the_launch_file_example_starts_a_valid_ros2_command(monkeypatch):
+    """docs/ros2/memvln_edge.launch.py, with each launch argument at its default, runs a command
+    line `memvln-edge ros2` accepts (ros2 launch itself is not on PyPI: stand-ins record what the
+    file builds)."""
+    import importlib.util
+    import types
+
+    class Config:  # LaunchConfiguration: a placeholder for the argument's value
+        def __init__(self, name):
+            self.name = name
+
+    launch = types.ModuleType("launch")
+    launch.LaunchDescription = list
+    actions = types.ModuleType("launch.actions")
+    actions.DeclareLaunchArgument = lambda name, default_value, description: (name, default_value)
+    actions.ExecuteProcess = lambda **kw: kw
+    substitutions = types.ModuleType("launch.substitutions")
+    substitutions.LaunchConfiguration = Config
+    for name, module in (("launch", launch), ("launch.actions", actions),
+                         ("launch.substitutions", substitutions)):  # fmt: skip
+        monkeypatch.setitem(sys.modules, name, module)
+    path = Path(__file__).parents[1] / "docs" / "ros2" / "memvln_edge.launch.py"
+    spec = importlib.util.spec_from_file_location("memvln_edge_launch", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    *declared, process = module.generate_launch_description()
+    defaults = dict(declared)
+
+    def text(part):
+        parts = part if isinstance(part, list) else [part]
+        return "".join(defaults[p.name] if isinstance(p, Config) else p for p in parts)
+
+    argv = [text(part) for part in process["cmd"]]
+    assert argv[:2] == ["memvln-edge", "ros2"]
+    args = build_parser().parse_args(argv[1:])
+    assert args.func is ros2.cmd_ros2 and args.bundle == defaults["bundle"]
+    assert args.ros_args == ["-r", "__ns:=/robot1"] and args.sink == [defaults["records"]]
+    assert (
+        args.instruction == defaults["instruction"] and args.image_topic == defaults["image_topic"]
+    )
