@@ -108,11 +108,14 @@ def peer(config_path: str) -> None:
     logs: dict[str, tuple[list[str], list[str]]] = {}
     result: dict = {"events": events}
 
-    def spin_until(cond, what: str, limit: float = PEER_LIMIT_S) -> None:
+    def spin_until(cond, what: str, limit: float = PEER_LIMIT_S, node_may_exit=False) -> None:
         end = time.monotonic() + limit
         while not cond():
             if time.monotonic() > end:
                 raise Stuck(f"no {what} within {limit:g} s")
+            gone = "node" in procs and procs["node"].poll() is not None
+            if gone and not node_may_exit and not cond():
+                raise Stuck(f"the node exited ({procs['node'].returncode}) before {what}")
             executor.spin_once(timeout_sec=0.05)
 
     def publish(i: int) -> None:
@@ -150,8 +153,6 @@ def peer(config_path: str) -> None:
         err = logs["node"][1]
 
         def matched() -> bool:
-            if procs["node"].poll() is not None:
-                raise Stuck("node exited early: " + " | ".join(err[-5:]))
             text = "\n".join(err)
             return "publisher(s) matched" in text and "subscriber(s) matched" in text
 
@@ -187,7 +188,9 @@ def peer(config_path: str) -> None:
                 procs["node"].send_signal(getattr(signal, arg[0]))
                 events.append(["signal", arg[0]])
             elif op == "exit":
-                spin_until(lambda: procs["node"].poll() is not None, "node exit")
+                spin_until(
+                    lambda: procs["node"].poll() is not None, "node exit", node_may_exit=True
+                )
                 n = -1
                 while n != len(twists):  # the node waited for our acks: drain what is queued
                     n = len(twists)
@@ -273,14 +276,8 @@ def node_argv(bundle_or_server: list[str], *extra: str) -> list[str]:
     ]  # fmt: skip
 
 
-def run_peer(
-    netns, tmp_path: Path, messages, node, plan, server=None, stamped=False, cmd_vel="/cmd_vel"
-) -> dict:
-    cfg = {"messages": messages, "node": node, "plan": plan, "server": server}
-    cfg.update(stamped=stamped, cmd_vel=cmd_vel)
-    path = tmp_path / "peer.pickle"
-    path.write_bytes(pickle.dumps(cfg))
-    env = dict(
+def ros_env(tmp_path: Path) -> dict[str, str]:
+    return dict(
         os.environ,
         ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",  # and the namespace has nothing else anyway
         ROS_DOMAIN_ID="0",
@@ -288,9 +285,18 @@ def run_peer(
         ROS_LOG_DIR=str(tmp_path / "ros-log"),
         PYTHONUNBUFFERED="1",
     )
+
+
+def run_peer(
+    netns, tmp_path: Path, messages, node, plan, server=None, stamped=False, cmd_vel="/cmd_vel"
+) -> dict:
+    cfg = {"messages": messages, "node": node, "plan": plan, "server": server}
+    cfg.update(stamped=stamped, cmd_vel=cmd_vel)
+    path = tmp_path / "peer.pickle"
+    path.write_bytes(pickle.dumps(cfg))
     proc = subprocess.run(
         [*netns, sys.executable, __file__, "peer", str(path)],
-        capture_output=True, text=True, timeout=300, env=env,
+        capture_output=True, text=True, timeout=300, env=ros_env(tmp_path),
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -469,3 +475,17 @@ def test_over_a_tls_server_with_a_token_and_the_server_killed(netns, fp32_bundle
     assert twists_after(result, "killed") == [ZERO, ZERO]  # the fault's STOP, then the last
     assert result["node_rc"] == 1
     check_qos(result)
+
+
+def test_an_unreachable_server_is_one_line_and_exit_2(netns, tmp_path):
+    """Nothing was sent to the robot yet: like `run --server`, one line, exit 2, no traceback
+    (the loop runs in its own thread; its error comes back to the command)."""
+    argv = [sys.executable, "-m", "memvln_edge.cli", "ros2", "--server", "127.0.0.1:9",
+            "--instruction", "go"]  # fmt: skip
+    done = subprocess.run(
+        [*netns, *argv], capture_output=True, text=True, timeout=120, env=ros_env(tmp_path)
+    )
+    errors = [x for x in done.stderr.splitlines() if x.startswith("error: ")]
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert len(errors) == 1 and "expected a memvln-edge serve listening there" in errors[0]
+    assert "Traceback" not in done.stderr

@@ -403,9 +403,14 @@ def cmd_ros2(args: Any) -> int:
     sink = MultiSink([cmd_vel, *getattr(records, "sinks", (records,))])
     loop = getattr(policy, "control_loop", ControlLoop)(policy, source, sink, config)
     result: dict[str, Any] = {}
-    worker = threading.Thread(
-        target=lambda: result.setdefault("summary", loop.run()), name="memvln-loop", daemon=True
-    )
+
+    def run() -> None:
+        try:
+            result["summary"] = loop.run()
+        except BaseException as exc:  # a bad instruction, an unreachable server: raised below
+            result["error"] = exc
+
+    worker = threading.Thread(target=run, name="memvln-loop", daemon=True)
     stopping = threading.Event()
     signals = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
 
@@ -438,6 +443,8 @@ def cmd_ros2(args: Any) -> int:
             records.close()
         except Exception as exc:  # the records' fault; the robot has its zero already
             _log(f"records: {describe(exc)}")
+    if "error" in result:  # before any step (MemVLNError: one line, exit 2), or a bug
+        raise result["error"]
     summary = result.get("summary")
     if summary is not None:
         print("summary: " + json.dumps(summary.as_dict()), file=sys.stderr, flush=True)
