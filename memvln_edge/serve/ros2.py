@@ -155,6 +155,30 @@ class CmdVelSink:
         pass
 
 
+ROS2_DESCRIPTION = """\
+A ROS 2 node named memvln_edge (rclpy: a sourced ROS 2, or pip install memvln-edge[ros2]).
+
+  in:  --image-topic, sensor_msgs/Image (or CompressedImage with --compressed),
+       QoS best effort, volatile, keep last 1: the newest image only
+  out: --cmd-vel, geometry_msgs/Twist (or TwistStamped with --stamped and --frame-id),
+       QoS reliable, volatile, keep last 10: the executor's velocity for each decision,
+       zero for STOP and, first, for every fault
+
+It waits for the first image however long; after it, no image for --read-timeout seconds
+is a fault (a stale camera). SIGINT/SIGTERM: a zero Twist at once, then only zeros, exit 0.
+Every end publishes a last zero Twist. Step records go to --sink (stdout by default), logs
+and the summary to stderr. Exit 1: ended by a fault (--on-fault stop); 2: bad options."""
+ROS2_EXAMPLES = """\
+examples:
+  memvln-edge ros2 --bundle /opt/memvln/bundle-int8 --instruction "go to the kitchen" \\
+      --image-topic /camera/color/image_raw --cmd-vel cmd_vel --on-fault retry \\
+      --ros-args -r __ns:=/robot1
+  memvln-edge ros2 --server gpu-box:50051 --server-ca ca.pem --token-file token \\
+      --instruction "go to the kitchen" --compressed \\
+      --image-topic /camera/color/image_raw/compressed --stamped --frame-id base_link
+launch file: docs/ros2/memvln_edge.launch.py; docs/deployment.md, "The ROS 2 node"."""
+
+
 def add_ros2(sub: Any) -> None:
     from memvln_edge.cli import add_bundle_flags
     from memvln_edge.serve.cli import add_run_options
@@ -162,14 +186,9 @@ def add_ros2(sub: Any) -> None:
     p = sub.add_parser(
         "ros2",
         help="a ROS 2 node: sensor_msgs/Image in, Twist on cmd_vel out",
-        description="A ROS 2 node named memvln_edge. Subscribes the image topic with best "
-        "effort, volatile, keep last 1 (the newest image only); publishes the executor's "
-        "velocity for each decision on cmd_vel (reliable, keep last 10), zero for STOP and "
-        "for every fault, first. SIGINT/SIGTERM: a zero Twist at once, exit 0. Step records "
-        "go to --sink (stdout by default), logs and the summary to stderr. Needs rclpy with "
-        "sensor_msgs and geometry_msgs (a sourced ROS 2, or pip install memvln-edge[ros2]).",
-        epilog="example: memvln-edge ros2 --bundle B --instruction 'go to the kitchen' "
-        "--image-topic /camera/color/image_raw --cmd-vel cmd_vel --ros-args -r __ns:=/robot1",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=ROS2_DESCRIPTION,
+        epilog=ROS2_EXAMPLES,
     )
     p.add_argument("--bundle", help="exported bundle directory (local policy)")
     p.add_argument("--instruction", required=True)
