@@ -97,11 +97,7 @@ def accept_refused(refused: Path, out: Path | None = None, overwrite: bool = Fal
     """Accept a refused bundle: record `forced: true` in its manifest and move it to `out`
     (default: its path without .refused). Raises MemVLNError (one line) for anything else."""
     refused = Path(refused)
-    if not _is_refused_bundle(refused):
-        raise MemVLNError(
-            f"--accept {refused}: not a bundle refused by its parity gate; expected the "
-            f"OUT{REFUSED_SUFFIX} directory a refused memvln-export kept"
-        )
+    _check_refused(refused)
     if out is None:
         if not refused.name.endswith(REFUSED_SUFFIX):
             raise MemVLNError(
@@ -109,6 +105,29 @@ def accept_refused(refused: Path, out: Path | None = None, overwrite: bool = Fal
                 "to say where the accepted bundle goes"
             )
         out = refused.with_name(refused.name[: -len(REFUSED_SUFFIX)])
+    out = Path(out)
+    # The lock of --out, and of the export the bundle was refused for: an export running there
+    # would otherwise replace the accepted bundle (at its rename) or delete the refused one (at
+    # its start) while this moves it.
+    locked = {out}
+    if refused.name.endswith(REFUSED_SUFFIX):
+        locked.add(refused.with_name(refused.name[: -len(REFUSED_SUFFIX)]))
+    with contextlib.ExitStack() as locks:
+        for path in sorted(locked, key=str):
+            locks.enter_context(out_lock(path))
+        _check_refused(refused)  # again, under the locks
+        return _accept(refused, out, overwrite)
+
+
+def _check_refused(refused: Path) -> None:
+    if not _is_refused_bundle(refused):
+        raise MemVLNError(
+            f"--accept {refused}: not a bundle refused by its parity gate; expected the "
+            f"OUT{REFUSED_SUFFIX} directory a refused memvln-export kept"
+        )
+
+
+def _accept(refused: Path, out: Path, overwrite: bool) -> Path:
     if out.exists() and not overwrite:
         raise MemVLNError(f"--out {out}: already exists; expected a new path (or pass --overwrite)")
     manifest_path = refused / B.MANIFEST

@@ -69,3 +69,27 @@ def test_the_lock_is_reentrant_in_one_thread(tmp_path):
     assert (out / "x").exists()
     with pytest.raises(MemVLNError, match="already exists"), writer.atomic_dir(out):
         pass  # pragma: no cover
+
+
+def _refused_bundle(path):
+    """What _is_refused_bundle looks for: a manifest whose parity failed, unforced."""
+    path.mkdir()
+    (path / "manifest.json").write_text('{"parity": {"passed": false, "forced": false}}')
+    return path
+
+
+@pytest.mark.parametrize("explicit_out", [False, True])
+def test_accept_is_refused_while_an_export_to_its_out_runs(tmp_path, explicit_out):
+    """--accept moves OUT.refused to OUT: while an export to OUT holds its lock (it would delete
+    OUT.refused at its start, or replace OUT at its rename) the accept is refused in one line
+    and touches nothing; with --out elsewhere, the export the bundle was refused for still
+    holds it."""
+    out = tmp_path / "b"
+    refused = _refused_bundle(tmp_path / "b.refused")
+    dest = tmp_path / "elsewhere" if explicit_out else None
+    with writer.out_lock(out):
+        error = elsewhere(lambda: writer.accept_refused(refused, dest))
+    assert isinstance(error, MemVLNError), error
+    assert "another memvln-export" in str(error) and "\n" not in str(error)
+    assert (refused / "manifest.json").exists() and not out.exists()
+    assert dest is None or not dest.exists()
