@@ -74,6 +74,25 @@ def test_cmd_vel_is_the_action_velocity_and_stop_is_zero():
     assert sent[3:] == [(0.0, 0.0), (0.0, 0.0)]
 
 
+def test_a_signal_while_the_node_halts_does_not_hang_it():
+    """The node's SIGINT/SIGTERM handler halts from the spinning thread, which may be inside
+    halt() (the fault's zero, or the last one) when the signal comes: the handler runs there,
+    re-entering the sink, and must publish its zero and return, not wait on its own lock."""
+    sent = []
+
+    def publish(lin, ang):
+        sent.append((lin, ang))
+        if len(sent) == 1:  # the signal arrives while the first zero is being published
+            sink.halt()
+
+    sink = CmdVelSink(publish, ExecutorConfig(mode="velocity"))
+    done = threading.Thread(target=sink.halt, daemon=True)
+    done.start()
+    done.join(5)
+    assert not done.is_alive(), "halt() hung on a halt() from inside it"
+    assert sent == [(0.0, 0.0), (0.0, 0.0)]
+
+
 class Policy:
     name = "fake"
 

@@ -129,7 +129,10 @@ class CmdVelSink:
         self.name = "cmd_vel"
         self.sent = 0
         self.halted = False
-        self._lock = threading.Lock()  # the loop's thread and the spinning one both publish
+        # The loop's thread and the spinning one both publish. Re-entrant: the node's signal
+        # handler halts from the spinning thread, which may be inside halt() already (the
+        # fault's or the last zero) when the signal comes; a plain Lock would hang there.
+        self._lock = threading.RLock()
 
     def write(self, record: dict[str, Any]) -> None:
         velocity = record.get("velocity")
