@@ -8,11 +8,13 @@ from __future__ import annotations
 import sys
 import threading
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from memvln_edge.cli import build_parser, main
+from memvln_edge.errors import MemVLNError
 from memvln_edge.executor import ExecutorConfig
 from memvln_edge.policy import StepOutput
 from memvln_edge.profiles import load_profile
@@ -149,6 +151,47 @@ def test_without_rclpy_the_node_is_one_line_and_exit_2(capsys, monkeypatch):
     assert main(["ros2", "--instruction", "go"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "needs rclpy" in err[0] and "memvln-edge[ros2]" in err[0]
+
+
+class InvalidTopicNameException(Exception):
+    """What rclpy raises for a bad name: a message of several lines (the name, a caret)."""
+
+
+@pytest.mark.parametrize("flag", ["--cmd-vel", "--image-topic"])
+def test_an_invalid_topic_name_is_one_line_and_leaves_ros(flag):
+    """rclpy refuses a bad topic name only when the publisher or subscription is created,
+    after rclpy.init: that is one line naming the flag (exit 2), with the node destroyed and
+    rclpy shut down, not rclpy's traceback."""
+    calls = []
+
+    class FakeNode:
+        def create_publisher(self, *a, **k):
+            if flag == "--cmd-vel":
+                raise InvalidTopicNameException("Invalid topic name: ...:\n  'bad#name'\n     ^")
+            return SimpleNamespace(topic_name="/cmd_vel")
+
+        def create_subscription(self, *a, **k):
+            raise InvalidTopicNameException("Invalid topic name: ...:\n  '/cam/1bad'\n     ^")
+
+        def destroy_node(self):
+            calls.append("destroy_node")
+
+    rclpy = SimpleNamespace(
+        init=lambda **k: calls.append("init"),
+        create_node=lambda name: FakeNode(),
+        try_shutdown=lambda: calls.append("try_shutdown"),
+    )
+    ros = SimpleNamespace(
+        rclpy=rclpy, Twist=object, TwistStamped=object, Image=object, CompressedImage=object,
+        PublisherEventCallbacks=dict, SubscriptionEventCallbacks=dict,
+        SignalHandlerOptions=SimpleNamespace(NO=0), cmd_vel_qos=None, image_qos=None,
+    )  # fmt: skip
+    args = ros2_args("--cmd-vel", "bad#name", "--image-topic", "/cam/1bad")
+    with pytest.raises(MemVLNError) as err:
+        ros2.Node(ros, args, TopicSource(args.image_topic))
+    text = str(err.value)
+    assert "\n" not in text and text.startswith(f"{flag} ") and "InvalidTopicNameException" in text
+    assert calls == ["init", "destroy_node", "try_shutdown"]
 
 
 def ros2_args(*argv):

@@ -27,7 +27,7 @@ from types import SimpleNamespace
 from typing import Any
 
 from memvln_edge.actions import to_velocity
-from memvln_edge.errors import MemVLNError
+from memvln_edge.errors import MemVLNError, one_line
 from memvln_edge.executor import ExecutorConfig
 from memvln_edge.sources.base import Frame, FrameSource, SourceTimeout, check_timeout
 from memvln_edge.sources.rosbag import COMPRESSED, IMAGE, compressed_to_rgb, image_to_rgb
@@ -345,23 +345,34 @@ class Node:
                 "expected valid --ros-args and an RMW implementation"
             ) from None
         self.out_type = ros.TwistStamped if args.stamped else ros.Twist
-        self.pub = self.node.create_publisher(
-            self.out_type,
-            args.cmd_vel,
-            ros.cmd_vel_qos,
-            event_callbacks=ros.PublisherEventCallbacks(
-                matched=lambda info: self._matched(self.pub.topic_name, "subscriber", info)
-            ),
-        )
-        self.sub = self.node.create_subscription(
-            ros.CompressedImage if args.compressed else ros.Image,
-            args.image_topic,
-            source.push,
-            ros.image_qos,
-            event_callbacks=ros.SubscriptionEventCallbacks(
-                matched=lambda info: self._matched(self.sub.topic_name, "publisher", info)
-            ),
-        )
+        # rclpy checks the names here (InvalidTopicNameException, several lines): one line.
+        flag = "--cmd-vel"
+        try:
+            self.pub = self.node.create_publisher(
+                self.out_type,
+                args.cmd_vel,
+                ros.cmd_vel_qos,
+                event_callbacks=ros.PublisherEventCallbacks(
+                    matched=lambda info: self._matched(self.pub.topic_name, "subscriber", info)
+                ),
+            )
+            flag = "--image-topic"
+            self.sub = self.node.create_subscription(
+                ros.CompressedImage if args.compressed else ros.Image,
+                args.image_topic,
+                source.push,
+                ros.image_qos,
+                event_callbacks=ros.SubscriptionEventCallbacks(
+                    matched=lambda info: self._matched(self.sub.topic_name, "publisher", info)
+                ),
+            )
+        except Exception as exc:
+            self.node.destroy_node()
+            rclpy.try_shutdown()
+            name = args.cmd_vel if flag == "--cmd-vel" else args.image_topic
+            raise MemVLNError(
+                f"{flag} {name!r}: {one_line(exc)}; expected a valid ROS 2 topic name"
+            ) from None
 
     @staticmethod
     def _matched(topic: str, what: str, info: Any) -> None:
