@@ -80,15 +80,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--int4-algorithm",
-        default="rtn",
-        help=f"int4 algorithm: one of {', '.join(INT4_ALGORITHMS)}",
+        default="rtn-asym",
+        help=f"int4 algorithm: one of {', '.join(INT4_ALGORITHMS)} (default rtn-asym: round to "
+        "nearest with a zero point per block; rtn is symmetric; hqq is half-quadratic)",
     )
     p.add_argument(
         "--int4-form",
-        default="mixed",
-        help="int4: 'mixed' (default: the MLP in 4 bits, the attention projections and the "
-        "vision graph in per-token int8) or 'pure' (every MatMul in 4 bits: smallest, least "
-        "faithful)",
+        default=None,
+        help="int4: 'mixed' (the default on CPU: the MLP in 4 bits, the attention projections "
+        "and the vision graph in per-token int8) or 'pure' (every MatMul in 4 bits: smallest, "
+        "least faithful; the default for a --profile on CUDA/TensorRT, which have no kernels "
+        "for dynamic int8)",
     )
     p.add_argument(
         "--int4-accuracy",
@@ -121,19 +123,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--int8-recipe",
         default=None,
-        help="dynamic --int8: 'smooth' (default: SmoothQuant scales from a calibration pass of "
-        "transformers folded into the norms and weights, exact in floating point, same graph) "
-        "or 'dynamic' (plain per-tensor dynamic activations) or 'blockwise' (8-bit MatMulNBits "
-        "blocks of --block-size with per-block int8 activations, after the SmoothQuant scales: "
-        "for checkpoints with activation outliers; slower than dynamic int8 on CPUs)",
+        help="dynamic --int8: 'token' (default: one activation scale per token, per-channel "
+        "weights, after SmoothQuant scales folded into the norms and weights), 'smooth' (the "
+        "same scales, one activation scale per tensor), 'dynamic' (plain per-tensor dynamic "
+        "activations) or 'blockwise' (8-bit MatMulNBits blocks of --block-size with per-block "
+        "int8 activations, after the SmoothQuant scales; slower than dynamic int8 on CPUs)",
     )
     p.add_argument(
         "--int8-weight-bits",
         type=int,
-        default=8,
-        help="--int8-recipe token: the decoder's weight bits, 8 (default) or 7 (on x86 CPUs "
-        "without VNNI 7-bit weights keep onnxruntime's fastest u8 x s8 kernel; 8-bit ones run "
-        "exactly there as u8 x u8, slower). The vision graph's weights are always 8-bit",
+        default=None,
+        help="--int8-recipe token: the decoder's weight bits, 7 (default) or 8 (more faithful; "
+        "on x86 CPUs without VNNI onnxruntime runs 8-bit weights exactly as u8 x u8, about "
+        "1.3x a decoder step; with VNNI at full speed). The vision graph's are always 8-bit",
     )
     p.add_argument(
         "--smooth-alpha", type=float, default=None, help="SmoothQuant migration strength (0.5)"
@@ -186,7 +188,7 @@ def _options(args: argparse.Namespace):
         profile = load_profile(args.profile)
     qdq = args.qdq if args.qdq is not None else default_qdq(args.precision, profile)
     args.int8_recipe_given = args.int8_recipe is not None or args.smooth_alpha is not None
-    args.int8_recipe = args.int8_recipe or "smooth"
+    args.int8_recipe = args.int8_recipe or "token"
     args.smooth_alpha = DEFAULT_SMOOTH_ALPHA if args.smooth_alpha is None else args.smooth_alpha
     if qdq and args.qdq is None and not args.quiet:
         print(
@@ -194,6 +196,25 @@ def _options(args: argparse.Namespace):
             "kernels for dynamic int8: exporting static int8 (--qdq; pass --no-qdq to override)",
             file=sys.stderr,
         )
+    if args.precision != "int4" and (args.int4_form is not None or args.int4_accuracy != 4):
+        raise MemVLNError(
+            f"--int4-form/--int4-accuracy apply to --int4 only; got --{args.precision}"
+        )
+    int4_form = args.int4_form or default_int4_form(profile)
+    if (
+        args.int4_form is None
+        and int4_form != "mixed"
+        and args.precision == "int4"
+        and not args.quiet
+    ):
+        print(
+            f"memvln-export: --profile {args.profile} runs on CUDA/TensorRT, which have no "
+            "kernels for dynamic int8: exporting --int4-form pure (every MatMul 4-bit "
+            "MatMulNBits; pass --int4-form mixed to override)",
+            file=sys.stderr,
+        )
+    if args.int8_weight_bits is not None and args.int8_recipe != "token":
+        raise MemVLNError("--int8-weight-bits applies to --int8 --int8-recipe token only")
     quant = QuantConfig(
         args.precision,
         args.block_size,
@@ -202,15 +223,11 @@ def _options(args: argparse.Namespace):
         static=qdq,
         smooth_alpha=_smooth_alpha(args, qdq),
         blockwise=args.int8_recipe == "blockwise",
-        per_token=args.int8_recipe == "token",
-        int8_weight_bits=args.int8_weight_bits,
-        int4_form=args.int4_form,
+        per_token=args.int8_recipe == "token" and args.precision == "int8" and not qdq,
+        int8_weight_bits=args.int8_weight_bits or 7,
+        int4_form=int4_form,
         accuracy_level=args.int4_accuracy,
     ).validate()
-    if args.precision != "int4" and (args.int4_form != "mixed" or args.int4_accuracy != 4):
-        raise MemVLNError(
-            f"--int4-form/--int4-accuracy apply to --int4 only; got --{args.precision}"
-        )
     if not qdq and args.calibration_steps is not None:
         raise MemVLNError("--calibration-steps applies to --int8 --qdq only")
     calibration_steps = 8 if args.calibration_steps is None else args.calibration_steps
@@ -319,6 +336,13 @@ def default_qdq(precision: str, profile) -> bool:
     kernel registries have QuantizeLinear/DequantizeLinear but nothing for dynamic int8."""
     on_gpu = profile is not None and any(p in GPU_PROVIDERS for p in profile.providers)
     return on_gpu and precision == "int8"
+
+
+def default_int4_form(profile) -> str:
+    """mixed (per-token int8 attention and vision), except for a profile on CUDA/TensorRT,
+    whose kernel registries have MatMulNBits but nothing for dynamic int8: pure."""
+    on_gpu = profile is not None and any(p in GPU_PROVIDERS for p in profile.providers)
+    return "pure" if on_gpu else "mixed"
 
 
 def default_attention(precision: str, profile) -> str:

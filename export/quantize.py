@@ -84,7 +84,7 @@ class QuantConfig:
 
     precision: str = "fp32"
     block_size: int = 32
-    algorithm: str = "rtn"
+    algorithm: str = "rtn-asym"
     keep_fp: frozenset[str] = field(default_factory=frozenset)
     static: bool = False  # int8 only: static QDQ from a calibration episode
     # int8 only: SmoothQuant migration strength (memvln_export.smooth); None = plain dynamic int8
@@ -95,7 +95,7 @@ class QuantConfig:
     # int8 only: one activation scale per token (row) instead of one per tensor
     # (memvln_export.pertoken; the "token" recipe)
     per_token: bool = False
-    int8_weight_bits: int = 8  # the "token" recipe's decoder weights (vision: always 8)
+    int8_weight_bits: int = 7  # the "token" recipe's decoder weights (vision: always 8)
     int4_form: str = "mixed"
     accuracy_level: int = 4  # int4 only (MatMulNBits accuracy_level)
 
@@ -135,7 +135,7 @@ class QuantConfig:
             )
         if self.int8_weight_bits not in (7, 8):
             raise MemVLNError(f"--int8-weight-bits {self.int8_weight_bits}; expected 7 or 8")
-        if self.int8_weight_bits != 8 and not self.per_token:
+        if self.int8_weight_bits != 7 and not self.per_token:
             raise MemVLNError("--int8-weight-bits applies to --int8 --int8-recipe token only")
         if self.int4_form not in INT4_FORMS:
             raise MemVLNError(
@@ -336,6 +336,9 @@ def _int8(
         return _int8_per_token(src, dst, graph, prefixes, bits)
     model = onnx.load(str(src), load_external_data=False)
     quantised, kept = split_nodes(model, prefixes)
+    # quantize_dynamic also rewrites a Gemm with a constant weight (the action head's) into an
+    # int8 MatMul: the kept prefixes exclude every node under them, not only MatMuls.
+    excluded = kept + [n.name for n in model.graph.node if prefixes and n.name.startswith(prefixes)]
     del model
     options = {"MatMulConstBOnly": True, "reduce_range": True}
     quantize_dynamic(
@@ -345,7 +348,7 @@ def _int8(
         per_channel=True,
         reduce_range=True,  # 7-bit weights: no int16 saturation on CPUs without VNNI (above)
         weight_type=QuantType.QInt8,
-        nodes_to_exclude=kept,
+        nodes_to_exclude=sorted(set(excluded)),
         use_external_data_format=graph.external_data,
         extra_options={"MatMulConstBOnly": True},
     )

@@ -173,17 +173,27 @@ def test_int8_quantises_matmuls_with_sqnr_above_20db(exports):
     assert _metric(m, "one_token.action_logits", "sqnr_db") > 20.0
     assert m.parity["agreement"]["rate"] >= 0.5
     dec = m.graphs["decoder"]
-    assert dec.quantisation.method == "dynamic_int8" and dec.quantisation.per_channel
+    # The default recipe: one activation scale per token, per-channel weights (pertoken).
+    assert dec.quantisation.method == "per_token_int8" and dec.quantisation.per_channel
     assert "/layers.0/q_proj/MatMul" in dec.quantisation.quantised_nodes
-    assert "MatMulInteger" in _op_types(out / dec.file)
-    # 7-bit weights (reduce_range): u8 x s8 pairs cannot saturate int16 on CPUs without VNNI.
-    assert dec.quantisation.options["reduce_range"] is True
-    weights = [
-        onnx.numpy_helper.to_array(i)
-        for i in onnx.load(str(out / dec.file)).graph.initializer
-        if i.data_type == onnx.TensorProto.INT8 and len(i.dims) == 2
-    ]
-    assert weights and max(int(np.abs(w.astype(np.int32)).max()) for w in weights) <= 64
+    assert "MatMulIntegerToFloat" in _op_types(out / dec.file)
+    # 7-bit decoder weights: u8 x s8 pairs keep onnxruntime's fastest kernel on CPUs without
+    # VNNI; the vision graph's are 8-bit (run exactly there through session.x64quantprecision).
+    assert dec.quantisation.options["weight_bits"] == 7
+    assert m.graphs["vision"].quantisation.options["weight_bits"] == 8
+
+    def int8_weights(graph_file):
+        return [
+            onnx.numpy_helper.to_array(i)
+            for i in onnx.load(str(out / graph_file)).graph.initializer
+            if i.data_type == onnx.TensorProto.INT8 and len(i.dims) == 2
+        ]
+
+    def widest(weights) -> int:
+        return max(int(np.abs(w.astype(np.int32)).max()) for w in weights)
+
+    assert int8_weights(dec.file) and widest(int8_weights(dec.file)) <= 63
+    assert 63 < widest(int8_weights(m.graphs["vision"].file)) <= 127
     # the fp32 head is the decision: never quantised (its node reads its float weight directly)
     heads = {
         n for n in _float_weight_consumers(onnx.load(str(out / dec.file))) if "action_head" in n
@@ -209,16 +219,17 @@ def test_bench_runtime_counts_the_int8_bundles_weight_matmuls(exports, ckpt):
         model = onnx.load(file)
         inits = {i.name: tuple(i.dims) for i in model.graph.initializer}
         return collections.Counter(
-            inits[n.input[1]] for n in model.graph.node if n.op_type == "MatMulInteger"
+            inits[n.input[1]]
+            for n in model.graph.node
+            if n.op_type in ("MatMulInteger", "MatMulIntegerToFloat")
         )
 
     d = manifest.dims
     groups = tool.decoder_groups(d, config["text_config"]["intermediate_size"])
     layer = collections.Counter((k, n) for k, ns in groups.values() for n in ns)
-    # Every layer has all seven weights (the last runs q/o/MLP for the last position only), and
-    # the action head runs for the last position: both are free in the floor.
+    # Every layer has all seven weights (the last runs q/o/MLP for the last position only); the
+    # action head (a Gemm) stays fp32 (quantize_dynamic used to turn it into an int8 MatMul).
     expected = collections.Counter({shape: count * d.num_layers for shape, count in layer.items()})
-    expected[(d.hidden_size, len(manifest.action_token_ids))] += 1
     assert weight_shapes(out / "decoder.onnx") == expected
     # The groups share one quantised input each, as decoder_groups says (every layer but the
     # last, whose q/o/MLP read the last position only).
@@ -228,7 +239,9 @@ def test_bench_runtime_counts_the_int8_bundles_weight_matmuls(exports, ckpt):
     for layer_index in range(d.num_layers - 1):
         shared: dict[str, list[tuple[int, int]]] = collections.defaultdict(list)
         for n in model.graph.node:
-            if n.op_type == "MatMulInteger" and n.name.startswith(f"/layers.{layer_index}/"):
+            if n.op_type in ("MatMulInteger", "MatMulIntegerToFloat") and n.name.startswith(
+                f"/layers.{layer_index}/"
+            ):
                 shared[n.input[0]].append(inits[n.input[1]])
         got = sorted((ws[0][0], tuple(sorted(w[1] for w in ws))) for ws in shared.values())
         assert got == want, (layer_index, got)
@@ -310,14 +323,20 @@ def test_int4_with_kept_first_layer(exports):
     assert _metric(m, "prefill.action_logits", "sqnr_db") > 10.0
     dec = m.graphs["decoder"]
     q = dec.quantisation
-    assert q.method == "matmul_nbits" and q.block_size == 16 and q.algorithm == "rtn"
+    assert q.method == "matmul_nbits" and q.block_size == 16 and q.algorithm == "rtn-asym"
+    assert q.options["int4_form"] == "mixed" and q.options["accuracy_level"] == 4
     assert "/layers.0/q_proj/MatMul" in q.kept_fp
     assert "/layers.1/q_proj/MatMul" in q.quantised_nodes
     model = onnx.load(str(out / dec.file))
     kinds = {n.name: n.op_type for n in model.graph.node}
     assert kinds["/layers.0/q_proj/MatMul"] == "MatMul"
-    assert "MatMulNBits" in kinds.values()
-    assert all(g.precision == "int4" for g in m.graphs.values())
+    # The mixed form: the MLP in 4 bits (accuracy_level 4), attention in per-token int8.
+    nbits = [n for n in model.graph.node if n.op_type == "MatMulNBits"]
+    mlp = ("/gate_proj/", "/up_proj/", "/down_proj/")
+    assert nbits and all(any(p in n.name for p in mlp) for n in nbits), [n.name for n in nbits]
+    assert all({a.name: a.i for a in n.attribute}["accuracy_level"] == 4 for n in nbits)
+    assert kinds["/layers.1/q_proj/MatMulIntegerToFloat"] == "MatMulIntegerToFloat"
+    assert dec.precision == "int4" and m.graphs["vision"].precision == "int8"
 
 
 def test_fp16_runs_on_cpu_within_its_tolerance(exports):
@@ -881,17 +900,19 @@ def test_int8_recipes_on_activation_outliers(tmp_path):
     """On a checkpoint whose RMSNorm weights carry outlier channels (20-100x): the default int8
     recipe (SmoothQuant) beats plain dynamic int8 by a wide margin with the same graph ops, and
     the blockwise recipe (8-bit MatMulNBits, per-block activations) holds issue 14's stress bar:
-    25 dB or more on every decoder case and every action equal to transformers'."""
+    25 dB or more on every decoder case and every action equal to transformers'; the default
+    (token: per-token activations) passes its own 20 dB gate with every action equal, where
+    smooth alone measured 20.9 / 21.0 dB and 5/6 actions."""
     from memvln_export.geometries import add_outliers
     from memvln_export.tiny import make_checkpoint
 
     ck = make_checkpoint(tmp_path / "out", "tiny", seed=0)
     assert add_outliers(ck, seed=0) == 2 * 3
     bundles = {}
-    for recipe in ("smooth", "dynamic", "blockwise"):
+    for recipe in ("smooth", "dynamic", "blockwise", "token"):
         out = bundles[recipe] = tmp_path / recipe
         # the stress bar is judged on the default 6-step validation; the comparison needs 3
-        steps = [] if recipe == "blockwise" else ["--steps", "3"]
+        steps = [] if recipe in ("blockwise", "token") else ["--steps", "3"]
         argv = ["--ckpt", str(ck), "--out", str(out), "--int8", "--int8-recipe", recipe,
                 "--quiet", "--force", *steps]  # fmt: skip
         assert cli.main(argv) == 0
@@ -922,6 +943,10 @@ def test_int8_recipes_on_activation_outliers(tmp_path):
     for case in ("prefill", "suffix", "one_token"):
         assert _metric(blockwise, f"{case}.action_logits", "sqnr_db") >= 25.0, case
     assert blockwise.parity["agreement"]["rate"] == 1.0
+    token = B.load_manifest(bundles["token"])
+    assert token.parity["passed"] is True and token.parity["agreement"]["rate"] == 1.0
+    for case in ("prefill", "suffix", "one_token"):
+        assert _metric(token, f"{case}.action_logits", "sqnr_db") >= 20.0, case
 
 
 def test_an_export_that_cannot_fit_is_refused_before_any_work(ckpt, tmp_path, monkeypatch, capsys):

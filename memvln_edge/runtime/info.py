@@ -53,7 +53,7 @@ def placement_warnings(
             "float MatMul per weight (int8 storage, no int8 math); list TensorRT first for int8 "
             "kernels"
         )
-    if precision == "int8" and not static:
+    if (precision == "int8" and not static) or "per_token_int8" in methods:
         out.append(
             "dynamic int8 MatMuls (DynamicQuantizeMatMul, MatMulIntegerToFloat) have no CUDA "
             "kernels: they will run on the CPU provider; for a CUDA device export --int8 --qdq "
