@@ -15,7 +15,6 @@ from memvln_edge.profiles import DeviceProfile
 from memvln_edge.runtime.info import profile_pyramid
 from memvln_edge.runtime.onnx_policy import OnnxPolicy
 from memvln_edge.runtime.sessions import SessionConfig
-from memvln_edge.spec import PyramidConfig
 
 
 def session_config(profile: DeviceProfile, strict: bool = False) -> SessionConfig:
@@ -48,10 +47,3 @@ def onnx_policy(
         reuse_mode=profile.reuse,
         refresh=profile.refresh if approximate else None,
     )
-
-
-def with_pyramid(policy: OnnxPolicy, pyramid: PyramidConfig) -> OnnxPolicy:
-    """``policy``'s bundle, sessions and settings (reuse, IO binding, chunking) over another
-    pyramid: a fork, so no session opens again (a server's session that asks for its own
-    pyramid)."""
-    return policy.fork(pyramid)

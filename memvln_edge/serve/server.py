@@ -34,7 +34,6 @@ import grpc
 from memvln_edge.actions import ACTIONS
 from memvln_edge.errors import MemVLNError, one_line
 from memvln_edge.executor import Executor, ExecutorConfig
-from memvln_edge.factory import with_pyramid
 from memvln_edge.policy import PolicyFault
 from memvln_edge.serve import memvln_pb2 as pb
 from memvln_edge.serve import memvln_pb2_grpc as pb_grpc
@@ -268,7 +267,7 @@ class _Pyramids:
                         f"{self.limit}); expected one of theirs, or the server's own (leave "
                         "pyramid unset)"
                     )
-                entry = self._held[key] = [with_pyramid(self.base, pyramid), 0]
+                entry = self._held[key] = [self.base.fork(pyramid), 0]  # sessions shared
             entry[1] += 1
         done = threading.Event()
 
