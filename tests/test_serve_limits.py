@@ -250,8 +250,8 @@ def test_undecodable_bytes_without_the_token_are_unauthenticated(base_policy):
         ("tökén-123\n".encode(), 0o600, "not printable ASCII at offset 1"),
         (b"  \n\t\n", 0o600, "is empty or only whitespace"),
         (b"two words\n", 0o600, "not printable ASCII at offset 3"),
-        (b"good-token-123\n", 0o660, "writable by group or others (mode 0660)"),
-        (b"good-token-123\n", 0o602, "expected a file only its owner may change"),
+        (b"good-token-123\n", 0o640, "readable by group or others (mode 0640)"),
+        (b"good-token-123\n", 0o604, "expected a file only its owner may read"),
     ],
 )
 def test_a_bad_token_file_is_refused_at_start_in_one_line(tmp_path, capsys, content, mode, message):
@@ -262,19 +262,6 @@ def test_a_bad_token_file_is_refused_at_start_in_one_line(tmp_path, capsys, cont
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
     assert "good-token" not in err[0] and "tök" not in err[0]  # the token is never echoed
-
-
-def test_a_token_file_readable_by_others_is_a_warning_not_a_refusal(tmp_path, capsys):
-    """Container secrets are mounted 0444 (Docker) or 0644 (Kubernetes): they must work."""
-    from memvln_edge.serve.cli import read_token
-
-    token = tmp_path / "token"
-    token.write_bytes(b"good-token-123\n")
-    os.chmod(token, 0o444)
-    assert read_token(str(token)) == "good-token-123"
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "readable by group or others (mode 0444)" in err[0], err
-    assert "good-token" not in err[0]
 
 
 def test_metrics_need_the_token_when_one_is_set():

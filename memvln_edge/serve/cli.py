@@ -130,8 +130,8 @@ MAX_TOKEN_BYTES = 4096
 
 def read_token(path: str, flag: str = "--token-file") -> str:
     """The token in ``path`` (surrounding whitespace removed): printable ASCII without spaces
-    (what gRPC metadata can carry), in a file no one else may write (readable by others: one
-    warning line). Raises MemVLNError (one line, never the token itself)."""
+    (what gRPC metadata can carry), in a file only its owner may read. Raises MemVLNError (one
+    line, never the token itself)."""
     try:
         mode = os.stat(path).st_mode
         if not stat.S_ISREG(mode):  # a FIFO would block the start
@@ -142,18 +142,11 @@ def read_token(path: str, flag: str = "--token-file") -> str:
             data = f.read(MAX_TOKEN_BYTES + 1)
     except OSError as exc:
         raise MemVLNError(f"{flag} {path}: cannot be read ({exc.__class__.__name__})") from None
-    if mode & (stat.S_IWGRP | stat.S_IWOTH):  # anyone else could replace the token
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
         raise MemVLNError(
-            f"{flag} {path}: is writable by group or others (mode {stat.S_IMODE(mode):04o}); "
-            "expected a file only its owner may change (chmod 600)"
-        )
-    if mode & (stat.S_IRGRP | stat.S_IROTH):
-        # Docker secrets (0444) and Kubernetes secret volumes (0644) are mounted readable:
-        # refusing them would break the usual container setup, so this only warns.
-        print(
-            f"memvln-edge: warning: {flag} {path} is readable by group or others "
-            f"(mode {stat.S_IMODE(mode):04o}); chmod 600 where the file system allows it",
-            file=sys.stderr,
+            f"{flag} {path}: is readable by group or others (mode {stat.S_IMODE(mode):04o}); "
+            "expected a file only its owner may read (chmod 600; a Docker or Kubernetes secret: "
+            "mount it with mode 0400)"
         )
     text = data.strip()
     bad = [i for i, c in enumerate(text) if not 0x21 <= c <= 0x7E]
