@@ -682,6 +682,9 @@ def test_default_attention_follows_the_profile_providers():
     assert cli.default_attention("fp16", nano) == "fused"
     assert cli.default_attention("int8", cpu) == "fused"
     assert cli.default_attention("int8", None) == "fused"
+    # dynamic int8 has no CUDA kernels: the mixed int4 form's int8 nodes would fall back
+    assert cli.default_int4_form(nano) == "pure" and cli.default_int4_form(agx) == "pure"
+    assert cli.default_int4_form(cpu) == "mixed" and cli.default_int4_form(None) == "mixed"
 
 
 def test_cli_rejects_bad_input_with_one_line(ckpt, tmp_path, capsys):
@@ -702,6 +705,24 @@ def test_cli_rejects_bad_input_with_one_line(ckpt, tmp_path, capsys):
     )
     assert "apply to dynamic --int8 only" in _bad(
         [*base, "--int4", "--int8-recipe", "blockwise"], capsys
+    )
+    assert "--int8-weight-bits 9; expected 7 or 8" in _bad(
+        [*base, "--int8", "--int8-weight-bits", "9"], capsys
+    )
+    assert "--int8-weight-bits applies to --int8 --int8-recipe token only" in _bad(
+        [*base, "--int8", "--int8-recipe", "smooth", "--int8-weight-bits", "8"], capsys
+    )
+    assert "--int4-form/--int4-accuracy apply to --int4 only" in _bad(
+        [*base, "--int8", "--int4-form", "pure"], capsys
+    )
+    assert "--int4-form 'half'; expected one of mixed, pure" in _bad(
+        [*base, "--int4", "--int4-form", "half"], capsys
+    )
+    assert "--int4-accuracy 2; expected one of 0, 4" in _bad(
+        [*base, "--int4", "--int4-accuracy", "2"], capsys
+    )
+    assert "not a bundle refused by its parity gate" in _bad(
+        ["--accept", str(tmp_path / "nothing.refused")], capsys
     )
     assert "expected one of smooth, dynamic, blockwise" in _bad(
         [*base, "--int8", "--int8-recipe", "perchannel"], capsys
