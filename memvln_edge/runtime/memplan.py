@@ -33,6 +33,9 @@ WEIGHT_FACTOR = {
     # (plan -15%); docs/results.md, "Runtime at real size"
     "dynamic_int8": 1.5,
     "static_int8_qdq": 2.0,
+    # measured: on the 2B cut to 4/6 layers a run's peak RSS was 139 MB above the smooth
+    # (dynamic_int8) bundle's for 323 MB of graph files, i.e. about 1.93x (docs/results.md)
+    "per_token_int8": 2.0,
     "matmul_nbits": 2.0,  # prepacked blocks; 2B full int4 bundle 4,690 MB measured (plan +12%)
 }
 # Stored bytes per parameter of a hypothetical bundle, by precision (int4: 4 bits + one fp32
