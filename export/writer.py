@@ -64,7 +64,7 @@ def _is_refused_bundle(path: Path) -> bool:
         parity = json.loads((path / B.MANIFEST).read_text(encoding="utf-8")).get("parity", {})
     except (OSError, ValueError, AttributeError):
         return False
-    return isinstance(parity, dict) and parity.get("passed") is False and not parity.get("forced")
+    return B.is_refused(parity)
 
 
 def remove_stale_refused(out: Path) -> Path | None:
@@ -134,10 +134,15 @@ def _accept(refused: Path, out: Path, overwrite: bool) -> Path:
     data = json.loads(manifest_path.read_text(encoding="utf-8"))
     data["parity"]["forced"] = True
     data["parity"]["accepted_after_refusal"] = True
+    # The runtime's own checks, digests included, before anything changes: a damaged refused
+    # bundle is left as it was (one line, exit 2).
+    manifest = B.parse_manifest(data)
+    for ref in manifest.files():
+        B.resolve_inside(refused, ref.file)
+    B.verify_files(refused, manifest)
     tmp = manifest_path.with_name(B.MANIFEST + ".tmp")
     tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
     os.replace(tmp, manifest_path)  # the manifest is not among the digested files
-    B.load_manifest(refused)  # the runtime's own check, digests included
     _replace(refused, out)
     return out
 

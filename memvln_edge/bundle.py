@@ -915,10 +915,15 @@ def load_manifest(path: str | Path, verify: bool = True) -> Manifest:
     return manifest
 
 
+def is_refused(parity: Any) -> bool:
+    """A manifest's parity record of a refused export (kept as OUT.refused): failed, not forced
+    (`memvln-export --accept` records parity.forced)."""
+    return isinstance(parity, dict) and parity.get("passed") is False and not parity.get("forced")
+
+
 def _check_not_refused(root: Path, parity: Any) -> None:
-    """A bundle its export's parity gate refused (kept as OUT.refused) runs only once accepted
-    (`memvln-export --accept`, which records parity.forced)."""
-    if not isinstance(parity, dict) or parity.get("passed") is not False or parity.get("forced"):
+    """A refused bundle runs only once accepted."""
+    if not is_refused(parity):
         return
     checks = parity.get("checks")
     failed = (

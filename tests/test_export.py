@@ -452,6 +452,16 @@ def test_failed_parity_keeps_the_refused_bundle_and_accept_moves_it_in(
     with pytest.raises(B.BundleError, match="refused by its export's parity gate") as exc:
         B.load_manifest(refused)
     assert "\n" not in str(exc.value) and "memvln-export --accept" in str(exc.value)
+    # A damaged refused bundle is not accepted, and is left unchanged (still refused).
+    graph = refused / B.DECODER_FILE
+    original = graph.read_bytes()
+    graph.write_bytes(original[:-1] + bytes([original[-1] ^ 1]))
+    assert cli.main(["--accept", str(refused)]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert not out.exists() and B.is_refused(
+        json.loads((refused / B.MANIFEST).read_text())["parity"]
+    )
+    graph.write_bytes(original)
     assert cli.main(["--accept", str(refused)]) == 0
     m = B.load_manifest(out)  # digests verified
     assert m.parity["passed"] is False and m.parity["forced"] is True
