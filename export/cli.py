@@ -88,9 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--int4-form",
         default=None,
         help="int4: 'mixed' (the default on CPU: the MLP in 4 bits, the attention projections "
-        "and the vision graph in per-token int8) or 'pure' (every MatMul in 4 bits: smallest, "
-        "least faithful; the default for a --profile on CUDA/TensorRT, which have no kernels "
-        "for dynamic int8)",
+        "and the vision graph in per-token int8), 'pure' (every MatMul in 4 bits: smallest, "
+        "least faithful) or 'fp16' (the decoder's MatMuls in 4 bits on float16 activations, "
+        "float16 attention and vision graph: the default for a --profile on CUDA/TensorRT, "
+        "which have no kernels for dynamic int8 and fused attention in float16 only)",
     )
     p.add_argument(
         "--int4-accuracy",
@@ -209,8 +210,9 @@ def _options(args: argparse.Namespace):
     ):
         print(
             f"memvln-export: --profile {args.profile} runs on CUDA/TensorRT, which have no "
-            "kernels for dynamic int8: exporting --int4-form pure (every MatMul 4-bit "
-            "MatMulNBits; pass --int4-form mixed to override)",
+            "kernels for dynamic int8: exporting --int4-form fp16 (every decoder MatMul 4-bit "
+            "MatMulNBits computing in float16, vision in float16; pass --int4-form mixed to "
+            "override)",
             file=sys.stderr,
         )
     if args.int8_weight_bits is not None and args.int8_recipe != "token":
@@ -260,7 +262,7 @@ def _options(args: argparse.Namespace):
                 f"--frames {args.frames}: {len(images)} image; expected at least 2 with --qdq "
                 "(the first half of the files calibrates, the second half validates)"
             )
-    attention = args.attention or default_attention(args.precision, profile)
+    attention = args.attention or default_attention(args.precision, profile, quant.int4_form)
     if args.attention is None and attention != "fused" and not args.quiet:
         print(
             f"memvln-export: --profile {args.profile} runs on CUDA, whose GroupQueryAttention is "
@@ -340,17 +342,21 @@ def default_qdq(precision: str, profile) -> bool:
 
 def default_int4_form(profile) -> str:
     """mixed (per-token int8 attention and vision), except for a profile on CUDA/TensorRT,
-    whose kernel registries have MatMulNBits but nothing for dynamic int8: pure."""
+    whose kernel registries have MatMulNBits but nothing for dynamic int8: fp16 (4-bit
+    MatMulNBits on float16 activations, float16 GroupQueryAttention and vision), the form
+    onnxruntime-genai's CUDA int4 models take."""
     on_gpu = profile is not None and any(p in GPU_PROVIDERS for p in profile.providers)
-    return "pure" if on_gpu else "mixed"
+    return "fp16" if on_gpu else "mixed"
 
 
-def default_attention(precision: str, profile) -> str:
+def default_attention(precision: str, profile, int4_form: str | None = None) -> str:
     """fused, except for a profile whose providers include CUDA/TensorRT and a precision whose
     attention would be float32 there (onnxruntime's CUDA GroupQueryAttention is float16/bfloat16
-    only, so a fused fp32/int8/int4 decoder would run its attention on the CPU provider)."""
+    only, so a fused fp32/int8/int4 decoder would run its attention on the CPU provider); the
+    fp16 int4 form computes in float16, so its attention is fused there too."""
     on_gpu = profile is not None and any(p in GPU_PROVIDERS for p in profile.providers)
-    return "eager" if on_gpu and precision != "fp16" else "fused"
+    half = precision == "fp16" or (precision == "int4" and int4_form == "fp16")
+    return "eager" if on_gpu and not half else "fused"
 
 
 def _extra_resolutions(args: argparse.Namespace, profile) -> tuple[int, ...]:

@@ -49,8 +49,11 @@ from memvln_export.trace import TracedGraph, quiet_loggers
 KEEP_FP_CHOICES = ("first", "last", "vision")
 INT4_ALGORITHMS = ("rtn", "rtn-asym", "hqq")
 # int4 forms: "mixed" = the MLP projections in 4 bits, the attention projections and every vision
-# MatMul in per-token int8 (memvln_export.pertoken); "pure" = every MatMul in 4 bits.
-INT4_FORMS = ("mixed", "pure")
+# MatMul in per-token int8 (memvln_export.pertoken); "pure" = every MatMul in 4 bits; "fp16" =
+# every decoder MatMul in 4 bits computing in float16 (MatMulNBits with float16 activations and
+# scales, float16 GroupQueryAttention, the norms and index math kept float32 as in --fp16) and
+# the vision graph in float16: the form onnxruntime-genai's CUDA int4 models take.
+INT4_FORMS = ("mixed", "pure", "fp16")
 ATTENTION_PROJECTIONS = ("/q_proj/", "/k_proj/", "/v_proj/", "/o_proj/")
 # MatMulNBits accuracy_level: 0 computes in float32 from the dequantised blocks, 4 quantises the
 # activations to int8 per block (what onnxruntime-genai's CPU int4 and llama.cpp's Q4_0 do).
@@ -221,6 +224,8 @@ def _quantize_graph(
         return "fp32", Quantisation(kept_fp=kept)
     if config.precision == "int4" and config.int4_form == "mixed" and graph.kind == "vision":
         return "int8", _int8_per_token(src, dst, graph, prefixes)  # a ViT in 4 bits: ~10 dB
+    if config.precision == "int4" and config.int4_form == "fp16" and graph.kind == "vision":
+        return "fp16", _fp16(src, dst, graph, config, prefixes)
     if config.static:
         if not calibration:  # the writer calibrates every graph it traced: a bug, not input
             raise RuntimeError(f"static int8 needs calibration feeds for {graph.name}")
@@ -292,23 +297,33 @@ def _store_half(model: onnx.ModelProto) -> list[str]:
     return stored
 
 
-def _fp16(
-    src: Path, dst: Path, graph: TracedGraph, config: QuantConfig, prefixes: tuple[str, ...]
-) -> Quantisation:
-    from onnxruntime.transformers.float16 import DEFAULT_OP_BLOCK_LIST, convert_float_to_float16
-
-    model = onnx.load(str(src))
-    quantised, kept = split_nodes(model, prefixes)
-    # Nodes directly under the graph root (no module scope) build masks, M-RoPE angles and the
-    # DeepStack gather: positions up to thousands do not survive fp16, so they stay fp32.
+def _half_block_list(model: onnx.ModelProto, prefixes: tuple[str, ...], kept: list[str]) -> list:
+    """The nodes the fp16 converter leaves in float32: the kept layers and, for every graph,
+    the nodes directly under the graph root (no module scope), which build masks, M-RoPE angles
+    and the DeepStack gather: positions up to thousands do not survive fp16."""
     root = [n.name for n in model.graph.node if n.name.count("/") == 1]
     block = kept + [n.name for n in model.graph.node if n.name.startswith(prefixes)] + root
-    model = convert_float_to_float16(
+    return sorted(set(block))
+
+
+def _to_half(model: onnx.ModelProto, block: list[str]) -> onnx.ModelProto:
+    """float16 compute with float32 graph inputs/outputs, FP16_KEEP_OPS and `block` in float32."""
+    from onnxruntime.transformers.float16 import DEFAULT_OP_BLOCK_LIST, convert_float_to_float16
+
+    return convert_float_to_float16(
         model,
         keep_io_types=True,
         op_block_list=list(DEFAULT_OP_BLOCK_LIST) + list(FP16_KEEP_OPS),
-        node_block_list=sorted(set(block)),
+        node_block_list=block,
     )
+
+
+def _fp16(
+    src: Path, dst: Path, graph: TracedGraph, config: QuantConfig, prefixes: tuple[str, ...]
+) -> Quantisation:
+    model = onnx.load(str(src))
+    quantised, kept = split_nodes(model, prefixes)
+    model = _to_half(model, _half_block_list(model, prefixes, kept))
     stored = _store_half(model)
     _save(model, dst, graph.external_data)
     return Quantisation(
@@ -500,9 +515,12 @@ def _nbits(
             accuracy_level=level,
             op_types_to_quantize=("MatMul",),
         )
+    block = _half_block_list(model, prefixes, kept) if config.int4_form == "fp16" else []
     quantizer = nbits.MatMulNBitsQuantizer(model, nodes_to_exclude=kept, algo_config=algo)
     quantizer.process()
     out = quantizer.model.model
+    if block:  # the fp16 form: MatMulNBits (and everything else) on float16 activations
+        out = _to_half(out, block)
     if level is not None:  # HQQ's config takes no accuracy_level: set it on the nodes
         for node in out.graph.node:
             if node.op_type == "MatMulNBits":
@@ -514,6 +532,10 @@ def _nbits(
     if as_int8:
         options["int4_form"] = "mixed"
         options["per_token_int8_nodes"] = len(as_int8)
+    if block:
+        options["int4_form"] = "fp16"
+        options["compute"] = "float16"
+        options["op_block_list"] = list(FP16_KEEP_OPS)
     return Quantisation(
         method="matmul_nbits",
         weight_type=f"int{bits}",

@@ -351,6 +351,34 @@ def test_fp16_runs_on_cpu_within_its_tolerance(exports):
     }
 
 
+def test_int4_fp16_form_computes_in_half_and_passes_its_gate(exports):
+    from memvln_edge.runtime.info import bundle_info
+
+    out = exports("int4", "--int4-form", "fp16", "--attention", "fused")
+    m = B.load_manifest(out)
+    assert m.parity["passed"] is True
+    assert _metric(m, "prefill.action_logits", "sqnr_db") > 10.0
+    assert m.graphs["vision"].precision == "fp16"
+    dec = m.graphs["decoder"]
+    assert dec.precision == "int4" and dec.quantisation.options["compute"] == "float16"
+    model = onnx.load(str(out / dec.file))
+    half = onnx.TensorProto.FLOAT16
+    types = {v.name: v.type.tensor_type.elem_type for v in model.graph.value_info}
+    inits = {i.name: i.data_type for i in model.graph.initializer}
+    nbits = [n for n in model.graph.node if n.op_type == "MatMulNBits"]
+    assert len(nbits) == len(dec.quantisation.quantised_nodes) > 0
+    for n in nbits:  # float16 activations in and out, float16 scales
+        assert types[n.input[0]] == half and types[n.output[0]] == half, n.name
+        assert inits[n.input[2]] == half, n.name
+    gqa = [n for n in model.graph.node if n.op_type == "GroupQueryAttention"]
+    assert gqa and all(types[n.input[0]] == half for n in gqa)
+    # graph I/O stays float32 (keep_io_types), as in the fp16 bundle
+    assert {t.dtype for t in dec.inputs if t.name != "position_ids"} <= {"float32", "int64", "bool"}
+    # on CUDA its attention stays fused (float16), unlike the float32 int4 forms'
+    info = bundle_info(out, "jetson-orin-nano-8gb")
+    assert not any("GroupQueryAttention" in w for w in info["placement_warnings"])
+
+
 # ------------------------------------------------------------------------ dynamic lengths
 
 
@@ -689,11 +717,13 @@ def test_default_attention_follows_the_profile_providers():
     assert cli.default_qdq("int8", cpu) is False and cli.default_qdq("int8", None) is False
     assert cli.default_qdq("int4", agx) is False
     assert cli.default_attention("int4", nano) == "eager"
+    assert cli.default_attention("int4", nano, "pure") == "eager"
+    assert cli.default_attention("int4", nano, "fp16") == "fused"  # float16 GroupQueryAttention
     assert cli.default_attention("fp16", nano) == "fused"
     assert cli.default_attention("int8", cpu) == "fused"
     assert cli.default_attention("int8", None) == "fused"
     # dynamic int8 has no CUDA kernels: the mixed int4 form's int8 nodes would fall back
-    assert cli.default_int4_form(nano) == "pure" and cli.default_int4_form(agx) == "pure"
+    assert cli.default_int4_form(nano) == "fp16" and cli.default_int4_form(agx) == "fp16"
     assert cli.default_int4_form(cpu) == "mixed" and cli.default_int4_form(None) == "mixed"
 
 

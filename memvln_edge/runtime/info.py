@@ -27,6 +27,7 @@ def placement_warnings(
     attention: str | None,
     providers: list[str],
     methods: frozenset[str] | set[str] = frozenset(),
+    half_compute: bool = False,
 ) -> list[str]:
     """Nodes that a CUDA/TensorRT profile will still run on the CPU provider, from onnxruntime's
     CUDA kernel registry (contrib_ops/cuda/cuda_contrib_kernels.cc, onnxruntime 1.2x-1.3x):
@@ -36,11 +37,12 @@ def placement_warnings(
     contrib op and hands them to CUDA. Static QDQ int8 (`methods` holds "static_int8_qdq") uses
     the ONNX QuantizeLinear/DequantizeLinear ops, which CUDA implements for int8: it stays on
     the GPU, as int8 math under TensorRT and as DequantizeLinear + float MatMul under CUDA alone.
+    `half_compute`: the decoder computes in float16 whatever its weights (the fp16 int4 form).
     Not verifiable on this project's CPU-only machines."""
     if not any(p in GPU_PROVIDERS for p in providers):
         return []
     out = []
-    if attention == "fused" and precision != "fp16":
+    if attention == "fused" and precision != "fp16" and not half_compute:
         out.append(
             f"GroupQueryAttention in this {precision} bundle is float32, which onnxruntime's CUDA "
             "provider does not implement (float16/bfloat16 only): the decoder's attention will "
@@ -123,6 +125,11 @@ def bundle_info(bundle_dir: str | Path, profile_name: str = "cpu") -> dict[str, 
             bundle.manifest.optimizer.get("attention"),
             list(profile.providers),
             {g.quantisation.method for g in bundle.manifest.graphs.values()},
+            half_compute=any(
+                g.quantisation.options.get("compute") == "float16"
+                for g in bundle.manifest.graphs.values()
+                if g.kind == "decoder"
+            ),
         ),
         "session": {
             "threads": {"intra_op": profile.threads.intra_op, "inter_op": profile.threads.inter_op},

@@ -327,6 +327,8 @@ class Check:
         out = self.work / f"{ckpt.name}_{precision}"
         entry = self.results["models"].setdefault(name, {}).setdefault("exports", {})
         attention = self.results["preflight"]["export_attention"][precision]
+        form = self.results["preflight"].get("export_int4_form", "fp16")
+        extra = ["--int4-form", form] if precision == "int4" else []
         if (out / "manifest.json").is_file():
             entry[precision] = {"cached": True, "attention": attention, "mb": _mb(out), "path": str(out)}  # fmt: skip
             return
@@ -334,8 +336,8 @@ class Check:
         env = dict(self.env, OMP_NUM_THREADS=str(threads))
         t0 = time.perf_counter()
         cmd = [sys.executable, "-m", "memvln_export.cli", "--ckpt", str(ckpt), "--out", str(out),
-               f"--{precision}", "--attention", attention, "--text-head", "--no-validate",
-               "--overwrite", "--quiet"]  # fmt: skip
+               f"--{precision}", *extra, "--attention", attention, "--text-head",
+               "--no-validate", "--overwrite", "--quiet"]  # fmt: skip
         ok = self.run(cmd, f"export {name} {precision}", env) is not None
         entry[precision] = {
             "ok": ok,

@@ -269,13 +269,19 @@ def preflight(args: argparse.Namespace) -> dict[str, Any]:
     out["onnx"] = onnx.__version__
     from memvln_edge.hostinfo import host_description
     from memvln_edge.profiles import load_profile
-    from memvln_export.cli import default_attention
+    from memvln_export.cli import default_attention, default_int4_form
 
     out["host"] = host_description()
     # The bundles are the ones the GPU runs, on either provider: the attention `--profile h100`
     # picks per precision (that profile sets no pyramid resolutions, so memvln-export refuses
     # `--profile h100` itself), and the decoder chunking of the provider's own profile.
-    out["export_attention"] = {p: default_attention(p, load_profile("h100")) for p in PRECISIONS}
+    # The int4 form is the one a CUDA profile gets by default (fp16: 4-bit MatMulNBits on
+    # float16 activations, fused float16 attention), so the GPU measures what users export.
+    h100 = load_profile("h100")
+    out["export_int4_form"] = default_int4_form(h100)
+    out["export_attention"] = {
+        p: default_attention(p, h100, out["export_int4_form"]) for p in PRECISIONS
+    }
     out["decoder_chunk"] = load_profile(PROFILE[args.provider]).decoder_chunk
     if args.frames_file is not None:
         out["frames"] = write_frames(args.frames_file, args.frames)
