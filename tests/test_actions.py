@@ -29,7 +29,6 @@ def test_table_matches_paper_appendix():
 )
 def test_low_level(action_id, expected):
     assert to_low_level(action_id) == expected
-    assert [int(x) for x in expected] == [int(x) for x in to_low_level(action_id)]
 
 
 def test_velocity_covers_distance_and_angle():

@@ -65,11 +65,31 @@ def test_text_action_mode_parses_generation(tiny_ckpt, frames):
     assert "generate" in out.latency_ms
 
 
-def test_generate_tokens_cost_grows_with_tokens(policy, frames):
+def test_generate_tokens_cost_grows_with_tokens(policy, frames, monkeypatch):
+    """The profiler's text-generation cost: one prefill, then n - 1 one-token steps on the
+    cache at consecutive positions. Not a timing assertion: the work is counted."""
+    calls: list[tuple[int, int | None]] = []
+    forward = policy.model.forward
+
+    def counted(*args, **kwargs):
+        ids, pos = kwargs["input_ids"], kwargs.get("position_ids")
+        calls.append((ids.shape[1], None if pos is None else int(pos.max())))
+        return forward(*args, **kwargs)
+
+    monkeypatch.setattr(policy.model, "forward", counted)
     policy.reset("go")
-    # Not a timing assertion: the call must run n decoding steps without error for n in 1, 5.
-    assert policy.generate_tokens(frames[0], 1) > 0
-    assert policy.generate_tokens(frames[1], 5) > 0
+    decoded = {}
+    for n, frame in zip((1, 5, 9), frames, strict=False):
+        calls.clear()
+        assert policy.generate_tokens(frame, n) > 0
+        prefill, *steps = calls
+        assert prefill[0] > 1 and len(steps) == n - 1
+        assert all(length == 1 for length, _ in steps)
+        positions = [p for _, p in steps]
+        if steps:  # one token each, at consecutive positions after the prefill
+            assert positions == list(range(positions[0], positions[0] + n - 1))
+        decoded[n] = sum(length for length, _ in calls) - prefill[0]
+    assert decoded == {1: 0, 5: 4, 9: 8}
 
 
 @pytest.mark.parametrize(

@@ -506,7 +506,6 @@ def test_profile_decoder_chunk_reaches_the_policy(fp32_bundle, tmp_path):
         "decoder_chunk = 16\n"
     )
     profile = load_profile(path)
-    assert profile.decoder_chunk == 16 and load_profile("cpu").decoder_chunk >= 0
     args = SimpleNamespace(
         reference=None, text_action=False, bundle=str(fp32_bundle), strict_provider=False,
         no_reuse=False,

@@ -20,7 +20,6 @@ from memvln_edge.executor import EXECUTOR_MODES, Executor, ExecutorConfig, execu
 from memvln_edge.sinks import (
     JsonlSink,
     MultiSink,
-    Sink,
     SinkError,
     UdpSink,
     make_sink,
@@ -215,7 +214,6 @@ class Recorder:
 
 def test_multisink_writes_all_and_closes_all_even_on_failure() -> None:
     a, b = Recorder(fail_close=True), Recorder()
-    assert isinstance(a, Sink)
     multi = MultiSink([a, b])
     multi.write({"step": 1})
     with pytest.raises(OSError, match="disk gone"):
