@@ -5,10 +5,12 @@ The streamed export has two phases that never overlap:
     trace + precision pass   one part at a time (a decoder layer, a vision block, the text head):
                              its float32 weights in the module, in the traced program, and in the
                              quantiser's working copies  ->  PART_COPIES x the largest part
-    validation               first transformers in float32 with every decoder layer streamed
-                             (memvln_export.streamref): the resident tensors (vision tower,
-                             embeddings, norm, an untied head) plus one layer and the episode's
-                             activations; released, then the vision graph in its own
+    validation               first transformers in float32 with every large module streamed
+                             (memvln_export.streamref): the small resident tensors (norms,
+                             patch and position embeddings) plus the largest module twice, two
+                             chunks of the head and the episode's activations (the int8
+                             SmoothQuant pass runs the same model before tracing); released,
+                             then the vision graph in its own
                              onnxruntime session; then the decoder session with the mapped
                              embedding table. The peak is the largest of these, not their sum.
 
@@ -74,6 +76,25 @@ def part_of(name: str) -> str:
     return name
 
 
+# The streamed reference's head computes its logits this many vocabulary rows at a time
+# (memvln_export.streamref reads it here: 64 MB of float32 at a hidden size of 2,048).
+HEAD_CHUNK_ROWS = 8192
+STREAMED = (TEXT_LAYERS, "model.visual.blocks.", "model.visual.deepstack_merger_list.")
+
+
+def _streamed_module(name: str) -> str | None:
+    """The streamed reference's module holding a tensor ("table" for the vocabulary tables,
+    read a row or a chunk at a time), or None for a resident one (memvln_export.streamref)."""
+    if name in ("lm_head.weight", "model.language_model.embed_tokens.weight"):
+        return "table"
+    for prefix in STREAMED:
+        if name.startswith(prefix):
+            return prefix + name[len(prefix) :].split(".", 1)[0]
+    if name.startswith("model.visual.merger."):
+        return "model.visual.merger"
+    return None
+
+
 def estimate(
     ckpt: Checkpoint,
     precision: str,
@@ -102,15 +123,22 @@ def estimate(
         parts["lm_head"] = 4 * vocab_hidden
     largest = max(parts.values()) if parts else 0
     export = BASE_BYTES + int(PART_COPIES * largest)
-    layers = [v for k, v in parts.items() if k.startswith(TEXT_LAYERS)]
-    # transformers with streamed layers: every tensor outside the text layers in fp32 (a tied
-    # lm_head is the embedding, counted once), one layer, and the episode's activations
-    resident = sum(
-        4 * _numel(i.shape) for n, i in ckpt.tensors.items() if not n.startswith(TEXT_LAYERS)
-    )
+    # transformers with every large module streamed (memvln_export.streamref): the small
+    # tensors in fp32, the largest streamed module twice (its fp32 weights and the checkpoint
+    # bytes read for them), two chunks of the head, and the episode's activations
+    modules: dict[str, int] = {}
+    resident = 0
+    for name, info in ckpt.tensors.items():
+        nbytes = 4 * _numel(info.shape)
+        module = _streamed_module(name)
+        if module is None:
+            resident += nbytes
+        elif module != "table":
+            modules[module] = modules.get(module, 0) + nbytes
+    resident += 2 * 4 * HEAD_CHUNK_ROWS * tc["hidden_size"]
     heads, L = tc["num_attention_heads"], validation_tokens
     activations = 4 * (2 * heads * L * L + 24 * L * tc["hidden_size"])
-    reference = resident + 2 * max(layers or [0]) + activations
+    reference = resident + 2 * max(modules.values(), default=0) + activations
     if calibrate:
         export = max(export, BASE_BYTES + reference)
     validate_bytes = 0

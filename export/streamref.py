@@ -29,12 +29,12 @@ from typing import Any
 import torch
 
 from memvln_edge.checkpoint import Checkpoint
+from memvln_export import budget
 from memvln_export.parts import LazyState
 
 LAYERS = "model.language_model.layers."
 EMBED = "model.language_model.embed_tokens.weight"
 VISION = "model.visual."
-HEAD_CHUNK_ROWS = 8192  # 64 MB of float32 at a hidden size of 2,048
 
 
 class StreamedEmbedding(torch.nn.Module):
@@ -65,8 +65,9 @@ class StreamedHead(torch.nn.Module):
 
     def forward(self, hidden: torch.Tensor) -> torch.Tensor:
         out = torch.empty((*hidden.shape[:-1], self.vocab), dtype=torch.float32)
-        for start in range(0, self.vocab, HEAD_CHUNK_ROWS):
-            stop = min(self.vocab, start + HEAD_CHUNK_ROWS)
+        step = budget.HEAD_CHUNK_ROWS
+        for start in range(0, self.vocab, step):
+            stop = min(self.vocab, start + step)
             out[..., start:stop] = hidden @ self.state.rows(self.name, start, stop).T
         return out
 

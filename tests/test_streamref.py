@@ -11,7 +11,7 @@ pytest.importorskip("transformers")
 
 from memvln_edge.checkpoint import load_checkpoint  # noqa: E402
 from memvln_edge.reference import ReferencePolicy  # noqa: E402
-from memvln_export import streamref  # noqa: E402
+from memvln_export import budget, streamref  # noqa: E402
 
 TOL = 1e-5  # relative to the largest reference magnitude: float32, summation order only
 
@@ -34,7 +34,7 @@ def pair(tiny_ckpt):
 def test_streamed_reference_matches_transformers(pair, frames, monkeypatch):
     ref, st = pair
     # a small head chunk, so the chunked head is exercised at the tiny vocabulary too
-    monkeypatch.setattr(streamref, "HEAD_CHUNK_ROWS", 97)
+    monkeypatch.setattr(budget, "HEAD_CHUNK_ROWS", 97)
     for p in (ref, st):
         p.reset("walk past the red chair and stop at the door")
     for frame in frames[:4]:
