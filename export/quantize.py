@@ -50,9 +50,10 @@ KEEP_FP_CHOICES = ("first", "last", "vision")
 INT4_ALGORITHMS = ("rtn", "rtn-asym", "hqq")
 # int4 forms: "mixed" = the MLP projections in 4 bits, the attention projections and every vision
 # MatMul in per-token int8 (memvln_export.pertoken); "pure" = every MatMul in 4 bits; "fp16" =
-# every decoder MatMul in 4 bits computing in float16 (MatMulNBits with float16 activations and
-# scales, float16 GroupQueryAttention, the norms and index math kept float32 as in --fp16) and
-# the vision graph in float16: the form onnxruntime-genai's CUDA int4 models take.
+# the decoder's MLP in 4 bits and its attention projections in 8-bit blocks (MatMulNBits bits=8),
+# all computing in float16 (float16 activations and scales, float16 GroupQueryAttention, the
+# norms and index math kept float32 as in --fp16), and the vision graph in float16: the form of
+# onnxruntime-genai's CUDA int4 models, with 8-bit attention (4-bit attention cost 5 dB).
 INT4_FORMS = ("mixed", "pure", "fp16")
 ATTENTION_PROJECTIONS = ("/q_proj/", "/k_proj/", "/v_proj/", "/o_proj/")
 # MatMulNBits accuracy_level: 0 computes in float32 from the dequantised blocks, 4 quantises the
@@ -516,6 +517,20 @@ def _nbits(
             op_types_to_quantize=("MatMul",),
         )
     block = _half_block_list(model, prefixes, kept) if config.int4_form == "fp16" else []
+    as_8bit: list[str] = []
+    if block and bits == 4:  # the fp16 form: the attention projections in 8-bit blocks
+        as_8bit = [n for n in quantised if any(p in n for p in ATTENTION_PROJECTIONS)]
+        eight = nbits.DefaultWeightOnlyQuantConfig(
+            block_size=config.block_size,
+            is_symmetric=True,
+            bits=8,
+            accuracy_level=level,
+            op_types_to_quantize=("MatMul",),
+        )
+        others = [n for n in quantised if n not in as_8bit]
+        first = nbits.MatMulNBitsQuantizer(model, nodes_to_exclude=kept + others, algo_config=eight)
+        first.process()
+        model = first.model.model
     quantizer = nbits.MatMulNBitsQuantizer(model, nodes_to_exclude=kept, algo_config=algo)
     quantizer.process()
     out = quantizer.model.model
@@ -536,6 +551,8 @@ def _nbits(
         options["int4_form"] = "fp16"
         options["compute"] = "float16"
         options["op_block_list"] = list(FP16_KEEP_OPS)
+        if as_8bit:
+            options["int8_block_nodes"] = len(as_8bit)
     return Quantisation(
         method="matmul_nbits",
         weight_type=f"int{bits}",

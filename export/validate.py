@@ -165,6 +165,9 @@ class ParityReport:
     checks: list[dict[str, Any]] = field(default_factory=list)
     agreement: dict[str, Any] = field(default_factory=dict)
     cases: dict[str, int] = field(default_factory=dict)
+    # per decoder layer, the residual stream after it on the first step's prefill (a diagnosis,
+    # not a gate): [{"layer": "inputs" | i, "sqnr_db", "max_rel", "rows"}]
+    layers: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def passed(self) -> bool:
@@ -195,8 +198,9 @@ class ParityReport:
     def as_dict(self) -> dict[str, Any]:
         return {
             "reference": "transformers Qwen3VLForConditionalGeneration, fp32, CPU, same "
-            "SequenceAssembler; decoder layers streamed from the checkpoint one at a time "
-            "(memvln_export.streamref: transformers' own forward, one layer's weights resident)",
+            "SequenceAssembler; decoder layers, vision blocks and mergers streamed from the "
+            "checkpoint one at a time, embedding rows read as asked, the head in chunks "
+            "(memvln_export.streamref: transformers' own forward, one module's weights resident)",
             "pyramid": self.pyramid,
             "provider": "CPUExecutionProvider",
             "precision": self.precision,
@@ -216,8 +220,24 @@ class ParityReport:
             },
             "agreement": self.agreement,
             "checks": self.checks,
+            "layers": [
+                {k: _json_float(v) if isinstance(v, float) else v for k, v in d.items()}
+                for d in self.layers
+            ],  # fmt: skip
             "passed": self.passed,
         }
+
+    def weakest_layer(self) -> str | None:
+        """The layer whose output lost the most SQNR against its input, as one phrase."""
+        rows = [d for d in self.layers if math.isfinite(d["sqnr_db"])]
+        drops = [(a["sqnr_db"] - b["sqnr_db"], a, b) for a, b in zip(rows, rows[1:], strict=False)]
+        if not drops:
+            return None
+        drop, a, b = max(drops, key=lambda t: t[0])
+        return (
+            f"layers.{b['layer']} ({a['sqnr_db']:.1f} -> {b['sqnr_db']:.1f} dB on the residual "
+            f"stream, the largest drop of {len(drops)} layers)"
+        )
 
 
 def _json_float(v: float) -> float | str:
@@ -231,9 +251,24 @@ def _fmt(v: Any) -> str:
 # ---------------------------------------------------------------------------- structure
 
 
+def release_heap() -> None:
+    """Collect, then hand the C heap's free pages back to the OS (glibc's malloc_trim): a
+    phase's freed tensors otherwise stay in the process's RSS through the next phase."""
+    import contextlib
+    import ctypes
+    import gc
+
+    gc.collect()
+    # not glibc: the pages stay mapped, nothing else changes
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+
+
 def open_session(path: Path, threads: int = 2):
-    """A CPU session opened as the runtime opens one (a graph that fails to load: MemVLNError)."""
-    return make_session(path, SessionConfig(intra_op_threads=threads, inter_op_threads=1))
+    """A CPU session opened as the runtime opens one (a graph that fails to load: MemVLNError),
+    without onnxruntime's CPU arena: validation runs many shapes, and memory is its bound."""
+    config = SessionConfig(intra_op_threads=threads, inter_op_threads=1, cpu_mem_arena=False)
+    return make_session(path, config)
 
 
 # ---------------------------------------------------------------------------- values
@@ -336,6 +371,39 @@ class _RefStep:
     token: int  # the reference's action token, appended for the one-token case
     one_last: np.ndarray
     one_logits: np.ndarray  # full vocabulary, after that token
+    # step 0 only: the residual stream entering each decoder layer and the final norm, at
+    # LAYER_ROWS of the positions ([inputs, after layer 0, ..., after the last layer])
+    layer_rows: list[np.ndarray] | None = None
+
+
+LAYER_ROW_STRIDE = 8  # every 8th position and the last: 1/8 of the prefill's activations
+
+
+def layer_rows(n: int) -> np.ndarray:
+    return np.unique(np.r_[np.arange(0, n, LAYER_ROW_STRIDE), n - 1])
+
+
+def _capture_layers(model, rows: np.ndarray):
+    """Forward pre-hooks on every decoder layer and the final norm recording their input rows
+    (transformers' residual stream, DeepStack added); returns (captured list, remove())."""
+    import torch
+
+    text = model.model.language_model
+    captured: list[np.ndarray] = []
+    index = torch.from_numpy(rows)
+
+    def hook(_module, args, kwargs):
+        h = args[0] if args else kwargs["hidden_states"]
+        captured.append(h[0, index].detach().float().numpy().copy())
+
+    handles = [m.register_forward_pre_hook(hook, with_kwargs=True) for m in text.layers]
+    handles.append(text.norm.register_forward_pre_hook(hook, with_kwargs=True))
+
+    def remove() -> None:
+        for h in handles:
+            h.remove()
+
+    return captured, remove
 
 
 def _tier_index(seq) -> dict[int, list[int]]:
@@ -367,7 +435,14 @@ def _reference_phase(ep: Episode, steps: int, resolutions: list[int], instructio
             )
             per_tier[res] = (ref_emb, ref_ds)
         ids = inputs["input_ids"]
-        ref_last, ref_logits = ep.reference(inputs, vision, ids, inputs["position_ids"])
+        captured = remove = None
+        if not out:  # step 0: the per-layer breakdown's reference rows
+            captured, remove = _capture_layers(model, layer_rows(ids.shape[1]))
+        try:
+            ref_last, ref_logits = ep.reference(inputs, vision, ids, inputs["position_ids"])
+        finally:
+            if remove is not None:
+                remove()
         actions = ref_logits[ep.action_ids]
         tok = ep.action_ids[int(np.argmax(actions))]
         pos = np.full((3, 1), seq.next_position, np.int64)
@@ -385,6 +460,7 @@ def _reference_phase(ep: Episode, steps: int, resolutions: list[int], instructio
                 tok,
                 one_last.copy(),
                 one_logits.copy(),
+                captured,
             )
         )
     # Two more frames at every resolution, so a tier the short episode never reached (e.g.
@@ -445,8 +521,8 @@ def _structure_check(report: ParityReport, session, g: TracedGraph) -> bool:
 def _decoder_phase(report: ParityReport, stat, policy, lm_head, ref_steps, image, deep):
     """The episode through OnnxPolicy with exact reuse (the robot's path: the suffix case),
     plus a full prefill of each step's sequence and one appended token after it, compared with
-    the reference; the agreement per step, or None when a step could not be compared (a
-    failed check is then in the report)."""
+    the reference; (the agreement per step, step 0's full-prefill feeds), or None when a step
+    could not be compared (a failed check is then in the report)."""
     entries = {k: FrameEntry(r.frame) for k, r in enumerate(ref_steps)}
     action_ids = list(policy.bundle.action_token_ids)
     policy.reset(report.instruction)
@@ -469,6 +545,9 @@ def _decoder_phase(report: ParityReport, stat, policy, lm_head, ref_steps, image
             _contract_check(report, "decoder.sequence", problem, "one assembler for both")
             return None
         full = policy.prefill()
+        if k == 0:
+            embeds, visual, deepstack = policy.decoder_inputs(seq, 0, len(seq))
+            feeds0 = policy.runner.feeds(embeds, seq.position_ids, visual, deepstack)
         stat("prefill.action_logits").add(r.actions, full.action_logits[0])
         stat("prefill.last_hidden_state").add(r.last, full.last_hidden[0])
         agree.append(int(np.argmax(full.action_logits[0])) == int(np.argmax(r.actions)))
@@ -489,7 +568,50 @@ def _decoder_phase(report: ParityReport, stat, policy, lm_head, ref_steps, image
             head = lm_head.run(None, {"last_hidden_state": hidden})[0][0]
             stat("lm_head.logits").add(r.one_logits, head)
         report.cases["one_token"] = report.cases.get("one_token", 0) + 1
-    return agree
+    return agree, feeds0
+
+
+def _layer_breakdown(report: ParityReport, decoder: Path, feeds: dict, ref_rows, threads: int):
+    """Each decoder layer's output (the residual stream, `/layers.{i}/h` in the stitched graph)
+    on step 0's full prefill against transformers' at the same positions: a copy of the graph
+    proto with those values as extra outputs, beside the original so that it reads the same
+    external data, run once and removed. Names the layer a failing gate should look at."""
+    import onnx
+
+    model = onnx.load(str(decoder), load_external_data=False)
+    produced = {o for n in model.graph.node for o in n.output}
+    names = [f"/layers.{i}/h" for i in range(len(ref_rows) - 1)]
+    if not all(n in produced for n in names):  # not a stitched decoder: nothing to break down
+        return
+    model.graph.output.extend(onnx.ValueInfoProto(name=n) for n in names)
+    probe = decoder.with_name(".layer_probe.onnx")
+    try:
+        onnx.save(model, str(probe))
+        del model
+        session = open_session(probe, threads)
+        outs = session.run(names, feeds)
+        del session
+    finally:
+        probe.unlink(missing_ok=True)
+    n = feeds["inputs_embeds"].shape[1]  # [1, n, H]
+    rows = layer_rows(n)
+    arrays = [np.asarray(feeds["inputs_embeds"][0], np.float32)[rows]]
+    for out in outs:
+        h = np.asarray(out, np.float32).reshape(-1, out.shape[-1])
+        arrays.append(h[rows] if len(h) == n else h[-1:])  # the last layer may be last-only
+    for i, (ref, x) in enumerate(zip(ref_rows, arrays, strict=True)):
+        ref = ref if len(x) == len(ref) else ref[-1:]
+        stat = ErrorStat()
+        stat.add(ref, x)
+        d = stat.as_dict()
+        report.layers.append(
+            {
+                "layer": "inputs" if i == 0 else i - 1,
+                "sqnr_db": d["sqnr_db"],
+                "max_rel": d["max_rel"],
+                "rows": int(len(x)),
+            }  # fmt: skip
+        )
 
 
 def validate_bundle(
@@ -518,7 +640,6 @@ def validate_bundle(
     onnxruntime session, run on every tier's frames and closed; the decoder (and the optional
     lm_head), through OnnxPolicy without a vision session."""
     import dataclasses
-    import gc
 
     from memvln_export.streamref import streamed_hf_model
 
@@ -543,7 +664,7 @@ def validate_bundle(
     ref_steps, extra = _reference_phase(ep, steps, resolutions, report.instruction)
     ep.model = ep.policy = model = None  # type: ignore[assignment]
     if own_model:
-        gc.collect()
+        release_heap()
 
     # 2. the vision graph alone: the ONNX image/deepstack embeddings of every frame, per tier,
     # fed the tables the runtime computes from the manifest's dims (so a wrong record fails here)
@@ -578,10 +699,10 @@ def validate_bundle(
             stat(f"vision_{res}.image_embeds").add(ref_emb, emb)
             stat(f"vision_{res}.deepstack_embeds").add(ref_ds, ds)
         del session
-        gc.collect()
+        release_heap()
 
     # 3. the decoder through the runtime policy itself, fed the ONNX vision outputs
-    config = SessionConfig(intra_op_threads=threads, inter_op_threads=1)
+    config = SessionConfig(intra_op_threads=threads, inter_op_threads=1, cpu_mem_arena=False)
     try:
         policy = OnnxPolicy(bundle, config, pyramid=pyramid, vision=False)
     except B.SessionIOError as exc:  # any other BundleError here is an export bug: raised
@@ -594,9 +715,15 @@ def validate_bundle(
             sessions[g.name] = open_session(bundle_dir / g.file, threads)
             if not _structure_check(report, sessions[g.name], g):
                 return report
-    agree = _decoder_phase(report, stat, policy, sessions.get("lm_head"), ref_steps, image, deep)
-    if agree is None:
+    done = _decoder_phase(report, stat, policy, sessions.get("lm_head"), ref_steps, image, deep)
+    if done is None:
         return report
+    agree, feeds0 = done
+    decoder_file = bundle_dir / policy.bundle.manifest.graphs["decoder"].file
+    del policy, sessions
+    release_heap()
+    if ref_steps[0].layer_rows is not None:
+        _layer_breakdown(report, decoder_file, feeds0, ref_steps[0].layer_rows, threads)
 
     if frames:
         report.frames = f"{frames_label}; {ep.frames_drawn} frames drawn"

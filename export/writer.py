@@ -408,8 +408,10 @@ def _export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
             B.write_manifest(tmp / B.MANIFEST, manifest)
             if not report.passed and not opts.force:
                 keep, size = keep_refused(tmp, opts.out)
+                weakest = report.weakest_layer()
+                where = f" (decoder: {weakest}; parity.layers)" if weakest else ""
                 raise ParityError(
-                    f"{report.first_failure()}; nothing written at {opts.out}: the refused "
+                    f"{report.first_failure()}{where}; nothing written at {opts.out}: the refused "
                     f"bundle ({size / 1e9:.2f} GB) is kept at {keep} with its parity report; "
                     f"accept it with: memvln-export --accept {keep}"
                 )
@@ -596,9 +598,9 @@ def _merged_record(records: list[tuple[str, Quantisation]]) -> tuple[str, Quanti
     elif not quantised and any("all" in q.kept_fp for _, q in records):
         kept = ("all",)
     options = dict(template.options)
-    for _, q in quantised[1:]:  # a part may add keys (the mixed int4 form's int8 nodes)
+    for _, q in quantised[1:]:  # a part may add keys (the int4 forms' int8 node counts)
         for key, value in q.options.items():
-            if key == "per_token_int8_nodes":
+            if key in ("per_token_int8_nodes", "int8_block_nodes"):
                 options[key] = options.get(key, 0) + value
             else:
                 options.setdefault(key, value)

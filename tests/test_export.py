@@ -87,6 +87,24 @@ def test_fp32_parity_is_tight_and_recorded(exports):
     assert m.parity["agreement"]["rate"] == 1.0
     check = {c["name"]: c for c in m.parity["checks"]}["prefill.action_logits"]
     assert check["threshold"] == 1e-4 and check["metric"] == "max_rel" and check["passed"]
+    # the per-layer breakdown: the residual stream entering the decoder and after each layer,
+    # aligned with transformers' (fp32: only summation order differs, so every row agrees)
+    layers = m.parity["layers"]
+    assert [d["layer"] for d in layers] == ["inputs", *range(m.dims.num_layers)]
+    assert all(d["max_rel"] <= 1e-4 and d["rows"] >= 1 for d in layers), layers
+
+
+def test_int8_parity_names_the_weakest_layer(exports):
+    from memvln_export.validate import ParityReport
+
+    m = B.load_manifest(exports("int8"))
+    layers = m.parity["layers"]
+    assert len(layers) == m.dims.num_layers + 1
+    assert all(10.0 < d["sqnr_db"] < 80.0 for d in layers), layers  # quantised, not exact
+    report = ParityReport("int8", 6, 0, "x", layers=layers)
+    drops = [a["sqnr_db"] - b["sqnr_db"] for a, b in zip(layers, layers[1:], strict=False)]
+    worst = layers[1 + drops.index(max(drops))]["layer"]
+    assert report.weakest_layer().startswith(f"layers.{worst} (")
 
 
 def test_fp32_bundle_matches_reference_policy_on_a_fresh_episode(exports, ckpt):
@@ -370,6 +388,12 @@ def test_int4_fp16_form_computes_in_half_and_passes_its_gate(exports):
     for n in nbits:  # float16 activations in and out, float16 scales
         assert types[n.input[0]] == half and types[n.output[0]] == half, n.name
         assert inits[n.input[2]] == half, n.name
+    # the attention projections in 8-bit blocks, the MLP in 4 bits
+    bits = {n.name: {a.name: a.i for a in n.attribute}["bits"] for n in nbits}
+    attention = {n for n in bits if any(p in n for p in ("q_proj", "k_proj", "v_proj", "o_proj"))}
+    assert attention and all(bits[n] == 8 for n in attention)
+    assert {bits[n] for n in bits if n not in attention} == {4}
+    assert dec.quantisation.options["int8_block_nodes"] == len(attention)
     gqa = [n for n in model.graph.node if n.op_type == "GroupQueryAttention"]
     assert gqa and all(types[n.input[0]] == half for n in gqa)
     # graph I/O stays float32 (keep_io_types), as in the fp16 bundle

@@ -29,6 +29,9 @@ class SessionConfig:
     inter_op_threads: int = 0
     graph_optimization: str = "all"
     strict: bool = False
+    # onnxruntime's CPU arena keeps every buffer size a run asked for; off, buffers go back to
+    # the allocator after each run (export validation: many shapes, memory before speed)
+    cpu_mem_arena: bool = True
 
 
 def available_providers() -> list[str]:
@@ -79,6 +82,7 @@ def make_session(path: Path, config: SessionConfig):
         "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
     }[config.graph_optimization]
     opts.log_severity_level = 3
+    opts.enable_cpu_mem_arena = config.cpu_mem_arena
     # 8-bit int8 weights (the per-token recipe) on an x86 CPU without VNNI: onnxruntime runs
     # u8 x s8 MatMuls whose weights leave -64..63 as u8 x u8, so its int16 pair sums cannot
     # saturate (it changes nothing elsewhere: VNNI CPUs, 7-bit weights, other providers).
