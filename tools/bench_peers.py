@@ -1,18 +1,30 @@
-"""llama.cpp beside our runtime on the same checkpoint, taking turns, several rounds (issue 28).
+"""llama.cpp, onnxruntime-genai and OpenVINO beside our runtime on one checkpoint (issue 28).
 
-    python tools/bench_peers.py --ckpt runs/ck2b_tf --llama-dir LLAMA_CPP \
-        --bundle tok=runs/b2b_tf_tok_w7 --bundle int4=runs/b2b_tf_i4m_rtn-asym [--rounds 2]
+    python tools/bench_peers.py --ckpt runs/ck2b_tf \
+        --bundle tok=runs/b2b_tf_tok_w7 --bundle int4=runs/b2b_tf_i4m_rtn-asym \
+        [--llama-dir LLAMA_CPP] [--peers-python /work/peers-venv/bin/python \
+         --builder-path /work/peers-venv/tf-builder] [--rounds 3] [--sides 512,256,128]
 
-Converts the checkpoint with llama.cpp's own convert_hf_to_gguf.py (text f16 and --mmproj f16)
-and llama-quantize (Q8_0, Q4_0, both --pure so the tied output matrix is quantised too), cached
-under --work/<checkpoint>-<digest> so reruns skip it. The converter runs from a copy under the
-cache with one change: a random checkpoint's tokenizer hash registered as the "qwen2" pre-tokenizer.
-Then, each round, llama.cpp and ours alternate on (a) a 2,300-token prefill, (b) one token at
-2,300 context (llama-bench; ours through tools/profile_decoder.py), (c) the vision tower on one
-512 px image (llama-mtmd-cli's encode line; ours: BUNDLE/vision.onnx through the runtime's
-preprocess and session code). Benchmark-only dependencies: sentencepiece (the `peers` extra).
-Progress on stderr; the last stdout line is one JSON object. A ratio is llama.cpp's tokens/s
-(or images/s) over ours: above 1 means llama.cpp is faster.
+Each peer converts the checkpoint with its own tool, cached under --work/<peer>/<ckpt>-<digest>
+so reruns skip it:
+
+- llama.cpp: convert_hf_to_gguf.py (text f16, --mmproj f16) and llama-quantize --pure (Q8_0,
+  Q4_0). The converter runs from a copy with one change: a random checkpoint's tokenizer hash
+  registered as the "qwen2" pre-tokenizer.
+- onnxruntime-genai: `python -m onnxruntime_genai.models.builder -p int4|int8 -e cpu` with
+  block_size=32 accuracy_level=4 prune_lm_head=true. Text decoder only: the builder writes no
+  vision graph and drops DeepStack.
+- OpenVINO: `optimum-cli export openvino --task image-text-to-text --weight-format int4
+  --group-size 32 --ratio 1.0` and `--weight-format int8`.
+
+Then, each round, every runtime takes its turn (the order reversed every other round) on (a) a
+2,300-token prefill, (b) one token at 2,300 context, (c) the vision tower on one frame per side.
+llama.cpp runs through llama-bench and llama-mtmd-cli, ours through tools/profile_decoder.py and
+the runtime's vision session, onnxruntime-genai and OpenVINO through this file's --worker mode
+under --peers-python (a separate venv: the peers never enter our requirements). Progress on
+stderr; the last stdout line is one JSON object. A ratio is the peer's rate (tokens/s or
+images/s) over ours at the matched precision, per round and as median [min, max]: above 1 means
+the peer is faster.
 """
 
 from __future__ import annotations
@@ -21,6 +33,7 @@ import argparse
 import ast
 import hashlib
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -33,19 +46,37 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 QUANTS = ("Q8_0", "Q4_0")
 PREFILL, DEPTH, THREADS = 2300, 2300, 2
+PREFILL_RUNS, DECODE_RUNS, VISION_RUNS = 2, 10, 3
 ENCODE_RE = re.compile(r"(?:batch encoding done|slice encoded) in (\d+) ms")
+PEERS = ("llama.cpp", "ort-genai", "openvino")
+# which of our bundles (by role) each peer model is compared with
+MATCH = {
+    "llama.cpp Q8_0": "int8",
+    "llama.cpp F16": "int8",
+    "llama.cpp Q4_0": "int4",
+    "ort-genai int8": "int8",
+    "ort-genai int4": "int4",
+    "openvino int8": "int8",
+    "openvino int4": "int4",
+}
 
 
 def log(msg: str) -> None:
     print(f"[bench_peers {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
-def run(cmd: list, timeout: float = 900) -> str:
+def run(cmd: list, timeout: float = 900, env: dict | None = None) -> str:
     log(" ".join(map(str, cmd)))
-    p = subprocess.run(list(map(str, cmd)), capture_output=True, text=True, timeout=timeout)
+    p = subprocess.run(
+        list(map(str, cmd)), capture_output=True, text=True, timeout=timeout, env=env
+    )
     if p.returncode != 0:
         raise RuntimeError(f"{cmd[0]} exited {p.returncode}: {p.stderr.strip()[-600:]}")
     return p.stdout + p.stderr
+
+
+def last_json(out: str) -> dict:
+    return json.loads([line for line in out.splitlines() if line.startswith("{")][-1])
 
 
 def ckpt_digest(ckpt: Path) -> str:
@@ -53,6 +84,9 @@ def ckpt_digest(ckpt: Path) -> str:
     for f in sorted(ckpt.glob("*.safetensors")):
         h.update(f"{f.name}:{f.stat().st_size}:{f.stat().st_mtime_ns}".encode())
     return h.hexdigest()[:12]
+
+
+# ---------------------------------------------------------------- llama.cpp
 
 
 def patched_converter(llama: Path, ckpt: Path, dest: Path) -> Path:
@@ -80,13 +114,12 @@ def patched_converter(llama: Path, ckpt: Path, dest: Path) -> Path:
     return conv / "convert_hf_to_gguf.py"
 
 
-def convert(llama: Path, ckpt: Path, work: Path) -> tuple[Path, dict]:
-    dest = work / f"{ckpt.name}-{ckpt_digest(ckpt)}"
+def convert_llama(llama: Path, ckpt: Path, dest: Path) -> dict:
     want = {"F16": dest / "text-f16.gguf", "mmproj": dest / "mmproj-f16.gguf"}
     want |= {q: dest / f"text-{q.lower()}-pure.gguf" for q in QUANTS}
     if all(p.exists() for p in want.values()):
         log(f"cached ggufs in {dest}")
-        return dest, want
+        return want
     dest.mkdir(parents=True, exist_ok=True)
     pp = json.loads((ckpt / "preprocessor_config.json").read_text())
     log(
@@ -103,7 +136,7 @@ def convert(llama: Path, ckpt: Path, work: Path) -> tuple[Path, dict]:
             tmp = want[q].with_suffix(".tmp")
             run([llama / "build/bin/llama-quantize", "--pure", want["F16"], tmp, q, THREADS])
             tmp.rename(want[q])
-    return dest, want
+    return want
 
 
 def llama_bench(llama: Path, model: Path, decode: bool) -> tuple[float, dict]:
@@ -113,28 +146,6 @@ def llama_bench(llama: Path, model: Path, decode: bool) -> tuple[float, dict]:
     )
     rows = json.loads(out[out.index("[") : out.rindex("]") + 1])
     return float(rows[0]["avg_ts"]), rows[0]
-
-
-def ours_decoder(bundle: Path, decode: bool) -> float:
-    args = (
-        ["--new", 1, "--past", DEPTH, "--runs", 10]
-        if decode
-        else ["--new", PREFILL, "--past", 0, "--runs", 2]
-    )
-    out = run(
-        [sys.executable, ROOT / "tools/profile_decoder.py", bundle, *args, "--threads", THREADS]
-    )
-    ms = json.loads([line for line in out.splitlines() if line.startswith("{")][-1])
-    return (1 if decode else PREFILL) / (ms["step_ms_median"] / 1000.0)
-
-
-def test_image(work: Path, side: int = 512) -> tuple[Path, np.ndarray]:
-    img = np.random.default_rng(0).integers(0, 256, (side, side, 3), dtype=np.uint8)
-    path = work / f"frame{side}.png"
-    from PIL import Image
-
-    Image.fromarray(img).save(path)
-    return path, img
 
 
 def llama_vision_ms(llama: Path, text: Path, mmproj: Path, image: Path) -> float:
@@ -149,7 +160,78 @@ def llama_vision_ms(llama: Path, text: Path, mmproj: Path, image: Path) -> float
     return float(found[-1])
 
 
-def ours_vision_ms(bundle: Path, image: np.ndarray, runs: int = 3) -> float:
+# ------------------------------------------------ onnxruntime-genai and OpenVINO (converters)
+
+
+def convert_genai(py: str, builder_path: str | None, ckpt: Path, dest: Path) -> dict:
+    """onnxruntime-genai's model builder, int4 and int8 MatMulNBits (block 32, int8 activations)."""
+    env = dict(os.environ)
+    if builder_path:  # the builder imports Qwen3.5 classes: a newer transformers than optimum's
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [builder_path, env.get("PYTHONPATH")]))
+    out = {}
+    for prec in ("int4", "int8"):
+        out[prec] = dest / prec
+        if (out[prec] / "genai_config.json").exists():
+            continue
+        tmp, cache = dest / f"{prec}.tmp", dest / "hf-cache"
+        shutil.rmtree(tmp, ignore_errors=True)
+        opts = ["block_size=32", "accuracy_level=4", "prune_lm_head=true"]
+        cmd = [py, "-m", "onnxruntime_genai.models.builder", "-i", ckpt, "-o", tmp]
+        run([*cmd, "-p", prec, "-e", "cpu", "-c", cache, "--extra_options", *opts], 3600, env)
+        tmp.rename(out[prec])
+        shutil.rmtree(cache, ignore_errors=True)
+    return out
+
+
+def convert_openvino(py: str, ckpt: Path, dest: Path) -> dict:
+    """optimum-intel's export with NNCF weight compression (int4 group 32 asym; int8 per channel)."""
+    cli = Path(py).parent / "optimum-cli"
+    flags = {"int4": ["int4", "--group-size", 32, "--ratio", 1.0], "int8": ["int8"]}
+    out = {}
+    for prec, f in flags.items():
+        out[prec] = dest / prec
+        if (out[prec] / "openvino_language_model.xml").exists():
+            continue
+        tmp = dest / f"{prec}.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        task = ["--task", "image-text-to-text", "--weight-format", *f]
+        run([cli, "export", "openvino", "--model", ckpt, *task, tmp], timeout=3600)
+        tmp.rename(out[prec])
+    return out
+
+
+def worker(py: str, peer: str, model: Path, metric: str, runs: int, side: int = 0) -> list[float]:
+    """Milliseconds per timed run, from this file's --worker mode in the peers' venv."""
+    cmd = [py, Path(__file__).resolve(), "--worker", peer, "--model", model, "--metric", metric]
+    out = run([*cmd, "--runs", runs, "--threads", THREADS, "--side", side])
+    return last_json(out)["ms"]
+
+
+# --------------------------------------------------------------------- ours
+
+
+def ours_decoder(bundle: Path, decode: bool) -> float:
+    args = (
+        ["--new", 1, "--past", DEPTH, "--runs", DECODE_RUNS]
+        if decode
+        else ["--new", PREFILL, "--past", 0, "--runs", PREFILL_RUNS]
+    )
+    out = run(
+        [sys.executable, ROOT / "tools/profile_decoder.py", bundle, *args, "--threads", THREADS]
+    )
+    return (1 if decode else PREFILL) / (last_json(out)["step_ms_median"] / 1000.0)
+
+
+def test_image(work: Path, side: int = 512) -> tuple[Path, np.ndarray]:
+    img = np.random.default_rng(0).integers(0, 256, (side, side, 3), dtype=np.uint8)
+    path = work / f"frame{side}.png"
+    from PIL import Image
+
+    Image.fromarray(img).save(path)
+    return path, img
+
+
+def ours_vision_ms(bundle: Path, image: np.ndarray, runs: int = VISION_RUNS) -> float:
     from memvln_edge.bundle import Bundle
     from memvln_edge.preprocess import preprocess_frame
     from memvln_edge.runtime.sessions import SessionConfig, make_session
@@ -168,119 +250,390 @@ def ours_vision_ms(bundle: Path, image: np.ndarray, runs: int = 3) -> float:
     return float(np.median(times[1:]))
 
 
+# ----------------------------------------------- --worker mode (runs in the peers' venv only)
+
+
+def _ov_last_token_logits(model) -> None:
+    """Slice the hidden states to the last position before the LM head, as OpenVINO GenAI's
+    LLM pipelines do; optimum's export computes the head at every prefill position."""
+    import openvino.opset13 as ops
+
+    node = model.output("logits").get_node()
+    while node.get_type_name() != "MatMul":
+        node = node.input_value(0).get_node()
+    x = node.input_value(0)
+    i64 = np.int64
+    sl = ops.slice(
+        x,
+        ops.constant(np.array([-1], i64)),
+        ops.constant(np.array([np.iinfo(i64).max], i64)),
+        ops.constant(np.array([1], i64)),
+        ops.constant(np.array([1], i64)),
+    )
+    node.input(0).replace_source_output(sl.output(0))
+    model.validate_nodes_and_infer_types()
+
+
+def _ov_text(model_dir: Path, metric: str, runs: int, threads: int) -> list[float]:
+    import openvino as ov
+
+    core = ov.Core()
+    model = core.read_model(model_dir / "openvino_language_model.xml")
+    _ov_last_token_logits(model)
+    cm = core.compile_model(model, "CPU", {"INFERENCE_NUM_THREADS": threads})
+    req = cm.create_infer_request()
+    hidden = model.input("inputs_embeds").get_partial_shape()[2].get_length()
+    n_deep = json.loads((model_dir / "config.json").read_text())["vision_config"]
+    n_deep = len(n_deep["deepstack_visual_indexes"])
+    rng = np.random.default_rng(0)
+
+    def feed(new: int, past: int, visual: bool) -> dict:
+        nvis = new if visual else 0
+        return {
+            "inputs_embeds": rng.standard_normal((1, new, hidden), np.float32) * 0.02,
+            "attention_mask": np.ones((1, past + new), np.int64),
+            "position_ids": np.broadcast_to(np.arange(past, past + new), (3, 1, new)).copy(),
+            "visual_pos_masks": np.full((1, new), visual),
+            "deepstack_visual_embeds": rng.standard_normal((n_deep, nvis, hidden), np.float32),
+            "beam_idx": np.zeros(1, np.int32),
+        }
+
+    def timed(inputs: dict) -> float:
+        t0 = time.perf_counter()
+        req.infer(inputs)
+        return (time.perf_counter() - t0) * 1000.0
+
+    times = []
+    if metric == "prefill":  # every token visual, so DeepStack runs, as profile_decoder does
+        for _ in range(runs + 1):
+            req.reset_state()
+            times.append(timed(feed(PREFILL, 0, True)))
+        return times[1:]
+    req.reset_state()
+    req.infer(feed(DEPTH, 0, True))
+    # successive tokens at DEPTH, DEPTH+1, ... as llama-bench -d does: restoring the state would
+    # re-quantise the u8 KV cache inside the timed call
+    for i in range(runs + 1):
+        times.append(timed(feed(1, DEPTH + i, False)))
+    return times[1:]
+
+
+def _ov_vision(model_dir: Path, side: int, runs: int, threads: int) -> list[float]:
+    import torch
+    from optimum.intel import OVModelForVisualCausalLM
+    from transformers import AutoImageProcessor
+
+    torch.set_num_threads(threads)
+    model = OVModelForVisualCausalLM.from_pretrained(
+        model_dir, device="CPU", ov_config={"INFERENCE_NUM_THREADS": str(threads)}
+    )
+    proc = AutoImageProcessor.from_pretrained(model_dir, use_fast=False)
+    img = np.random.default_rng(0).integers(0, 256, (side, side, 3), dtype=np.uint8)
+    times = []
+    for _ in range(runs + 1):  # preprocessing included, as for ours
+        t0 = time.perf_counter()
+        x = proc(images=[img], return_tensors="pt")
+        if tuple(x["image_grid_thw"][0].tolist()) != (1, side // 16, side // 16):
+            raise RuntimeError(f"OpenVINO's processor resized {side} px: {x['image_grid_thw']}")
+        model.get_vision_embeddings(x["pixel_values"], x["image_grid_thw"])
+        times.append((time.perf_counter() - t0) * 1000.0)
+    return times[1:]
+
+
+def _genai_text(model_dir: Path, metric: str, runs: int, threads: int) -> list[float]:
+    import onnxruntime_genai as og
+
+    cfg = og.Config(str(model_dir))
+    so = {"intra_op_num_threads": threads, "inter_op_num_threads": 1}
+    cfg.overlay(json.dumps({"model": {"decoder": {"session_options": so}}}))
+    model = og.Model(cfg)
+    vocab = json.loads((model_dir / "genai_config.json").read_text())["model"]["vocab_size"]
+    ids = np.random.default_rng(0).integers(0, vocab, PREFILL + 1).astype(np.int32)
+
+    def generator() -> og.Generator:
+        params = og.GeneratorParams(model)
+        params.set_search_options(max_length=PREFILL + 8)
+        return og.Generator(model, params)
+
+    times = []
+    if metric == "prefill":
+        for _ in range(runs + 1):
+            gen = generator()
+            t0 = time.perf_counter()
+            gen.append_tokens(ids[:PREFILL])
+            gen.get_logits()
+            times.append((time.perf_counter() - t0) * 1000.0)
+        return times[1:]
+    gen = generator()
+    gen.append_tokens(ids[:DEPTH])
+    for _ in range(runs + 1):
+        gen.rewind_to(DEPTH)  # exactly DEPTH cached tokens each time
+        t0 = time.perf_counter()
+        gen.append_tokens(ids[DEPTH : DEPTH + 1])
+        gen.get_logits()
+        times.append((time.perf_counter() - t0) * 1000.0)
+    return times[1:]
+
+
+def _versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for pkg in ("onnxruntime-genai", "onnxruntime", "openvino", "optimum-intel", "nncf"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = None
+    out["transformers (optimum-intel export)"] = version("transformers")
+    return out
+
+
+def worker_main(a: argparse.Namespace) -> int:
+    if a.worker == "versions":
+        print(json.dumps(_versions()))
+        return 0
+    if a.model is None or not a.model.is_dir():
+        print(f"error: --model {a.model}: not a directory", file=sys.stderr)
+        return 2
+    if a.worker == "ort-genai" and a.metric in ("prefill", "decode"):
+        ms = _genai_text(a.model, a.metric, a.runs, a.threads)
+    elif a.worker == "openvino" and a.metric in ("prefill", "decode"):
+        ms = _ov_text(a.model, a.metric, a.runs, a.threads)
+    elif a.worker == "openvino" and a.metric == "vision":
+        ms = _ov_vision(a.model, a.side, a.runs, a.threads)
+    else:
+        print(f"error: {a.worker} has no --metric {a.metric}", file=sys.stderr)
+        return 2
+    print(json.dumps({"peer": a.worker, "metric": a.metric, "ms": ms}))
+    return 0
+
+
+# ---------------------------------------------------------------------- harness
+
+
 def summary(values: list[float]) -> dict:
     med, lo, hi = float(np.median(values)), float(min(values)), float(max(values))
     return {"median": med, "min": lo, "max": hi, "rounds": values}
 
 
-def main(argv: list[str] | None = None) -> int:
+def ratio_table(res: dict, roles: dict, sides: list[int]) -> dict:
+    """Per-round peer/ours rate ratios at matched precision, as median [min, max]."""
+    out = {}
+    for peer, role in MATCH.items():
+        if role not in roles:
+            continue
+        ours = f"ours {roles[role]}"
+        for m in ("prefill_tps", "decode_tps"):
+            theirs, mine = res.get(peer, {}).get(m), res.get(ours, {}).get(m)
+            if theirs and mine:
+                out[f"{peer}/{ours} {m}"] = summary(
+                    [t / o for t, o in zip(theirs, mine, strict=True)]
+                )
+    for vis in ("llama.cpp mmproj F16", "openvino vision int8"):
+        for name in roles.values():
+            for side in sides:
+                m = f"vision_{side}_ms"
+                theirs, mine = res.get(vis, {}).get(m), res.get(f"ours {name}", {}).get(m)
+                if theirs and mine:
+                    out[f"{vis}/ours {name} vision_{side}"] = summary(
+                        [o / t for t, o in zip(theirs, mine, strict=True)]
+                    )
+    return out
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--ckpt", type=Path, required=True)
-    ap.add_argument("--bundle", action="append", default=[], metavar="NAME=PATH", required=True)
-    ap.add_argument(
-        "--llama-dir", type=Path, required=True, help="llama.cpp sources with build/bin"
-    )
+    ap.add_argument("--ckpt", type=Path)
+    ap.add_argument("--bundle", action="append", default=[], metavar="ROLE=PATH")
+    ap.add_argument("--llama-dir", type=Path, help="llama.cpp sources with build/bin")
+    ap.add_argument("--peers", default=",".join(PEERS), help=f"subset of {','.join(PEERS)}")
+    ap.add_argument("--peers-python", help="python of the venv with onnxruntime-genai/openvino")
+    ap.add_argument("--builder-path", help="PYTHONPATH prefix for the onnxruntime-genai builder")
     ap.add_argument("--rounds", type=int, default=2)
-    ap.add_argument("--work", type=Path, default=Path.home() / ".cache/memvln-peers/gguf")
-    ap.add_argument(
-        "--pair",
-        action="append",
-        default=[],
-        metavar="QUANT=NAME",
-        help="matched precisions for the ratios (default Q8_0 and F16: the first bundle; "
-        "Q4_0: the bundle named int4)",
-    )
+    ap.add_argument("--sides", default="512,256,128", help="vision frame sides, px")
+    ap.add_argument("--work", type=Path, default=Path.home() / ".cache/memvln-peers")
     ap.add_argument("--no-vision", action="store_true")
-    a = ap.parse_args(argv)
-    bins = [
-        a.llama_dir / "build/bin" / b for b in ("llama-bench", "llama-quantize", "llama-mtmd-cli")
-    ]
-    bundles = dict(s.split("=", 1) for s in a.bundle if "=" in s)
-    problems = [
-        f"{p} missing" for p in [*bins, a.llama_dir / "convert_hf_to_gguf.py"] if not p.exists()
-    ]
-    for n, p in bundles.items():
-        problems += (
-            [] if (Path(p) / "manifest.json").exists() else [f"bundle {n}: {p} not a bundle"]
-        )
-    problems += [f"--bundle {s!r}: expected NAME=PATH" for s in a.bundle if "=" not in s]
-    problems += (
-        [] if (a.ckpt / "config.json").exists() else [f"checkpoint {a.ckpt}: config.json missing"]
+    ap.add_argument(
+        "--worker", choices=("ort-genai", "openvino", "versions"), help=argparse.SUPPRESS
     )
+    ap.add_argument("--model", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--metric", choices=("prefill", "decode", "vision"), help=argparse.SUPPRESS)
+    ap.add_argument("--runs", type=int, default=1, help=argparse.SUPPRESS)
+    ap.add_argument("--threads", type=int, default=THREADS, help=argparse.SUPPRESS)
+    ap.add_argument("--side", type=int, default=0, help=argparse.SUPPRESS)
+    return ap.parse_args(argv)
+
+
+def check_args(a: argparse.Namespace) -> list[str]:
+    """Every problem with the command line, each as a phrase; empty when it is usable."""
+    problems = [] if a.ckpt else ["--ckpt is required"]
+    if a.ckpt and not (a.ckpt / "config.json").exists():
+        problems.append(f"checkpoint {a.ckpt}: config.json missing")
+    peers = [p for p in a.peers.split(",") if p]
+    problems += [
+        f"--peers {p!r}: expected some of {', '.join(PEERS)}" for p in peers if p not in PEERS
+    ]
+    roles = dict(s.split("=", 1) for s in a.bundle if "=" in s)
+    problems += [f"--bundle {s!r}: expected ROLE=PATH" for s in a.bundle if "=" not in s]
+    problems += [
+        f"--bundle role {r!r}: expected int8 or int4" for r in roles if r not in ("int8", "int4")
+    ]
+    problems += [] if roles else ["--bundle int8=PATH and/or int4=PATH is required"]
+    for n, p in roles.items():
+        if not (Path(p) / "manifest.json").exists():
+            problems.append(f"bundle {n}: {p} not a bundle (no manifest.json)")
+    if "llama.cpp" in peers:
+        if a.llama_dir is None:
+            problems.append("--llama-dir is required for llama.cpp (or leave it out of --peers)")
+        else:
+            bins = ("llama-bench", "llama-quantize", "llama-mtmd-cli")
+            need = [a.llama_dir / "build/bin" / b for b in bins]
+            problems += [
+                f"{p} missing"
+                for p in [*need, a.llama_dir / "convert_hf_to_gguf.py"]
+                if not p.exists()
+            ]
+    needs_py = {"ort-genai", "openvino"} & set(peers)
+    if needs_py and not (a.peers_python and Path(a.peers_python).exists()):
+        problems.append(f"--peers-python {a.peers_python}: expected the peers venv's python")
+    try:
+        sides = [int(s) for s in a.sides.split(",")]
+        problems += [
+            f"--sides {s}: expected a positive multiple of 32" for s in sides if s <= 0 or s % 32
+        ]
+    except ValueError:
+        problems.append(f"--sides {a.sides!r}: expected comma-separated integers")
     problems += [] if a.rounds >= 1 else ["--rounds must be >= 1"]
-    if problems:
+    return problems
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = parse_args(argv)
+    if a.worker:
+        return worker_main(a)
+    if problems := check_args(a):
         print(f"error: {'; '.join(problems)}", file=sys.stderr)
         return 2
-    bundles = {n: Path(p) for n, p in bundles.items()}
-    names = list(bundles)
-    pairs = {"Q8_0": names[0], "Q4_0": "int4" if "int4" in bundles else names[-1], "F16": names[0]}
-    pairs |= dict(s.split("=", 1) for s in a.pair)
-
+    peers = [p for p in a.peers.split(",") if p]
+    roles = {r: Path(p) for r, p in (s.split("=", 1) for s in a.bundle)}
+    sides = [] if a.no_vision else [int(s) for s in a.sides.split(",")]
     from memvln_edge.hostinfo import host_description
 
     t_start = time.time()
-    dest, gguf = convert(a.llama_dir, a.ckpt, a.work)
-    llama_models = {q: gguf[q] for q in ("Q8_0", "Q4_0", "F16")}
-    image_path, image = test_image(dest)
+    tag = f"{a.ckpt.name}-{ckpt_digest(a.ckpt)}"
+    gguf, models = {}, {}
+    if "llama.cpp" in peers:
+        gguf = convert_llama(a.llama_dir, a.ckpt, a.work / "gguf" / tag)
+    if "ort-genai" in peers:
+        for p, d in convert_genai(
+            a.peers_python, a.builder_path, a.ckpt, a.work / "ort-genai" / tag
+        ).items():
+            models[f"ort-genai {p}"] = d
+    if "openvino" in peers:
+        for p, d in convert_openvino(a.peers_python, a.ckpt, a.work / "openvino" / tag).items():
+            models[f"openvino {p}"] = d
+    images = {}
+    if sides:
+        (img_dir := a.work / "frames").mkdir(parents=True, exist_ok=True)
+        images = {s: test_image(img_dir, s) for s in sides}
     res: dict[str, dict[str, list[float]]] = {}
-    commit = {}
+    llama_info: dict = {}
 
     def add(key: str, metric: str, value: float) -> None:
         res.setdefault(key, {}).setdefault(metric, []).append(value)
         log(f"  {key} {metric}: {value:.2f}")
 
+    def text_runners(decode: bool) -> list:
+        metric, runs = ("decode", DECODE_RUNS) if decode else ("prefill", PREFILL_RUNS)
+        n = 1 if decode else PREFILL
+        out = []
+        for role, b in roles.items():
+            out.append((f"ours {role}", lambda b=b: ours_decoder(b, decode)))
+            q = {"int8": "Q8_0", "int4": "Q4_0"}[role]
+            if q in gguf:
+                out.append((f"llama.cpp {q}", lambda q=q: llama_tps(gguf[q], decode)))
+            for peer in ("ort-genai", "openvino"):
+                if (d := models.get(f"{peer} {role}")) is not None:
+                    out.append(
+                        (
+                            f"{peer} {role}",
+                            lambda p=peer, d=d: (
+                                n / (np.median(worker(a.peers_python, p, d, metric, runs)) / 1000.0)
+                            ),
+                        )
+                    )
+        if "F16" in gguf:
+            out.append(("llama.cpp F16", lambda: llama_tps(gguf["F16"], decode)))
+        return out
+
+    def llama_tps(model: Path, decode: bool) -> float:
+        tps, row = llama_bench(a.llama_dir, model, decode)
+        keys = ("build_commit", "build_number", "cpu_info", "backends")
+        llama_info.update({k: row.get(k) for k in keys})
+        return tps
+
+    def vision_runners(side: int) -> list:
+        path, img = images[side]
+        out = [(f"ours {r}", lambda b=b: ours_vision_ms(b, img)) for r, b in roles.items()]
+        if gguf:
+            out.append(
+                (
+                    "llama.cpp mmproj F16",
+                    lambda: llama_vision_ms(a.llama_dir, gguf["Q8_0"], gguf["mmproj"], path),
+                )
+            )
+        if (d := models.get("openvino int8")) is not None:
+            out.append(
+                (
+                    "openvino vision int8",
+                    lambda: float(
+                        np.median(
+                            worker(a.peers_python, "openvino", d, "vision", VISION_RUNS, side)
+                        )
+                    ),
+                )
+            )
+        return out
+
     for r in range(a.rounds):
         log(f"round {r + 1}/{a.rounds}")
         for decode, metric in ((False, "prefill_tps"), (True, "decode_tps")):
-            llamas, ours = list(llama_models.items()), list(bundles.items())
-            if r % 2:  # alternate who goes first
-                llamas, ours = llamas[::-1], ours[::-1]
-            for i in range(max(len(llamas), len(ours))):
-                if i < len(llamas):
-                    tps, row = llama_bench(a.llama_dir, llamas[i][1], decode)
-                    commit = {
-                        k: row.get(k)
-                        for k in ("build_commit", "build_number", "cpu_info", "backends")
-                    }
-                    add(f"llama.cpp {llamas[i][0]}", metric, tps)
-                if i < len(ours):
-                    add(f"ours {ours[i][0]}", metric, ours_decoder(ours[i][1], decode))
-        if not a.no_vision:
-            ms = llama_vision_ms(a.llama_dir, gguf["Q8_0"], gguf["mmproj"], image_path)
-            add("llama.cpp mmproj F16", "vision_512_ms", ms)
-            for n, p in bundles.items():
-                add(f"ours {n}", "vision_512_ms", ours_vision_ms(p, image))
+            runners = text_runners(decode)
+            for key, fn in runners[::-1] if r % 2 else runners:  # alternate who goes first
+                add(key, metric, fn())
+        for side in sides:
+            runners = vision_runners(side)
+            for key, fn in runners[::-1] if r % 2 else runners:
+                add(key, f"vision_{side}_ms", fn())
 
     table = {k: {m: summary(v) for m, v in ms.items()} for k, ms in res.items()}
     for row in table.values():
         for m in [m for m in row if m.endswith("_tps")]:
             row[m.replace("_tps", "_ms_per_token")] = {"median": 1000.0 / row[m]["median"]}
-    ratios = {}
-    for q, name in pairs.items():
-        mine, theirs = table.get(f"ours {name}", {}), table.get(f"llama.cpp {q}", {})
-        for m in ("prefill_tps", "decode_tps"):
-            if m in mine and m in theirs:
-                ratios[f"{q}/ours {name} {m}"] = theirs[m]["median"] / mine[m]["median"]
-    if (mm := "llama.cpp mmproj F16") in table:
-        for n in names:
-            ours_ms = table[f"ours {n}"]["vision_512_ms"]["median"]
-            ratios[f"mmproj F16/ours {n} vision_512"] = (
-                ours_ms / table[mm]["vision_512_ms"]["median"]
-            )
+    versions = {}
+    if models:
+        versions = last_json(
+            run([a.peers_python, Path(__file__).resolve(), "--worker", "versions"])
+        )
     result = {
         "bench": "bench_peers",
         "checkpoint": str(a.ckpt),
-        "bundles": {n: str(p) for n, p in bundles.items()},
-        "ggufs": {k: str(v) for k, v in gguf.items()},
-        "quantize": "llama-quantize --pure (tied output matrix quantised too)",
+        "bundles": {r: str(p) for r, p in roles.items()},
+        "peer_models": {k: str(v) for k, v in {**gguf, **models}.items()},
+        "conversions": {
+            "llama.cpp": "convert_hf_to_gguf f16, llama-quantize --pure Q8_0/Q4_0",
+            "ort-genai": "builder -p int4|int8 -e cpu block_size=32 accuracy_level=4 prune_lm_head=true",
+            "openvino": "optimum-cli export openvino --weight-format int4 --group-size 32 --ratio 1.0 | int8",
+        },
         "threads": THREADS,
         "prefill_tokens": PREFILL,
         "decode_depth": DEPTH,
         "rounds": a.rounds,
         "results": table,
-        "ratios_llama_over_ours": ratios,
+        "ratios_peer_over_ours": ratio_table(res, {r: r for r in roles}, sides),
         "host": host_description(),
-        "llama_cpp": commit,
+        "llama_cpp": llama_info,
+        "peer_versions": versions,
         "seconds": round(time.time() - t_start, 1),
     }
     print(json.dumps(result))
