@@ -327,12 +327,14 @@ def _ov_vision(model_dir: Path, side: int, runs: int, threads: int) -> list[floa
     model = OVModelForVisualCausalLM.from_pretrained(
         model_dir, device="CPU", ov_config={"INFERENCE_NUM_THREADS": str(threads)}
     )
+    # the released min_pixels would upscale a 128 px frame; keep every side as it is, like ours
+    keep = {"shortest_edge": 32 * 32, "longest_edge": 4096 * 4096}
     proc = AutoImageProcessor.from_pretrained(model_dir, use_fast=False)
     img = np.random.default_rng(0).integers(0, 256, (side, side, 3), dtype=np.uint8)
     times = []
     for _ in range(runs + 1):  # preprocessing included, as for ours
         t0 = time.perf_counter()
-        x = proc(images=[img], return_tensors="pt")
+        x = proc(images=[img], size=keep, return_tensors="pt")
         if tuple(x["image_grid_thw"][0].tolist()) != (1, side // 16, side // 16):
             raise RuntimeError(f"OpenVINO's processor resized {side} px: {x['image_grid_thw']}")
         model.get_vision_embeddings(x["pixel_values"], x["image_grid_thw"])
