@@ -49,6 +49,7 @@ PREFILL, DEPTH, THREADS = 2300, 2300, 2
 PREFILL_RUNS, DECODE_RUNS, VISION_RUNS = 2, 10, 3
 ENCODE_RE = re.compile(r"(?:batch encoding done|slice encoded) in (\d+) ms")
 PEERS = ("llama.cpp", "ort-genai", "openvino")
+INSTRUCTION = "go down the hallway and stop at the red box"
 # which of our bundles (by role) each peer model is compared with
 MATCH = {
     "llama.cpp Q8_0": "int8",
@@ -169,15 +170,18 @@ def convert_genai(py: str, builder_path: str | None, ckpt: Path, dest: Path) -> 
     if builder_path:  # the builder imports Qwen3.5 classes: a newer transformers than optimum's
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [builder_path, env.get("PYTHONPATH")]))
     out = {}
-    for prec in ("int4", "int8"):
+    # "-embeds": the same build taking inputs_embeds (exclude_embeds), for the fidelity replay
+    for prec in ("int4", "int8", "int4-embeds", "int8-embeds"):
         out[prec] = dest / prec
         if (out[prec] / "genai_config.json").exists():
             continue
         tmp, cache = dest / f"{prec}.tmp", dest / "hf-cache"
         shutil.rmtree(tmp, ignore_errors=True)
         opts = ["block_size=32", "accuracy_level=4", "prune_lm_head=true"]
+        opts += ["exclude_embeds=true"] if prec.endswith("-embeds") else []
         cmd = [py, "-m", "onnxruntime_genai.models.builder", "-i", ckpt, "-o", tmp]
-        run([*cmd, "-p", prec, "-e", "cpu", "-c", cache, "--extra_options", *opts], 3600, env)
+        bits = prec.split("-")[0]
+        run([*cmd, "-p", bits, "-e", "cpu", "-c", cache, "--extra_options", *opts], 3600, env)
         tmp.rename(out[prec])
         shutil.rmtree(cache, ignore_errors=True)
     return out
@@ -377,6 +381,63 @@ def _genai_text(model_dir: Path, metric: str, runs: int, threads: int) -> list[f
     return times[1:]
 
 
+def _replay_steps(steps_dir: Path) -> list[dict]:
+    return [dict(np.load(f)) for f in sorted(steps_dir.glob("step*.npz"))]
+
+
+def _ov_fidelity(model_dir: Path, steps_dir: Path, threads: int) -> list[list[float]]:
+    """The ten action logits of each replayed step, a full prefill from an empty state."""
+    import openvino as ov
+
+    core = ov.Core()
+    model = core.read_model(model_dir / "openvino_language_model.xml")
+    _ov_last_token_logits(model)
+    req = core.compile_model(
+        model, "CPU", {"INFERENCE_NUM_THREADS": threads}
+    ).create_infer_request()
+    out = []
+    for st in _replay_steps(steps_dir):
+        req.reset_state()
+        n = st["inputs_embeds"].shape[1]
+        req.infer(
+            {
+                "inputs_embeds": st["inputs_embeds"],
+                "attention_mask": np.ones((1, n), np.int64),
+                "position_ids": st["position_ids"].astype(np.int64),
+                "visual_pos_masks": st["visual_pos_masks"],
+                "deepstack_visual_embeds": st["deepstack"],
+                "beam_idx": np.zeros(1, np.int32),
+            }
+        )
+        out.append(req.get_tensor("logits").data[0, -1, st["action_ids"]].tolist())
+    return out
+
+
+def _genai_fidelity(model_dir: Path, steps_dir: Path, threads: int) -> list[list[float]]:
+    """The exclude_embeds build's graph run by onnxruntime itself: genai's generator takes no
+    inputs_embeds of ours, and the graph has no DeepStack input, so DeepStack is left out."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    sess = ort.InferenceSession(str(model_dir / "model.onnx"), so, ["CPUExecutionProvider"])
+    dec = json.loads((model_dir / "genai_config.json").read_text())["model"]["decoder"]
+    kv = [i.name for i in sess.get_inputs() if i.name.startswith("past_key_values")]
+    empty = np.zeros((1, dec["num_key_value_heads"], 0, dec["head_size"]), np.float32)
+    out = []
+    for st in _replay_steps(steps_dir):
+        n = st["inputs_embeds"].shape[1]
+        feed = {
+            "inputs_embeds": st["inputs_embeds"].astype(np.float32),
+            "attention_mask": np.ones((1, n), np.int64),
+            "position_ids": st["position_ids"].astype(np.int64),
+        }
+        feed |= dict.fromkeys(kv, empty)
+        logits = sess.run(["logits"], feed)[0]
+        out.append(logits[0, -1, st["action_ids"]].tolist())
+    return out
+
+
 def _versions() -> dict:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -403,11 +464,85 @@ def worker_main(a: argparse.Namespace) -> int:
         ms = _ov_text(a.model, a.metric, a.runs, a.threads)
     elif a.worker == "openvino" and a.metric == "vision":
         ms = _ov_vision(a.model, a.side, a.runs, a.threads)
+    elif a.metric == "fidelity":
+        fn = _ov_fidelity if a.worker == "openvino" else _genai_fidelity
+        logits = fn(a.model, a.steps_dir, a.threads)
+        print(json.dumps({"peer": a.worker, "metric": a.metric, "logits": logits}))
+        return 0
     else:
         print(f"error: {a.worker} has no --metric {a.metric}", file=sys.stderr)
         return 2
     print(json.dumps({"peer": a.worker, "metric": a.metric, "ms": ms}))
     return 0
+
+
+# ---------------------------------------------------------------- fidelity (item 4)
+
+
+def fidelity_frames(n: int, seed: int = 0) -> list[np.ndarray]:
+    """A smooth random scene panning right by 16 px a step (no simulator needed)."""
+    from PIL import Image
+
+    small = np.random.default_rng(seed).integers(0, 256, (15, 40, 3), dtype=np.uint8)
+    wide = np.asarray(Image.fromarray(small).resize((640, 240), Image.BILINEAR))
+    return [np.ascontiguousarray(wide[:, 16 * i : 16 * i + 320]) for i in range(n)]
+
+
+def capture_reference(ckpt: Path, frames: list[np.ndarray], out: Path) -> list[list[float]]:
+    """The transformers reference (fp32) on the episode; each step's text-model inputs (embeds,
+    M-RoPE positions, DeepStack mask and features) saved to out/stepNN.npz for the peers."""
+    import torch
+
+    from memvln_edge.reference import ReferencePolicy
+
+    torch.set_num_threads(THREADS)
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    ref = ReferencePolicy(ckpt, dtype="fp32", device="cpu")
+    seen: dict = {}
+
+    def hook(_module, _args, kwargs):
+        seen.update(kwargs)
+
+    ref.model.model.language_model.register_forward_pre_hook(hook, with_kwargs=True)
+    ref.reset(INSTRUCTION)
+    logits = []
+    for i, frame in enumerate(frames):
+        step = ref.step(frame)
+        deep = seen["deepstack_visual_embeds"]
+        np.savez(
+            out / f"step{i:02d}.npz",
+            inputs_embeds=seen["inputs_embeds"].float().numpy(),
+            position_ids=seen["position_ids"].numpy(),
+            visual_pos_masks=seen["visual_pos_masks"].numpy(),
+            deepstack=torch.stack(list(deep)).float().numpy(),
+            action_ids=np.asarray(ref.ckpt.action_token_ids),
+        )
+        logits.append(step.logits.tolist())
+        log(
+            f"  reference step {i}: action {step.action_id}, {seen['inputs_embeds'].shape[1]} tokens"
+        )
+    return logits
+
+
+def ours_fidelity(bundle: Path, frames: list[np.ndarray]) -> list[list[float]]:
+    from memvln_edge.runtime.onnx_policy import OnnxPolicy
+
+    policy = OnnxPolicy(bundle)
+    policy.reset(INSTRUCTION)
+    return [policy.step(f).logits.tolist() for f in frames]
+
+
+def agreement(ref: list[list[float]], model: list[list[float]]) -> dict:
+    """Top-1 agreement (argmax, ties -> lowest id) and the pooled logit SQNR in dB."""
+    r, m = np.asarray(ref, np.float64), np.asarray(model, np.float64)
+    noise = float(np.sum((m - r) ** 2))
+    return {
+        "top1": float(np.mean(r.argmax(1) == m.argmax(1))),
+        "steps": len(r),
+        "logit_sqnr_db": None if noise == 0 else 10 * np.log10(np.sum(r**2) / noise),
+        "actions": m.argmax(1).tolist(),
+    }
 
 
 # ---------------------------------------------------------------------- harness
@@ -459,10 +594,19 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--worker", choices=("ort-genai", "openvino", "versions"), help=argparse.SUPPRESS
     )
     ap.add_argument("--model", type=Path, help=argparse.SUPPRESS)
-    ap.add_argument("--metric", choices=("prefill", "decode", "vision"), help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--metric", choices=("prefill", "decode", "vision", "fidelity"), help=argparse.SUPPRESS
+    )
     ap.add_argument("--runs", type=int, default=1, help=argparse.SUPPRESS)
     ap.add_argument("--threads", type=int, default=THREADS, help=argparse.SUPPRESS)
     ap.add_argument("--side", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--steps-dir", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--fidelity-steps",
+        type=int,
+        default=8,
+        help="steps of the replayed episode for top-1 agreement with transformers (0: skip)",
+    )
     return ap.parse_args(argv)
 
 
@@ -608,6 +752,24 @@ def main(argv: list[str] | None = None) -> int:
             for key, fn in runners[::-1] if r % 2 else runners:
                 add(key, f"vision_{side}_ms", fn())
 
+    fidelity = {}
+    if a.fidelity_steps:
+        log(f"fidelity: {a.fidelity_steps}-step episode against transformers fp32")
+        frames, fdir = fidelity_frames(a.fidelity_steps), a.work / "fidelity" / tag
+        ref = capture_reference(a.ckpt, frames, fdir)
+        logits = {f"ours {r}": ours_fidelity(b, frames) for r, b in roles.items()}
+        for key, d in models.items():
+            peer, prec = key.split(" ")
+            if peer == "openvino" or prec.endswith("-embeds"):
+                label = key.replace("-embeds", " (no DeepStack)")
+                cmd = [a.peers_python, Path(__file__).resolve(), "--worker", peer, "--model", d]
+                out = run([*cmd, "--metric", "fidelity", "--steps-dir", fdir])
+                logits[label] = last_json(out)["logits"]
+        fidelity = {k: agreement(ref, v) for k, v in logits.items()}
+        fidelity["reference actions"] = np.asarray(ref).argmax(1).tolist()
+        for k, v in fidelity.items():
+            log(f"  {k}: {v}")
+
     table = {k: {m: summary(v) for m, v in ms.items()} for k, ms in res.items()}
     for row in table.values():
         for m in [m for m in row if m.endswith("_tps")]:
@@ -633,6 +795,8 @@ def main(argv: list[str] | None = None) -> int:
         "rounds": a.rounds,
         "results": table,
         "ratios_peer_over_ours": ratio_table(res, {r: r for r in roles}, sides),
+        "fidelity": fidelity,
+        "fidelity_note": "top-1 of the ten action logits vs transformers fp32, same episode",
         "host": host_description(),
         "llama_cpp": llama_info,
         "peer_versions": versions,
