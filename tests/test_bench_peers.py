@@ -21,10 +21,10 @@ def bench():
 def test_bad_command_line_is_one_line_exit_2(bench, tmp_path, capsys):
     (tmp_path / "config.json").write_text("{}")
     argv = ["--ckpt", str(tmp_path), "--bundle", "int9=x", "--peers", "openvino,vllm"]
-    assert bench.main([*argv, "--sides", "500"]) == 2
+    assert bench.main([*argv, "--sides", "500", "--rounds", "0", "--fidelity-steps", "0"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and err.startswith("error: ")
-    for phrase in ("'vllm'", "role 'int9'", "--peers-python", "--sides 500"):
+    for phrase in ("'vllm'", "role 'int9'", "--peers-python", "--sides 500", "--rounds must"):
         assert phrase in err
 
 

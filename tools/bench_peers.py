@@ -25,6 +25,11 @@ under --peers-python (a separate venv: the peers never enter our requirements). 
 stderr; the last stdout line is one JSON object. A ratio is the peer's rate (tokens/s or
 images/s) over ours at the matched precision, per round and as median [min, max]: above 1 means
 the peer is faster.
+
+--fidelity-steps N (default 8; 0 skips it) then replays an N-step episode: the transformers
+reference's text-model inputs at each step go into OpenVINO's language model and into an
+exclude_embeds genai build (no DeepStack input), ours steps through OnnxPolicy, and each gets
+its top-1 agreement and logit SQNR on the ten action logits. --rounds 0 runs only that.
 """
 
 from __future__ import annotations
@@ -586,7 +591,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--peers", default=",".join(PEERS), help=f"subset of {','.join(PEERS)}")
     ap.add_argument("--peers-python", help="python of the venv with onnxruntime-genai/openvino")
     ap.add_argument("--builder-path", help="PYTHONPATH prefix for the onnxruntime-genai builder")
-    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=2, help="timed rounds (0: fidelity only)")
     ap.add_argument("--sides", default="512,256,128", help="vision frame sides, px")
     ap.add_argument("--work", type=Path, default=Path.home() / ".cache/memvln-peers")
     ap.add_argument("--no-vision", action="store_true")
@@ -649,7 +654,9 @@ def check_args(a: argparse.Namespace) -> list[str]:
         ]
     except ValueError:
         problems.append(f"--sides {a.sides!r}: expected comma-separated integers")
-    problems += [] if a.rounds >= 1 else ["--rounds must be >= 1"]
+    if a.rounds < 0 or (a.rounds == 0 and a.fidelity_steps < 1):
+        problems.append("--rounds must be >= 1 (0 only with --fidelity-steps >= 1)")
+    problems += [] if a.fidelity_steps >= 0 else ["--fidelity-steps must be >= 0"]
     return problems
 
 
