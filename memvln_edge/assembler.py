@@ -24,14 +24,17 @@ whole head for an instruction without them.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from memvln_edge.checkpoint import Checkpoint, SpecialTokens, VisionGeometry
+from memvln_edge.common import SpecialTokens, VisionGeometry
 from memvln_edge.errors import MemVLNError
 from memvln_edge.memory import Selected
 from memvln_edge.spec import MemVLNSpec
+
+if TYPE_CHECKING:  # the runtime builds one from a bundle, without the checkpoint validator
+    from memvln_edge.checkpoint import Checkpoint
 
 
 @dataclass(frozen=True)

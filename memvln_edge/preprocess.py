@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from PIL import Image
 
-from memvln_edge.checkpoint import VisionGeometry
+from memvln_edge.common import VisionGeometry
 
 
 def resize_frame(image: np.ndarray, side: int) -> np.ndarray:
