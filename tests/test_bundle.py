@@ -313,3 +313,20 @@ def test_embeddings_never_unpickle(bundle_copy):
 def test_bundle_module_imports_without_torch():
     code = "import sys, memvln_edge.bundle; assert 'torch' not in sys.modules and 'onnx' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_the_runtime_bundle_side_does_not_import_the_checkpoint_validator():
+    # VisionGeometry and SpecialTokens come from memvln_edge.common; the second line shows the
+    # check sees the validator once something does import it.
+    code = (
+        "import sys, memvln_edge.bundle, memvln_edge.assembler, memvln_edge.preprocess, "
+        "memvln_edge.runtime.onnx_policy\n"
+        "def loaded(): return [m for m in sys.modules if m.startswith('memvln_edge.checkpoint')]\n"
+        "print(loaded())\n"
+        "import memvln_edge.checkpoint\n"
+        "print(loaded())\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
+    before, after = out.stdout.splitlines()
+    assert before == "[]", f"the runtime imports the checkpoint validator: {before}"
+    assert "memvln_edge.checkpoint.contract" in after
