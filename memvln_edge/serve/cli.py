@@ -4,7 +4,8 @@
                       [--token-file F] [--tls-cert C --tls-key K] [--max-sessions N]
                       [--max-concurrent N] [--session-ttl S] [--max-pixels N] [--metrics-port P]
                       [--max-resolution PX] [--max-frames N] [--max-instruction-tokens N]
-                      [--max-streams N] [--stream-idle-s S]
+                      [--max-streams N] [--stream-idle-s S] [--rate-limit R] [--rate-burst N]
+                      [--session-rate-limit R] [--trusted-proxy ADDR ...]
 
 Argument parsing imports nothing heavy; grpc is imported when a command runs.
 """
@@ -22,6 +23,13 @@ from typing import Any
 
 from memvln_edge.errors import MemVLNError
 from memvln_edge.serve.limits import BYTES_PER_TOKEN, DEFAULT_MAX_INSTRUCTION_TOKENS
+from memvln_edge.serve.ratelimit import (
+    DEFAULT_BURST,
+    DEFAULT_RATE,
+    DEFAULT_SESSION_RATE,
+    REFUSED_COST,
+    SESSION_BURST_S,
+)
 
 
 def add_serve(sub: Any) -> None:
@@ -87,6 +95,38 @@ def add_serve(sub: Any) -> None:
         type=float,
         default=30.0,
         help="a StepStream that sends no frame for this long ends (DEADLINE_EXCEEDED)",
+    )
+    p.add_argument(
+        "--rate-limit",
+        type=float,
+        default=DEFAULT_RATE,
+        metavar="CALLS/S",
+        help=f"per client address (an IPv6 /64): calls a second not on a verified session "
+        f"(Info, StartEpisode, a stream's open, health; a refused call costs {REFUSED_COST:g}); "
+        f"past it RESOURCE_EXHAUSTED with a retry hint (default {DEFAULT_RATE:g}; 0: no limit)",
+    )
+    p.add_argument(
+        "--rate-burst",
+        type=int,
+        default=DEFAULT_BURST,
+        help=f"--rate-limit: calls a client may make at once (default {DEFAULT_BURST})",
+    )
+    p.add_argument(
+        "--session-rate-limit",
+        type=float,
+        default=DEFAULT_SESSION_RATE,
+        metavar="CALLS/S",
+        help=f"per session: Steps, stream frames and EndEpisode a second, whatever address they "
+        f"come from (burst {SESSION_BURST_S:g} s of it; default {DEFAULT_SESSION_RATE:g}; 0: no "
+        "limit)",
+    )
+    p.add_argument(
+        "--trusted-proxy",
+        action="append",
+        default=None,
+        metavar="ADDR",
+        help="a proxy (address or network; repeat for several) whose x-forwarded-for names the "
+        "client for --rate-limit; from any other peer the header is ignored",
     )
     p.add_argument(
         "--metrics-port",
@@ -181,6 +221,7 @@ def _read_pem(path: str, flag: str) -> bytes:
 
 def serve_config(args: Any) -> Any:
     """A ServeConfig from the command line. Raises MemVLNError for bad or unsafe options."""
+    from memvln_edge.serve.ratelimit import RateConfig, parse_proxies
     from memvln_edge.serve.server import ServeConfig
 
     if not is_loopback(args.host) and args.token_file is None:
@@ -192,6 +233,12 @@ def serve_config(args: Any) -> Any:
         raise MemVLNError("--tls-cert and --tls-key go together; expected both or neither")
     if args.metrics_port is not None and not (0 <= args.metrics_port <= 65535):
         raise MemVLNError(f"--metrics-port {args.metrics_port} is not valid; expected 0..65535")
+    rate = RateConfig(
+        rate=args.rate_limit,
+        burst=args.rate_burst,
+        session_rate=args.session_rate_limit,
+        proxies=parse_proxies(args.trusted_proxy or ()),
+    )
     token = read_token(args.token_file) if args.token_file else None
     tls = None
     if args.tls_cert:
@@ -211,6 +258,7 @@ def serve_config(args: Any) -> Any:
         max_instruction_tokens=args.max_instruction_tokens,
         max_streams=args.max_streams,
         stream_idle_s=args.stream_idle_s,
+        rate=rate,
     )
 
 
@@ -264,7 +312,8 @@ def cmd_serve(args: Any) -> int:
     print(
         f"memvln-edge serve: listening on {config.host}:{server.port} ({policy.name}, "
         f"{args.bundle}; {tls}, {auth}; max {config.max_sessions} sessions, "
-        f"{config.max_concurrent} concurrent, ttl {config.session_ttl_s:g} s{metrics})",
+        f"{config.max_concurrent} concurrent, ttl {config.session_ttl_s:g} s; "
+        f"{_describe_rate(config.rate)}{metrics})",
         file=sys.stderr,
         flush=True,
     )
@@ -277,3 +326,10 @@ def cmd_serve(args: Any) -> int:
         server.stop(grace=2.0)
         print("memvln-edge serve: stopped", file=sys.stderr, flush=True)
     return 0
+
+
+def _describe_rate(rate: Any) -> str:
+    client = f"{rate.rate:g}/s per client (burst {rate.burst})" if rate.rate else "no client limit"
+    session = f"{rate.session_rate:g}/s per session" if rate.session_rate else "no session limit"
+    proxies = f", proxies {','.join(map(str, rate.proxies))}" if rate.proxies else ""
+    return f"rate {client}, {session}{proxies}"

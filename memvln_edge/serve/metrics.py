@@ -37,6 +37,15 @@ class ServeMetrics:
             registry=self.registry,
         )
         self.streams = Gauge("memvln_streams", "Open StepStreams", registry=self.registry)
+        self.rate_limited = Counter(
+            "memvln_rate_limited",
+            "Calls refused RESOURCE_EXHAUSTED by a rate limit (scope: client address, session)",
+            ["scope"],
+            registry=self.registry,
+        )
+        self.rate_clients = Gauge(
+            "memvln_rate_clients", "Client addresses the rate limit tracks", registry=self.registry
+        )
         self.superseded = Counter(
             "memvln_frames_superseded",
             "Queued frames replaced by a newer frame of their session",

@@ -20,8 +20,10 @@ logits, a provider error).
 
 from __future__ import annotations
 
+import contextlib
 import hmac
 import json
+import math
 import queue
 import threading
 import time
@@ -48,6 +50,14 @@ from memvln_edge.serve.limits import (
     check_pyramid,
 )
 from memvln_edge.serve.metrics import ServeMetrics
+from memvln_edge.serve.ratelimit import (
+    PUSHBACK_METADATA,
+    REFUSED_COST,
+    RateConfig,
+    RateLimiter,
+    SessionBudget,
+    client_key,
+)
 from memvln_edge.serve.sessions import (
     CallerGone,
     SessionClosed,
@@ -87,6 +97,9 @@ class ServeConfig:
     # MiB for the model and every session (the profile's memory_mb or the host's available
     # memory at start); None: sessions' memory plans are not counted.
     memory_mb: float | None = None
+    # Per-client and per-session rate limits (ratelimit.py). Off here (0); `memvln-edge serve`
+    # turns them on with its --rate-limit / --session-rate-limit defaults.
+    rate: RateConfig = RateConfig()
 
     def __post_init__(self) -> None:
         for name in ("max_sessions", "max_concurrent", "max_pixels", "max_message_bytes"):
@@ -212,6 +225,186 @@ class DecodeInterceptor(grpc.ServerInterceptor):
         return handler._replace(request_deserializer=safe, **{kind: wrap(getattr(handler, kind))})
 
 
+# -- rate limits (ratelimit.py) -------------------------------------------------------------
+# What a client is charged extra for: it asked for something it may not have.
+REFUSED = frozenset(
+    {
+        grpc.StatusCode.INVALID_ARGUMENT,
+        grpc.StatusCode.NOT_FOUND,
+        grpc.StatusCode.UNAUTHENTICATED,
+        grpc.StatusCode.ALREADY_EXISTS,
+    }
+)
+# Paid by their session once it checks out, never by the address they come from.
+SESSION_BOUND = frozenset({f"/{SERVICE_NAME}/Step", f"/{SERVICE_NAME}/EndEpisode"})
+
+
+class _Call:
+    """One running call's account: its client's key, whether it paid at entry, and the session
+    it turned out to be on (then refusals are that session's)."""
+
+    __slots__ = ("key", "paid", "session")
+
+    def __init__(self, key: str, paid: bool) -> None:
+        self.key, self.paid, self.session = key, paid, None
+
+
+class RateLimits:
+    """The server's rate-limit state: the client table (None when --rate-limit is 0), each
+    session's budget (--session-rate-limit), and the account of every call in flight."""
+
+    def __init__(self, config: RateConfig, metrics: ServeMetrics, clock: Any = time.monotonic):
+        self.config, self.metrics, self.clock = config, metrics, clock
+        self.clients = (
+            RateLimiter(config.rate, config.burst, config.max_clients, clock)
+            if config.rate > 0
+            else None
+        )
+        if self.clients is not None:
+            metrics.rate_clients.set_function(lambda: len(self.clients))
+        self._calls: dict[int, _Call] = {}
+        self._lock = threading.Lock()
+
+    @property
+    def enabled(self) -> bool:
+        return self.clients is not None or self.config.session_rate > 0
+
+    def session_budget(self) -> SessionBudget | None:
+        if self.config.session_rate <= 0:
+            return None
+        return SessionBudget(self.config.session_rate, self.config.session_burst, self.clock)
+
+    # -- a call's account ----------------------------------------------------------------------
+    def begin(self, context: Any, pays: bool) -> _Call:
+        key = client_key(context.peer(), context.invocation_metadata(), self.config.proxies)
+        call = _Call(key, pays and self.clients is not None)
+        with self._lock:
+            self._calls[id(context)] = call
+        return call
+
+    def call_of(self, context: Any) -> _Call | None:
+        with self._lock:
+            return self._calls.get(id(context))
+
+    def end(self, context: Any) -> None:
+        """The call is over: a refused one pays REFUSED_COST in all (idempotent)."""
+        with self._lock:
+            call = self._calls.pop(id(context), None)
+        if call is None:
+            return
+        try:
+            code = context.code()
+        except Exception:  # noqa: BLE001 - a context that cannot say: nothing to charge
+            return
+        if code not in REFUSED:
+            return
+        budget = getattr(call.session, "budget", None)
+        if call.session is not None:
+            if budget is not None:
+                budget.charge(REFUSED_COST - 1.0)  # its 1 was taken when it checked out
+        elif self.clients is not None:
+            self.clients.charge(call.key, REFUSED_COST - (1.0 if call.paid else 0.0))
+
+    # -- refusing ------------------------------------------------------------------------------
+    def refuse(self, abort_to: Any, context: Any, wait_s: float, what: str) -> None:
+        """RESOURCE_EXHAUSTED with the retry hint (ms) in trailing metadata and the message."""
+        ms = max(1, math.ceil(wait_s * 1000.0))
+        scope = "session" if what.startswith("session") else "client"
+        self.metrics.rate_limited.labels(scope).inc()
+        self.metrics.fault(grpc.StatusCode.RESOURCE_EXHAUSTED)
+        with contextlib.suppress(Exception):  # a stand-in context: the message says it too
+            context.set_trailing_metadata(((PUSHBACK_METADATA, str(ms)),))
+        c = self.config
+        limit = (
+            f"--session-rate-limit {c.session_rate:g} calls/s"
+            if scope == "session"
+            else f"--rate-limit {c.rate:g} calls/s, --rate-burst {c.burst}; a refused call "
+            f"costs {REFUSED_COST:g}"
+        )
+        abort_to.abort(
+            grpc.StatusCode.RESOURCE_EXHAUSTED,
+            f"rate limit: {what} is over this server's {limit}; expected a retry after {ms} ms "
+            f"({PUSHBACK_METADATA})",
+        )
+
+    def admit_session(self, abort_to: Any, context: Any, session: Any) -> None:
+        """The session checked out: its call is paid from its own budget."""
+        call = self.call_of(context)
+        if call is not None:
+            call.session = session
+        budget = getattr(session, "budget", None)
+        if budget is not None:
+            wait = budget.take(1.0)
+            if wait > 0:
+                self.refuse(abort_to, context, wait, f"session {session.id}")
+
+
+class RateInterceptor(grpc.ServerInterceptor):
+    """The first thing every call meets: an unbound call (anything but Step and EndEpisode: Info,
+    StartEpisode, a StepStream's open, health) takes a token of its client's bucket before its
+    bytes are parsed (parsing is deferred to here), else RESOURCE_EXHAUSTED with a retry hint. A
+    call that ends refused pays the rest of REFUSED_COST."""
+
+    def __init__(self, limits: RateLimits) -> None:
+        self.limits = limits
+
+    def intercept_service(self, continuation, details):
+        handler = continuation(details)
+        if handler is None:
+            return None
+        limits, parse = self.limits, handler.request_deserializer
+        pays = details.method not in SESSION_BOUND
+
+        def enter(context: Any) -> None:
+            call = limits.begin(context, pays)
+            if call.paid:
+                wait = limits.clients.take(call.key, 1.0)
+                if wait > 0:
+                    limits.refuse(context, context, wait, f"client {call.key}")
+
+        def decode(data: Any) -> Any:
+            return parse(data) if parse is not None else data
+
+        def wrap(behavior, request_streaming: bool, response_streaming: bool):
+            def run(request, context):
+                try:
+                    enter(context)
+                    many = request_streaming
+                    request = (decode(r) for r in request) if many else decode(request)
+                    result = behavior(request, context)
+                except BaseException:
+                    limits.end(context)
+                    raise
+                if not response_streaming:
+                    limits.end(context)
+                    return result
+                context.add_callback(lambda: limits.end(context))
+                return _ending(result, lambda: limits.end(context))
+
+            return run
+
+        kind = (
+            "stream_stream"
+            if handler.request_streaming and handler.response_streaming
+            else "stream_unary"
+            if handler.request_streaming
+            else "unary_stream"
+            if handler.response_streaming
+            else "unary_unary"
+        )
+        behavior = wrap(
+            getattr(handler, kind), handler.request_streaming, handler.response_streaming
+        )
+        return handler._replace(request_deserializer=None, **{kind: behavior})
+
+
+def _ending(replies: Any, done: Any) -> Any:
+    try:
+        yield from replies
+    finally:
+        done()
+
+
 def _refusing(handler: Any, code: grpc.StatusCode, message: str) -> Any:
     def unary(request, context):
         context.abort(code, message)
@@ -315,6 +508,7 @@ class PolicyService(pb_grpc.PolicyServicer):
         self.budget = None
         if config.memory_mb is not None:
             self.budget = MemoryBudget(config.memory_mb, self._plan, own)
+        self.limits = RateLimits(config.rate, self.metrics)
         self._reset_lock = threading.Lock()
         self._streams = 0
         self._streams_lock = threading.Lock()
@@ -371,11 +565,20 @@ class PolicyService(pb_grpc.PolicyServicer):
             max_angular=settings.max_angular or d.max_angular,
         )
 
-    def _session(self, session_id: str, secret: str, context: Any) -> Any:
+    def _session(self, session_id: str, secret: str, context: Any, call: Any = None) -> Any:
+        """The caller's session, paid from its budget; ``call`` is the gRPC context when
+        ``context`` is a stand-in that records the abort (a stream's reader)."""
+        call = call or context
         try:
-            return self.sessions.get(session_id, secret)
+            s = self.sessions.get(session_id, secret)
         except SessionNotFound as exc:
+            # Its true answer even from a client over its limit: a RESOURCE_EXHAUSTED would cost
+            # no less now (the bytes are parsed, the lookup done), and NOT_FOUND is what tells a
+            # robot whose server failed over to start a new episode. The client pays
+            # REFUSED_COST for it all the same (RateLimits.end).
             self._abort(context, grpc.StatusCode.NOT_FOUND, str(exc))
+        self.limits.admit_session(context, call, s)
+        return s
 
     # -- RPCs --------------------------------------------------------------------------------
     def Info(self, request, context):  # noqa: N802 - gRPC's method names
@@ -435,6 +638,7 @@ class PolicyService(pb_grpc.PolicyServicer):
 
         try:
             s = self.sessions.open(make, request.instruction, request.session_id)
+            s.budget = self.limits.session_budget()
         except (TooManySessions, OverBudget) as exc:
             self._abort(context, grpc.StatusCode.RESOURCE_EXHAUSTED, str(exc))
         except SessionExists as exc:
@@ -450,17 +654,21 @@ class PolicyService(pb_grpc.PolicyServicer):
         )
 
     def EndEpisode(self, request, context):  # noqa: N802
+        self._session(request.session_id, request.session_secret, context)  # and pays
         try:
             s = self.sessions.close(request.session_id, request.session_secret)
         except SessionNotFound as exc:
             self._abort(context, grpc.StatusCode.NOT_FOUND, str(exc))
         return pb.EndEpisodeReply(steps=s.steps)
 
-    def _submit(self, request, context, alive, bind=None) -> tuple[Any, Any, float, float]:
+    def _submit(
+        self, request, context, alive, bind=None, call=None
+    ) -> tuple[Any, Any, float, float]:
         """Decode, check and queue one frame: (session, job, receive time, decode ms).
-        ``bind(session)`` may refuse the session first (a stream's)."""
+        ``bind(session)`` may refuse the session first (a stream's); ``call``: the gRPC context
+        when ``context`` is a stand-in."""
         received = time.time()
-        s = self._session(request.session_id, request.session_secret, context)
+        s = self._session(request.session_id, request.session_secret, context, call)
         if bind is not None:
             bind(s)
         t0 = time.perf_counter()
@@ -622,6 +830,7 @@ class PolicyService(pb_grpc.PolicyServicer):
                         collect,
                         context.is_active,
                         bind=lambda s: self._bind(bound, s, collect, context),
+                        call=context,
                     )
                     pending.put((request, *item))
             except _Refused:
@@ -724,6 +933,8 @@ class PolicyServer:
         self.service = PolicyService(policy, config, executor, self.metrics, bundle_name)
         # The token first: a caller without it learns nothing, not even that its bytes are bad.
         interceptors: list[Any] = []
+        if self.service.limits.enabled:  # before anything is parsed or compared
+            interceptors.append(RateInterceptor(self.service.limits))
         if config.token is not None:
             interceptors.append(
                 TokenInterceptor(

@@ -103,6 +103,7 @@ class Session:
     last_used: float
     secret: str = field(default="", repr=False)  # the capability StartEpisode hands out
     release: Callable[[], None] | None = None  # frees what the server reserved for it, once
+    budget: Any = None  # its rate limit (ratelimit.SessionBudget), None: unlimited
     steps: int = 0
     stream: Any = None  # the call of the StepStream bound to it (server-side context)
     pending: Job | None = None
