@@ -10,7 +10,11 @@
 
 Statuses: INVALID_ARGUMENT is this frame's fault (MemVLNError: the loop's bad_frame), INTERNAL the
 policy's (PolicyFault), anything else the server refusing or unreachable (ServerError, naming the
-status; UNAUTHENTICATED names the token). Every one of them is STOP first. The session's secret
+status; UNAUTHENTICATED names the token). Every one of them is STOP first. A rate limit's
+RESOURCE_EXHAUSTED (it carries grpc-retry-pushback-ms) is RateLimited: the channel and the session
+are fine, so nothing reconnects; the next step waits out the rest of the hint when that is short
+(under half the deadline: the robot is stopped already), else faults again without sending.
+Info and StartEpisode, before the robot moves, wait out hints up to FIRST_STEP_TIMEOUT_S. The session's secret
 (from StartEpisode) goes with every call in the request body and appears in no record or sink.
 
 The same records and sinks as a local run, plus: session, frame_id, capture_time (camera, this
@@ -44,6 +48,36 @@ FIRST_STEP_TIMEOUT_S = 10.0  # the first step may warm a cold server's sessions
 class ServerError(Exception):
     """The server refused a call or could not be reached (any status but INVALID_ARGUMENT and
     INTERNAL): not a policy fault, and still a STOP."""
+
+
+class RateLimited(ServerError):
+    """The server's rate limit refused the call; ``retry_s`` is its hint."""
+
+    def __init__(self, text: str, retry_s: float) -> None:
+        super().__init__(text)
+        self.retry_s = retry_s
+
+
+MAX_PUSHBACK_S = 60.0  # a hint beyond this is not believed
+
+
+def pushback_s(exc: Any) -> float | None:
+    """The retry hint of a rate limit's RESOURCE_EXHAUSTED (grpc-retry-pushback-ms), in s;
+    None for any other failure."""
+    try:
+        if exc.code().name != "RESOURCE_EXHAUSTED":
+            return None
+        trailing = exc.trailing_metadata() or ()
+    except Exception:  # noqa: BLE001 - not a call's error
+        return None
+    for key, value in trailing:
+        if key == "grpc-retry-pushback-ms":
+            try:
+                ms = int(value)
+            except (TypeError, ValueError):
+                return None
+            return min(max(ms, 0) / 1000.0, MAX_PUSHBACK_S)
+    return None
 
 
 @dataclass
@@ -96,6 +130,7 @@ class RemotePolicy:
         reconnect_attempts: int = 5,
         delays: Iterator[float] | None = None,
         sleep: Any = time.sleep,
+        clock: Any = time.monotonic,
     ) -> None:
         self.target = parse_target(target)
         self.token, self.ca = token, ca
@@ -107,6 +142,8 @@ class RemotePolicy:
         self.reconnect_attempts = reconnect_attempts
         self._delays = delays
         self._sleep = sleep
+        self._clock = clock
+        self._not_before = 0.0  # a rate limit's hint: no Step is sent before this (clock)
         self.name = f"remote {self.target}"
         self.session_id: str | None = None
         self._secret = ""  # the session's capability: never logged, never in a record
@@ -152,6 +189,28 @@ class RemotePolicy:
             request, timeout=timeout, metadata=self._metadata(session_id)
         )
 
+    def _call_waiting(self, method: str, request: Any, session_id: str | None = None):
+        """``_call`` for the calls before the robot moves (Info, StartEpisode): a rate limit's
+        hint is waited out and the call sent again, up to FIRST_STEP_TIMEOUT_S in all."""
+        import grpc
+
+        waited = 0.0
+        while True:
+            try:
+                return self._call(method, request, FIRST_STEP_TIMEOUT_S, session_id)
+            except grpc.RpcError as exc:
+                wait = pushback_s(exc)
+                if wait is None or waited + wait > FIRST_STEP_TIMEOUT_S:
+                    raise
+                print(
+                    f"memvln-edge: {self.name}: {method} rate-limited; retrying in "
+                    f"{wait * 1000:.0f} ms",
+                    file=self.log,
+                    flush=True,
+                )
+                self._sleep(wait)
+                waited += wait
+
     def _describe(self, exc: Any) -> str:
         code = exc.code()
         detail = (exc.details() or "").strip().splitlines()
@@ -173,6 +232,9 @@ class RemotePolicy:
             return MemVLNError(text)
         if name == "INTERNAL":
             return PolicyFault(text)
+        wait = pushback_s(exc)
+        if wait is not None:
+            return RateLimited(text, wait)
         return ServerError(text)
 
     @property
@@ -182,7 +244,7 @@ class RemotePolicy:
 
         if self._info is None:
             try:
-                self._info = self._call("Info", _pb().InfoRequest(), FIRST_STEP_TIMEOUT_S)
+                self._info = self._call_waiting("Info", _pb().InfoRequest())
             except grpc.RpcError as exc:
                 detail = self._describe(exc)
                 if exc.code().name != "UNAUTHENTICATED":
@@ -228,9 +290,7 @@ class RemotePolicy:
                 )
             )
         try:
-            reply = self._call(
-                "StartEpisode", request, FIRST_STEP_TIMEOUT_S, session_id=request.session_id
-            )
+            reply = self._call_waiting("StartEpisode", request, session_id=request.session_id)
         except grpc.RpcError as exc:
             raise self._failure(exc, "StartEpisode") from None
         self.session_id, self._lost, self._steps = reply.session_id, False, 0
@@ -298,6 +358,15 @@ class RemotePolicy:
             raise RuntimeError("reset(instruction) must be called before step(frame)")
         if self._broken:
             self._recover()
+        wait = self._not_before - self._clock()
+        if wait > 0:
+            if wait > self.deadline_s / 2:  # the robot is stopped (the refusal's STOP)
+                raise RateLimited(
+                    f"server {self.target}: rate-limited; not sent, the server's retry hint has "
+                    f"{wait * 1000:.0f} ms to go",
+                    wait,
+                )
+            self._sleep(wait)
         pb = _pb()
         self._frame_id += 1
         request = pb.StepRequest(
@@ -318,6 +387,10 @@ class RemotePolicy:
             code = exc.code()
             if code == grpc.StatusCode.INVALID_ARGUMENT:  # this frame only: the loop says bad_frame
                 raise self._failure(exc) from None
+            failure = self._failure(exc)
+            if isinstance(failure, RateLimited):  # channel and session fine: nothing to recover
+                self._not_before = self._clock() + failure.retry_s
+                raise failure from None
             self._broken = code != grpc.StatusCode.ABORTED
             self._lost = code == grpc.StatusCode.NOT_FOUND
             if code == grpc.StatusCode.DEADLINE_EXCEEDED:
