@@ -29,6 +29,11 @@ from typing import Any
 from memvln_edge.actions import to_velocity
 from memvln_edge.errors import MemVLNError, one_line
 from memvln_edge.executor import ExecutorConfig
+from memvln_edge.serve.limits import (
+    DEFAULT_MAX_INSTRUCTION_TOKENS,
+    check_instruction_length,
+    check_limit,
+)
 from memvln_edge.sources.base import Frame, FrameSource, SourceTimeout, check_timeout
 from memvln_edge.sources.rosbag import COMPRESSED, IMAGE, compressed_to_rgb, image_to_rgb
 
@@ -195,6 +200,13 @@ def add_ros2(sub: Any) -> None:
     )
     p.add_argument("--bundle", help="exported bundle directory (local policy)")
     p.add_argument("--instruction", required=True)
+    p.add_argument(
+        "--max-instruction-tokens",
+        type=int,
+        default=DEFAULT_MAX_INSTRUCTION_TOKENS,
+        help=f"longest --instruction, in tokens (default {DEFAULT_MAX_INSTRUCTION_TOKENS}, as "
+        "`run`; with --server the server's own bound applies too)",
+    )
     p.add_argument(
         "--image-topic",
         default="/camera/color/image_raw",
@@ -417,6 +429,10 @@ def cmd_ros2(args: Any) -> int:
     from memvln_edge.sinks import MultiSink, make_sinks
 
     check_instruction(args.instruction, "--instruction")
+    # As `run`: the bytes before anything loads, the tokens once a local bundle's tokenizer is
+    # loaded (a --server counts them itself, and refuses StartEpisode past its own bound).
+    check_limit(args.max_instruction_tokens, "--max-instruction-tokens", 1, 100_000)
+    check_instruction_length(None, args.instruction, args.max_instruction_tokens)
     ros = _rclpy()
     profile = load_profile(args.profile)
     config = LoopConfig(  # checks the numbers before any model loads
@@ -429,6 +445,9 @@ def cmd_ros2(args: Any) -> int:
     )
     records = make_sinks(args.sink or ["-"])
     policy = make_policy(args, profile)
+    check_instruction_length(
+        getattr(policy, "assembler", None), args.instruction, args.max_instruction_tokens
+    )
     source = TopicSource(args.image_topic, COMPRESSED if args.compressed else IMAGE)
     node = Node(ros, args, source)
     cmd_vel = CmdVelSink(node.publish, profile.executor)
