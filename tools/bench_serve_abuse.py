@@ -3,7 +3,8 @@ while one more client does everything hostile the server must shrug off.
 
     python tools/bench_serve_abuse.py [--size tiny|bench] [--robots 4] [--steps 40]
                                       [--abuse-rate R] [--max-concurrent 2] [--work DIR]
-                                      [--max-seconds 600]
+                                      [--max-seconds 600] [--rate-limit R] [--rate-burst N]
+                                      [--session-rate-limit R]
 
 Builds (cached in --work) and starts ONE `memvln-edge serve --token-file` subprocess (profile cpu)
 with --max-sessions robots + 2 and --max-streams robots + 2. Run A: the robots (RemotePolicy
@@ -13,12 +14,23 @@ opens idle StepStreams up to --max-streams (and one past it), StartEpisode with 
 one byte past the server's bound and one exactly at its token bound, pyramids past
 --max-resolution / --max-frames and at them, raw garbage bytes on every method, and Steps and
 EndEpisodes naming the robots' session ids with wrong secrets; --abuse-rate R rounds a second
-(0, the default: as fast as one client can, a flood of a few hundred calls a second). The abuser
-is a process of its own (another machine's client), robots are threads. Run C: the robots alone
-again. Reports per run the robots' steps/s (timed steps / wall time of the slowest robot) and
-p50/p99 round trip, the abuser's calls by status, and the server's peak RSS (VmHWM) against its
-memory plan (weights, base, activations and --max-sessions sessions' KV). Bounded: --steps per
-robot, --max-seconds overall. Ends with one JSON line on stdout.
+(0, the default: as fast as one client can, a flood of a few hundred calls a second). Every round
+goes over a new channel (a new connection and source port: a per-connection key would start
+afresh each round); the idle streams keep a channel of their own. The abuser is a process of its
+own (another machine's client), robots are threads; all of them call from 127.0.0.1, so the
+robots share the abuser's address (the worst case of a per-address limit: a NAT, a proxy without
+--trusted-proxy). Run C: the robots alone again. The server runs with serve's rate-limit
+defaults unless --rate-limit / --rate-burst / --session-rate-limit say otherwise (0 0: no limit,
+the "before").
+
+Reports per run the robots' steps/s (timed steps / wall time of the slowest robot) and p50/p99
+round trip, the abuser's calls by status and its own CPU time, the server's CPU time (utime +
+stime from /proc) over the run, and from those the server's CPU per abuser call: (server CPU of
+the abused run - its robot steps x the server CPU per step of the runs alone) / abuser calls. On
+one host the abuser's own client CPU competes with the robots, which a deployment (the abuser on
+another machine) would not see: both are reported. Also the server's peak RSS (VmHWM) against
+its memory plan (weights, base, activations and --max-sessions sessions' KV). Bounded: --steps
+per robot, --max-seconds overall. Ends with one JSON line on stdout.
 """
 
 from __future__ import annotations
@@ -49,11 +61,19 @@ def status_mb(pid: int, key: str) -> float:
     raise RuntimeError(f"no {key} for pid {pid}")
 
 
-def start_server(bundle: Path, token_file: Path, sessions: int, streams: int, concurrent: int):
+def cpu_s(pid: int) -> float:
+    """utime + stime of process ``pid`` (all its threads), in s."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def start_server(
+    bundle: Path, token_file: Path, sessions: int, streams: int, concurrent: int, rate: list[str]
+):
     proc = subprocess.Popen(
         [sys.executable, "-m", "memvln_edge.cli", "serve", "--bundle", str(bundle), "--port", "0",
          "--token-file", str(token_file), "--max-sessions", str(sessions),
-         "--max-streams", str(streams), "--max-concurrent", str(concurrent)],
+         "--max-streams", str(streams), "--max-concurrent", str(concurrent), *rate],
         stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"),
     )  # fmt: skip
     for line in proc.stderr:
@@ -65,6 +85,14 @@ def start_server(bundle: Path, token_file: Path, sessions: int, streams: int, co
 
 
 def robot(target: str, index: int, steps: int, shape, out: dict, barrier) -> None:
+    try:
+        _robot(target, index, steps, shape, out, barrier)
+    except Exception as exc:  # any refusal of a robot's call fails the run, named
+        out.setdefault("errors", []).append(f"robot {index}: {type(exc).__name__}: {exc}")
+        barrier.abort()
+
+
+def _robot(target: str, index: int, steps: int, shape, out: dict, barrier) -> None:
     from memvln_edge.serve.client import RemotePolicy
 
     rng = np.random.default_rng(index)
@@ -92,9 +120,11 @@ class Abuser:
         from memvln_edge.serve import memvln_pb2 as pb
         from memvln_edge.serve import memvln_pb2_grpc as pb_grpc
 
-        self.grpc, self.pb = grpc, pb
-        self.channel = grpc.insecure_channel(target)
-        self.stub = pb_grpc.PolicyStub(self.channel)
+        self.grpc, self.pb, self.pb_grpc, self.target = grpc, pb, pb_grpc, target
+        self.streams = grpc.insecure_channel(target)  # the idle streams' own channel
+        self.stream_stub = pb_grpc.PolicyStub(self.streams)
+        self.channel = None
+        self.channels = 0
         self.md = (("authorization", f"Bearer {TOKEN}"),)
         self.info, self.sessions, self.stop = info, sessions, stop
         self.calls: Counter = Counter()
@@ -119,7 +149,7 @@ class Abuser:
 
         self.held = [c for c in self.held if not c.done()]  # ended by --stream-idle-s
         for _ in range(int(self.info.max_streams) + 1 - len(self.held)):
-            call = self.stub.StepStream(nothing(), metadata=self.md)
+            call = self.stream_stub.StepStream(nothing(), metadata=self.md)
             self.held.append(call)
             threading.Thread(target=lambda c=call: self._drain(c), daemon=True).start()
 
@@ -131,7 +161,15 @@ class Abuser:
         except self.grpc.RpcError as exc:
             self.calls[f"stream:{exc.code().name}"] += 1
 
+    def _new_channel(self) -> None:
+        if self.channel is not None:
+            self.channel.close()
+        self.channel = self.grpc.insecure_channel(self.target)
+        self.stub = self.pb_grpc.PolicyStub(self.channel)
+        self.channels += 1
+
     def round(self) -> None:
+        self._new_channel()  # a new connection, a new source port
         pb, info, md = self.pb, self.info, self.md
         limit = int(info.max_instruction_tokens)
         self._idle_streams()
@@ -174,13 +212,10 @@ class Abuser:
 
     def _end(self, reply) -> None:
         if reply is not None:
-            self.stub.EndEpisode(
-                self.pb.EndEpisodeRequest(
-                    session_id=reply.session_id, session_secret=reply.session_secret
-                ),
-                metadata=self.md,
-                timeout=30,
+            end = self.pb.EndEpisodeRequest(
+                session_id=reply.session_id, session_secret=reply.session_secret
             )
+            self._call("end", lambda: self.stub.EndEpisode(end, metadata=self.md, timeout=30))
 
     def run(self, rate: float = 0.0) -> None:
         period = 1.0 / rate if rate > 0 else 0.0
@@ -192,7 +227,9 @@ class Abuser:
     def close(self) -> None:
         for call in self.held:
             call.cancel()
-        self.channel.close()
+        self.streams.close()
+        if self.channel is not None:
+            self.channel.close()
 
 
 def abuser_main(target: str, rate: float) -> int:
@@ -205,6 +242,7 @@ def abuser_main(target: str, rate: float) -> int:
     from memvln_edge.serve import memvln_pb2_grpc as pb_grpc
 
     sessions = sys.stdin.readline().split()
+    cpu0, t0 = time.process_time(), time.perf_counter()
     with grpc.insecure_channel(target) as ch:
         md = (("authorization", f"Bearer {TOKEN}"),)
         info = pb_grpc.PolicyStub(ch).Info(pb.InfoRequest(), metadata=md, timeout=30)
@@ -218,11 +256,19 @@ def abuser_main(target: str, rate: float) -> int:
     stop.set()
     thread.join(120)
     abuser.close()
-    print(json.dumps(dict(sorted(abuser.calls.items()))), flush=True)
+    report = {
+        "calls": dict(sorted(abuser.calls.items())),
+        "channels": abuser.channels,
+        "cpu_s": time.process_time() - cpu0,
+        "wall_s": time.perf_counter() - t0,
+    }
+    print(json.dumps(report), flush=True)
     return 0
 
 
-def run_robots(target: str, n: int, steps: int, shape, abuse: bool, rate: float = 0.0) -> dict:
+def run_robots(
+    target: str, n: int, steps: int, shape, abuse: bool, rate: float = 0.0, server_pid: int = 0
+) -> dict:
     out: dict[Any, Any] = {}
     barrier = threading.Barrier(n + 1)
     threads = [
@@ -235,6 +281,7 @@ def run_robots(target: str, n: int, steps: int, shape, abuse: bool, rate: float 
     if abuse:  # up before the robots' timed steps: its idle streams are open throughout
         while len(out.get("sessions", ())) < n and any(t.is_alive() for t in threads):
             time.sleep(0.01)
+        cpu0 = cpu_s(server_pid)  # the server's CPU from the abuser's start to its end
         abuser = subprocess.Popen(
             [sys.executable, __file__, "--abuser", target, "--abuse-rate", str(rate)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
@@ -243,15 +290,21 @@ def run_robots(target: str, n: int, steps: int, shape, abuse: bool, rate: float 
         abuser.stdin.flush()
         if abuser.stdout.readline().strip() != "ready":
             raise RuntimeError("the abuser did not start (see stderr)")
-    barrier.wait(timeout=300)  # every robot's cold step done
+    try:
+        barrier.wait(timeout=300)  # every robot's cold step done
+    except threading.BrokenBarrierError:
+        raise RuntimeError(f"a robot failed: {out.get('errors')}") from None
+    if abuser is None:
+        cpu0 = cpu_s(server_pid)  # the server's CPU over the timed steps
     for t in threads:
         t.join()
-    calls = {}
+    report: dict[str, Any] = {"calls": {}}
     if abuser is not None:
         out_text, _ = abuser.communicate(timeout=120)
-        calls = json.loads(out_text.strip().splitlines()[-1])
+        report = json.loads(out_text.strip().splitlines()[-1])
+    server_cpu = cpu_s(server_pid) - cpu0
     if sum(1 for k in out if isinstance(k, int)) < n:
-        raise RuntimeError("a robot failed (see stderr)")
+        raise RuntimeError(f"a robot failed: {out.get('errors')}")
     rtt = np.concatenate([out[i]["rtt"] for i in range(n)])
     wall = max(out[i]["wall_s"] for i in range(n))
     return {
@@ -260,7 +313,12 @@ def run_robots(target: str, n: int, steps: int, shape, abuse: bool, rate: float 
         "steps_per_s": rtt.size / wall,
         "latency_ms_p50": float(np.percentile(rtt, 50)),
         "latency_ms_p99": float(np.percentile(rtt, 99)),
-        "abuser_calls": calls,
+        "server_cpu_s": server_cpu,
+        "abuser_calls": report["calls"],
+        "abuser_call_count": sum(report["calls"].values()),
+        "abuser_channels": report.get("channels", 0),
+        "abuser_cpu_s": report.get("cpu_s", 0.0),
+        "abuser_wall_s": report.get("wall_s", 0.0),
     }
 
 
@@ -283,6 +341,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--work", default="runs/bench_serve")
     p.add_argument("--max-seconds", type=float, default=600.0)
     p.add_argument("--abuse-rate", type=float, default=0.0, help="abuser rounds/s (0: flat out)")
+    p.add_argument("--rate-limit", help="serve's --rate-limit (default: serve's)")
+    p.add_argument("--rate-burst", help="serve's --rate-burst (default: serve's)")
+    p.add_argument("--session-rate-limit", help="serve's --session-rate-limit (default: serve's)")
     p.add_argument("--abuser", metavar="TARGET", help=argparse.SUPPRESS)  # the child process
     args = p.parse_args(argv)
     if args.abuser:
@@ -308,21 +369,29 @@ def main(argv: list[str] | None = None) -> int:
     token_file.write_text(TOKEN + "\n")
     token_file.chmod(0o600)
     sessions = streams = args.robots + 2
-    proc, port = start_server(bundle, token_file, sessions, streams, args.max_concurrent)
+    rate = []
+    for flag in ("rate_limit", "rate_burst", "session_rate_limit"):
+        if getattr(args, flag) is not None:
+            rate += [f"--{flag.replace('_', '-')}", getattr(args, flag)]
+    proc, port = start_server(bundle, token_file, sessions, streams, args.max_concurrent, rate)
     target = f"127.0.0.1:{port}"
     runs = []
     try:
         shape = (h, w, 3)
-        run_robots(target, args.robots, 3, shape, False)  # warm-up: onnxruntime's first runs
+        run_robots(
+            target, args.robots, 3, shape, False, 0.0, proc.pid
+        )  # warm-up: onnxruntime's first runs
         for abuse in (False, True, False):  # undisturbed on both sides of the abused run
             if time.perf_counter() - t_start > args.max_seconds:
                 print("skipped a run (over --max-seconds)", file=sys.stderr)
                 continue
-            r = run_robots(target, args.robots, args.steps, shape, abuse, args.abuse_rate)
+            r = run_robots(target, args.robots, args.steps, shape, abuse, args.abuse_rate, proc.pid)
             runs.append(r)
             print(
                 f"{'abused' if abuse else 'alone '}: {r['steps_per_s']:.2f} steps/s, round trip "
-                f"p50 {r['latency_ms_p50']:.1f} ms p99 {r['latency_ms_p99']:.1f} ms",
+                f"p50 {r['latency_ms_p50']:.1f} ms p99 {r['latency_ms_p99']:.1f} ms, server CPU "
+                f"{r['server_cpu_s']:.2f} s, abuser {r['abuser_call_count']} calls "
+                f"({r['abuser_cpu_s']:.2f} s CPU)",
                 file=sys.stderr,
             )
         peak = status_mb(proc.pid, "VmHWM")
@@ -336,6 +405,17 @@ def main(argv: list[str] | None = None) -> int:
     abused = [r for r in runs if r["abuse"]]
     base_rate = float(np.mean([r["steps_per_s"] for r in alone])) if alone else None
     base_p99 = float(np.mean([r["latency_ms_p99"] for r in alone])) if alone else None
+    # The server's CPU a robot step costs alone; what the abused run spent beyond that is the
+    # abuser's.
+    per_step = (
+        sum(r["server_cpu_s"] for r in alone) / sum(r["timed_steps"] for r in alone)
+        if alone
+        else None
+    )
+    per_call = None
+    if abused and per_step is not None and abused[0]["abuser_call_count"]:
+        a = abused[0]
+        per_call = (a["server_cpu_s"] - a["timed_steps"] * per_step) / a["abuser_call_count"]
     plan = memory_plan_mb(bundle, sessions)
     summary = {
         "bench": "serve_abuse",
@@ -345,6 +425,7 @@ def main(argv: list[str] | None = None) -> int:
         "steps_per_robot": args.steps,
         "max_concurrent": args.max_concurrent,
         "abuse_rate": args.abuse_rate,
+        "serve_rate_flags": rate,
         "max_sessions": sessions,
         "max_streams": streams,
         "frame": [h, w],
@@ -354,6 +435,13 @@ def main(argv: list[str] | None = None) -> int:
         ),
         "abused_p99_vs_alone": (
             abused[0]["latency_ms_p99"] / base_p99 if abused and base_p99 else None
+        ),
+        "server_cpu_ms_per_robot_step": per_step * 1000.0 if per_step is not None else None,
+        "server_cpu_ms_per_abuser_call": per_call * 1000.0 if per_call is not None else None,
+        "abuser_calls_per_s": (
+            abused[0]["abuser_call_count"] / abused[0]["abuser_wall_s"]
+            if abused and abused[0]["abuser_wall_s"]
+            else None
         ),
         "server_peak_rss_mb": peak,
         "memory_plan_mb": plan,
