@@ -249,6 +249,26 @@ def test_a_session_over_its_own_budget_gets_a_hint_and_its_robot_stops_first(lim
     policy.close()
 
 
+def test_a_stream_over_its_sessions_budget_ends_with_the_hint(limited):
+    server, _ = limited
+    with grpc.insecure_channel(f"127.0.0.1:{server.port}") as channel:
+        stub = pb_grpc.PolicyStub(channel)
+        r = stub.StartEpisode(pb.StartEpisodeRequest(instruction="go"), timeout=10)
+        frames = [
+            pb.StepRequest(
+                session_id=r.session_id, session_secret=r.session_secret, frame_id=i,
+                **encode_frame(frame(i)),
+            )
+            for i in range(8)
+        ]  # fmt: skip
+        call = stub.StepStream(iter(frames), timeout=10)
+        replies = []
+        err = rpc_error(lambda: replies.extend(call))
+    assert err.code() == EXHAUSTED and f"session {r.session_id} is over" in err.details()
+    assert len(replies) <= 4  # its burst; the 5th frame ended the stream
+    assert int(dict(err.trailing_metadata())["grpc-retry-pushback-ms"]) == 500
+
+
 def test_the_control_loop_stops_first_when_rate_limited_and_goes_on(limited):
     server, clock = limited
 

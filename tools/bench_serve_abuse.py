@@ -19,7 +19,9 @@ goes over a new channel (a new connection and source port: a per-connection key 
 afresh each round); the idle streams keep a channel of their own. The abuser is a process of its
 own (another machine's client), robots are threads; all of them call from 127.0.0.1, so the
 robots share the abuser's address (the worst case of a per-address limit: a NAT, a proxy without
---trusted-proxy). Run C: the robots alone again. The server runs with serve's rate-limit
+--trusted-proxy). Run C: the robots alone again. Run D (--flood-seconds, 3): the abuser alone
+against 4 open, idle sessions, for the server's CPU per abuser call measured directly (the idle
+server's own CPU, measured as long just before, subtracted). The server runs with serve's rate-limit
 defaults unless --rate-limit / --rate-burst / --session-rate-limit say otherwise (0 0: no limit,
 the "before").
 
@@ -93,10 +95,13 @@ def robot(target: str, index: int, steps: int, shape, out: dict, barrier) -> Non
 
 
 def _robot(target: str, index: int, steps: int, shape, out: dict, barrier) -> None:
+    import io
+
     from memvln_edge.serve.client import RemotePolicy
 
     rng = np.random.default_rng(index)
-    policy = RemotePolicy(target, token=TOKEN, deadline_ms=60_000)
+    log = io.StringIO()  # the client's lines: a rate-limited Info or StartEpisode it waited out
+    policy = RemotePolicy(target, token=TOKEN, deadline_ms=60_000, log=log)
     policy.reset(INSTRUCTIONS[index % len(INSTRUCTIONS)])
     policy.step(rng.integers(0, 256, shape, dtype=np.uint8))  # cold session: untimed
     out.setdefault("sessions", []).append(policy.session_id)
@@ -107,7 +112,8 @@ def _robot(target: str, index: int, steps: int, shape, out: dict, barrier) -> No
         rtt.append(
             policy.step(rng.integers(0, 256, shape, dtype=np.uint8)).latency_ms["round_trip"]
         )
-    out[index] = {"wall_s": time.perf_counter() - t0, "rtt": rtt}
+    waits = log.getvalue().count("rate-limited; retrying")
+    out[index] = {"wall_s": time.perf_counter() - t0, "rtt": rtt, "rate_waits": waits}
     policy.close()
 
 
@@ -314,11 +320,55 @@ def run_robots(
         "latency_ms_p50": float(np.percentile(rtt, 50)),
         "latency_ms_p99": float(np.percentile(rtt, 99)),
         "server_cpu_s": server_cpu,
+        # Robots' Info/StartEpisode waits on their address's budget (their steps never wait:
+        # a refused step fails the run).
+        "robot_rate_waits": sum(out[i]["rate_waits"] for i in range(n)),
         "abuser_calls": report["calls"],
         "abuser_call_count": sum(report["calls"].values()),
         "abuser_channels": report.get("channels", 0),
         "abuser_cpu_s": report.get("cpu_s", 0.0),
         "abuser_wall_s": report.get("wall_s", 0.0),
+    }
+
+
+def flood_only(target: str, n: int, seconds: float, rate: float, server_pid: int) -> dict:
+    """Run D: the abuser for ``seconds`` against ``n`` open, idle sessions, no robot stepping:
+    the server's CPU per abuser call, measured directly (nothing to subtract but the idle
+    server's own, measured for as long just before)."""
+    from memvln_edge.serve.client import RemotePolicy
+
+    robots = [RemotePolicy(target, token=TOKEN, deadline_ms=60_000) for _ in range(n)]
+    for r in robots:
+        r.reset("go to the door")
+    t0, cpu0 = time.perf_counter(), cpu_s(server_pid)
+    time.sleep(seconds)
+    idle = (cpu_s(server_pid) - cpu0) / (time.perf_counter() - t0)
+    cpu0 = cpu_s(server_pid)
+    abuser = subprocess.Popen(
+        [sys.executable, __file__, "--abuser", target, "--abuse-rate", str(rate)],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    abuser.stdin.write(" ".join(r.session_id for r in robots) + "\n")
+    abuser.stdin.flush()
+    if abuser.stdout.readline().strip() != "ready":
+        raise RuntimeError("the abuser did not start (see stderr)")
+    time.sleep(seconds)
+    out_text, _ = abuser.communicate(timeout=120)
+    report = json.loads(out_text.strip().splitlines()[-1])
+    server = cpu_s(server_pid) - cpu0 - idle * report["wall_s"]
+    for r in robots:
+        r.close()
+    calls = sum(report["calls"].values())
+    return {
+        "seconds": report["wall_s"],
+        "calls": calls,
+        "calls_per_s": calls / report["wall_s"],
+        "server_cpu_s": server,
+        "server_cores": server / report["wall_s"],  # of this host's 2
+        "server_cpu_ms_per_call": server / calls * 1000.0,
+        "abuser_cores": report["cpu_s"] / report["wall_s"],
+        "idle_server_cores": idle,
+        "by_status": report["calls"],
     }
 
 
@@ -341,6 +391,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--work", default="runs/bench_serve")
     p.add_argument("--max-seconds", type=float, default=600.0)
     p.add_argument("--abuse-rate", type=float, default=0.0, help="abuser rounds/s (0: flat out)")
+    p.add_argument(
+        "--flood-seconds",
+        type=float,
+        default=3.0,
+        help="run D: the abuser alone this long, against idle sessions (0: skip)",
+    )
     p.add_argument("--rate-limit", help="serve's --rate-limit (default: serve's)")
     p.add_argument("--rate-burst", help="serve's --rate-burst (default: serve's)")
     p.add_argument("--session-rate-limit", help="serve's --session-rate-limit (default: serve's)")
@@ -394,6 +450,15 @@ def main(argv: list[str] | None = None) -> int:
                 f"({r['abuser_cpu_s']:.2f} s CPU)",
                 file=sys.stderr,
             )
+        flood = None
+        if args.flood_seconds > 0:
+            flood = flood_only(target, args.robots, args.flood_seconds, args.abuse_rate, proc.pid)
+            print(
+                f"flood : {flood['calls_per_s']:.0f} calls/s, server {flood['server_cores']:.3f} "
+                f"cores ({flood['server_cpu_ms_per_call']:.3f} ms a call), abuser "
+                f"{flood['abuser_cores']:.2f} cores",
+                file=sys.stderr,
+            )
         peak = status_mb(proc.pid, "VmHWM")
     finally:
         proc.send_signal(signal.SIGTERM)
@@ -443,6 +508,7 @@ def main(argv: list[str] | None = None) -> int:
             if abused and abused[0]["abuser_wall_s"]
             else None
         ),
+        "flood_only": flood,
         "server_peak_rss_mb": peak,
         "memory_plan_mb": plan,
         "host": host_description(),

@@ -216,8 +216,8 @@ def client_key(peer: str, metadata: Sequence[tuple[str, Any]] = (), proxies: Seq
     nearest untrusted hop wrote: what a client puts further left is its own claim); else the
     peer's address."""
     a = peer_address(peer)
-    if a is None:
-        return (peer or "unknown").rpartition(":")[0] or "unknown"
+    if a is None:  # a Unix socket (every caller there is one key), or a form gRPC never gives
+        return (peer or "").partition(":")[0] or "unknown"
     if proxies and any(a in net for net in proxies):
         hops: list[str] = []
         for name, value in metadata or ():
