@@ -267,7 +267,6 @@ def bad_bundles(fp32_bundle, tmp_path):
         (["eval", "--reference", "{ckpt}", "--max-steps", "0"], "--max-steps 0"),
         (["eval", "--bundle", "{missing}"], "not a directory"),
         (["eval", "--bundle", "{empty}"], "manifest.json: file is missing"),
-        (["eval"], "eval needs a model"),
         (["profile", "--reference", "{missing}", "--bundle", "{swapped}"], "not a directory"),
         (["profile", "--reference", "{ckpt}"], "needs a model to compare"),
         (
@@ -287,6 +286,52 @@ def test_bad_arguments_are_one_line_and_exit_2(
     assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], lines
     assert captured.out == ""
     assert not (tmp_path / "out").exists()  # refused before anything ran
+
+
+def test_ray_without_ray_installed_is_one_line_naming_the_install(
+    tiny_ckpt, tmp_path, capsys, monkeypatch
+):
+    import importlib.util
+
+    from memvln_edge.evaluation import sharded
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        sharded.importlib.util, "find_spec", lambda n, *a: None if n == "ray" else real(n, *a)
+    )
+    argv = ["eval", "--reference", str(tiny_ckpt), "--out", str(tmp_path / "out"), *SMALL]
+    assert commands.main([*argv, "--ray"]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and 'pip install "memvln-edge[ray]"' in lines[0], lines
+    assert lines[0].startswith("error: --ray needs Ray") and captured.out == ""
+    assert not (tmp_path / "out").exists()
+
+
+def test_eval_and_profile_without_a_model_use_the_shipped_policy(
+    tiny_ckpt, fp32_bundle, tmp_path, capsys, monkeypatch
+):
+    """As `run` does: the shipped policy's default bundle (and, for profile, its checkpoint as
+    the reference), said on stderr. The default export itself is tests/test_defaults.py's."""
+    from memvln_edge import defaults
+
+    monkeypatch.setattr(defaults, "default_bundle", lambda: fp32_bundle)
+    monkeypatch.setattr(defaults, "default_checkpoint", lambda: tiny_ckpt)
+    small = [*SMALL, "--episodes", "1", "--fast-action-frames", "0"]
+    assert commands.main(["eval", "--out", str(tmp_path / "e"), *small]) == 0
+    err = capsys.readouterr().err
+    assert f"no model given; the shipped MiniWorld policy's default bundle {fp32_bundle}" in err
+    rep = json.loads((tmp_path / "e" / "report.json").read_text())
+    assert rep["model_order"] == [fp32_bundle.name]
+    assert rep["models"][fp32_bundle.name]["path"] == str(fp32_bundle)
+
+    assert commands.main(["profile", "--out", str(tmp_path / "p"), *small]) == 0
+    err = capsys.readouterr().err
+    assert f"the shipped MiniWorld policy {tiny_ckpt} as the reference" in err
+    assert f"its default bundle {fp32_bundle}" in err
+    rep = json.loads((tmp_path / "p" / "report.json").read_text())
+    assert rep["model_order"] == ["reference", fp32_bundle.name]
+    assert rep["models"]["reference"]["path"] == str(tiny_ckpt)
 
 
 def test_list_envs(capsys):

@@ -246,7 +246,7 @@ def test_generate_tokens_runs_the_autoregressive_baseline(fp32_bundle):
     assert policy.generate_tokens(episode_frames(2)[1], 5) > 0
 
 
-def test_run_on_a_bundle_imports_neither_torch_nor_transformers(fp32_bundle, tmp_path):
+def test_run_on_a_bundle_imports_neither_torch_nor_transformers_nor_ray(fp32_bundle, tmp_path):
     from PIL import Image
 
     for i, f in enumerate(episode_frames(3)):
@@ -255,11 +255,11 @@ def test_run_on_a_bundle_imports_neither_torch_nor_transformers(fp32_bundle, tmp
         "import sys, json\n"
         "from memvln_edge.cli import main\n"
         f"rc = main(['run', '--bundle', {str(fp32_bundle)!r}, '--images', {str(tmp_path)!r}, '--ignore-stop'])\n"
-        "print(json.dumps({'rc': rc, 'torch': 'torch' in sys.modules, 'tf': 'transformers' in sys.modules}), file=sys.stderr)\n"
+        "print(json.dumps({'rc': rc, 'torch': 'torch' in sys.modules, 'tf': 'transformers' in sys.modules, 'ray': 'ray' in sys.modules}), file=sys.stderr)\n"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     status = json.loads(proc.stderr.strip().splitlines()[-1])
-    assert status == {"rc": 0, "torch": False, "tf": False}, proc.stderr
+    assert status == {"rc": 0, "torch": False, "tf": False, "ray": False}, proc.stderr
     lines = proc.stdout.strip().splitlines()
     assert len(lines) == 3 and all(json.loads(x)["action"] for x in lines)
 

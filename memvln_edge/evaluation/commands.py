@@ -3,8 +3,14 @@
     memvln-edge profile --reference CKPT --bundle DIR [--bundle DIR2 ...] [--compare-reference CKPT]
                         --env miniworld[:NAME] --episodes N --seed S [--max-steps M] [--profile P]
                         --out DIR [--overwrite]
-    memvln-edge eval    (--bundle DIR | --reference CKPT) --env ... --episodes N --seed S --out DIR
+    memvln-edge eval    [--bundle DIR | --reference CKPT] --env ... --episodes N --seed S --out DIR
     memvln-edge eval    --list-envs
+    ... --ray [ADDRESS] [--ray-workers N] [--ray-cpus-per-worker C] [--ray-gpus-per-worker G]
+
+With no model, both run the shipped MiniWorld policy (its default bundle; for `profile` its
+checkpoint as the reference too), as `memvln-edge run` does, and say so on stderr. ``--ray``
+shards the episodes over Ray actors (``memvln_edge.evaluation.sharded``) into the same
+``results.jsonl``.
 
 ``memvln_edge.cli`` adds them to its parser with ``add_eval`` and ``add_profile``; each
 subcommand's ``func`` returns the exit status. Bad input raises MemVLNError (the CLI prints
@@ -19,15 +25,17 @@ import dataclasses
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
-from memvln_edge import cli
+from memvln_edge import cli, defaults
 from memvln_edge.bundle import MANIFEST, load_manifest
 from memvln_edge.checkpoint import load_checkpoint, sha256_file
 from memvln_edge.errors import MemVLNError
 from memvln_edge.evaluation.records import EvalSettings, ModelEntry
 from memvln_edge.evaluation.report import build_report, write_report
 from memvln_edge.evaluation.runner import run_models
+from memvln_edge.evaluation.sharded import RayOptions, WorkerFailed, require_ray, run_models_ray
 from memvln_edge.evaluation.store import RESULTS_FILE
 from memvln_edge.factory import onnx_policy
 from memvln_edge.metrics import VLNCE_MAX_STEPS
@@ -73,6 +81,15 @@ def _add_common(p: argparse.ArgumentParser) -> None:
         default=3,
         help="timed rounds per frame for that comparison (default 3)",
     )
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        metavar="N",
+        help="CPU threads of every model: torch's intra-op and the bundles' onnxruntime intra-op "
+        "(default: torch's and the profile's; under --ray, each worker's CPUs). The float sums "
+        "split by thread: the same N gives the same logits to the last bit",
+    )
     p.add_argument("--bootstrap", type=int, default=2000, help="bootstrap resamples (default 2000)")
     p.add_argument("--bootstrap-seed", type=int, default=0)
     p.add_argument("--out", help="output directory (results.jsonl, report.json/md, plots)")
@@ -82,6 +99,49 @@ def _add_common(p: argparse.ArgumentParser) -> None:
         help="discard results in --out from other settings instead of refusing",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    _add_ray(p)
+
+
+def _add_ray(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("sharded over Ray (the ray extra; docs/evaluation.md)")
+    g.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="ADDRESS",
+        help="run the episodes on Ray actors: a cluster's address (host:6379, ray://host:10001, "
+        "auto); alone, $RAY_ADDRESS if set, else a local Ray with this machine's cores",
+    )
+    g.add_argument(
+        "--ray-workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="actors, each holding the simulator and every model (default: as many as the "
+        "cluster's CPUs and GPUs hold at the per-worker resources, at most one per episode)",
+    )
+    g.add_argument(
+        "--ray-cpus-per-worker",
+        type=float,
+        default=None,
+        metavar="C",
+        help="CPUs each actor reserves, also its onnxruntime threads (default 1)",
+    )
+    g.add_argument(
+        "--ray-gpus-per-worker",
+        type=float,
+        default=None,
+        metavar="G",
+        help="GPUs each actor reserves (default 0; 1 on GPU nodes, 0.5 puts two on a GPU)",
+    )
+    g.add_argument(
+        "--ray-retries",
+        type=int,
+        default=None,
+        metavar="R",
+        help="times an episode whose worker died is run again on a new worker (default 3)",
+    )
 
 
 def add_eval(sub: Any) -> None:
@@ -161,10 +221,11 @@ def _unique(label: str, taken: set[str]) -> str:
 
 
 def reference_entry(
-    path: str, flag: str, dtype: str, label: str, cache: dict
+    path: str, flag: str, dtype: str, label: str, cache: dict, threads: int = 0
 ) -> tuple[ModelEntry, tuple[str, ...]]:
     """A ModelEntry for a checkpoint, and its action tokens; policies of the same (checkpoint,
-    dtype) share weights through ``cache``."""
+    dtype) share weights through ``cache``. ``threads`` > 0 sets torch's intra-op threads (for
+    the whole process) when the policy is built; 0 keeps torch's default."""
     root = _require_dir(path, flag, "a MemVLN checkpoint directory")
     ckpt = load_checkpoint(root)
     key = (str(root.resolve()), dtype)
@@ -172,6 +233,10 @@ def reference_entry(
     def factory():
         from memvln_edge.reference import ReferencePolicy  # torch, only when a reference runs
 
+        if threads > 0:
+            import torch
+
+            torch.set_num_threads(threads)
         policy = ReferencePolicy(ckpt, dtype=dtype, model=cache.get(key))
         cache[key] = policy.model
         return policy
@@ -209,9 +274,94 @@ def bundle_entry(
     return entry, tuple(manifest.spec.action_tokens)
 
 
+def bundle_profile(spec: dict[str, Any], threads: int = 0) -> DeviceProfile:
+    """The profile a bundle spec runs with: its --profile with --reuse/--refresh over it, and
+    its intra-op threads: the spec's ``threads`` (--threads) if set, else ``threads`` (a Ray
+    worker's CPUs) where the profile leaves them to onnxruntime (0 = every core of the node,
+    which several workers on one node would share)."""
+    args = SimpleNamespace(reuse=spec.get("reuse"), refresh=spec.get("refresh"))
+    profile = cli.with_reuse(args, load_profile(spec["profile"]))
+    if spec.get("threads"):
+        threads = spec["threads"]
+    elif profile.threads.intra_op != 0:
+        threads = 0
+    if threads > 0:
+        profile = dataclasses.replace(
+            profile, threads=dataclasses.replace(profile.threads, intra_op=threads)
+        )
+    return profile
+
+
+def entry_from_spec(
+    spec: dict[str, Any], cache: dict, threads: int = 0
+) -> tuple[ModelEntry, tuple[str, ...]]:
+    """A ModelEntry (and its action tokens) from its JSON-able spec: what the CLI builds its
+    entries from and what a Ray worker rebuilds them from, with ``threads`` (the worker's CPUs)
+    where the spec sets none. Raises MemVLNError (one line)."""
+    if spec["kind"] == "reference":
+        entry, tokens = reference_entry(
+            spec["path"],
+            spec["flag"],
+            spec["dtype"],
+            spec["label"],
+            cache,
+            spec.get("threads") or threads,
+        )
+    else:
+        profile = bundle_profile(spec, threads)
+        entry, tokens = bundle_entry(spec["path"], spec["label"], profile, spec["strict"])
+    entry.spec = spec
+    return entry, tokens
+
+
+def _reference_spec(path: str, flag: str, label: str, args: argparse.Namespace) -> dict:
+    return {
+        "label": label,
+        "kind": "reference",
+        "path": path,
+        "flag": flag,
+        "dtype": args.dtype,
+        "threads": args.threads,
+    }
+
+
+def _bundle_spec(path: str, label: str, args: argparse.Namespace) -> dict:
+    return {
+        "label": label,
+        "kind": "bundle",
+        "path": path,
+        "profile": args.profile,
+        "reuse": args.reuse,
+        "refresh": args.refresh,
+        "strict": bool(args.strict_provider),
+        "threads": args.threads,
+    }
+
+
 # --------------------------------------------------------------------------------------------
 # Commands
 # --------------------------------------------------------------------------------------------
+
+RAY_FLAGS = ("ray_workers", "ray_cpus_per_worker", "ray_gpus_per_worker", "ray_retries")
+
+
+def _ray_options(args: argparse.Namespace) -> RayOptions | None:
+    """--ray's options, checked (and Ray's presence) before anything loads; None without it."""
+    if args.ray is None:
+        given = next((f for f in RAY_FLAGS if getattr(args, f) is not None), None)
+        if given is not None:
+            flag = "--" + given.replace("_", "-")
+            raise MemVLNError(f"{flag} is a --ray option; expected it with --ray [ADDRESS]")
+        return None
+    require_ray()
+    options = RayOptions(
+        address=args.ray or None,
+        workers=args.ray_workers,
+        cpus_per_worker=1.0 if args.ray_cpus_per_worker is None else args.ray_cpus_per_worker,
+        gpus_per_worker=0.0 if args.ray_gpus_per_worker is None else args.ray_gpus_per_worker,
+        retries=3 if args.ray_retries is None else args.ray_retries,
+    )
+    return options.validate()
 
 
 def _settings(args: argparse.Namespace) -> tuple[EvalSettings, DeviceProfile]:
@@ -225,6 +375,8 @@ def _settings(args: argparse.Namespace) -> tuple[EvalSettings, DeviceProfile]:
         fast_action_frames=args.fast_action_frames,
         fast_action_repeats=args.fast_action_repeats,
     ).validate()
+    if args.threads is not None and args.threads < 1:
+        raise MemVLNError(f"--threads {args.threads} is not valid; expected N >= 1")
     if args.bootstrap < 1:
         raise MemVLNError(f"--bootstrap {args.bootstrap!r} is not valid; expected an integer >= 1")
     if not args.out:
@@ -233,24 +385,41 @@ def _settings(args: argparse.Namespace) -> tuple[EvalSettings, DeviceProfile]:
 
 
 def _run(
-    args: argparse.Namespace, kind: str, settings: Any, models: list, reference: str | None
+    args: argparse.Namespace,
+    kind: str,
+    settings: Any,
+    models: list,
+    reference: str | None,
+    ray: RayOptions | None,
 ) -> int:
+    kept = f"finished episodes are kept in {Path(args.out) / RESULTS_FILE}"
     try:
-        run = run_models(
-            settings,
-            models,
-            args.out,
-            reference,
-            overwrite=args.overwrite,
-            progress=not args.no_progress,
-        )
+        if ray is None:
+            run = run_models(
+                settings,
+                models,
+                args.out,
+                reference,
+                overwrite=args.overwrite,
+                progress=not args.no_progress,
+            )
+        else:
+            run = run_models_ray(
+                settings,
+                models,
+                args.out,
+                reference,
+                overwrite=args.overwrite,
+                progress=not args.no_progress,
+                options=ray,
+                name=f"memvln-edge {kind}",
+            )
     except KeyboardInterrupt:
-        print(
-            f"interrupted: finished episodes are kept in {Path(args.out) / RESULTS_FILE}; "
-            "rerun the same command to continue",
-            file=sys.stderr,
-        )
+        print(f"interrupted: {kept}; rerun the same command to continue", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except WorkerFailed as exc:  # a bug on a worker: its traceback is above, then one line
+        print(f"error: {exc}; {kept}", file=sys.stderr)
+        return 1
     report = build_report(run, kind, args.bootstrap, args.bootstrap_seed)
     for path in write_report(report, args.out):
         print(f"memvln-edge {kind}: wrote {path}", file=sys.stderr)
@@ -262,31 +431,49 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.list_envs:
         print("\n".join(list_families()))
         return 0
+    settings, _ = _settings(args)
+    ray = _ray_options(args)
     if not (args.bundle or args.reference):
-        raise MemVLNError("eval needs a model; expected --bundle DIR or --reference CKPT")
-    settings, profile = _settings(args)
+        args.bundle = str(defaults.default_bundle())  # exported once, as `memvln-edge run` does
+        print(
+            f"memvln-edge eval: no model given; the shipped MiniWorld policy's default bundle "
+            f"{args.bundle} (as `memvln-edge run`)",
+            file=sys.stderr,
+        )
     if args.reference:
-        entry, _ = reference_entry(args.reference, "--reference", args.dtype, "reference", {})
+        spec = _reference_spec(args.reference, "--reference", "reference", args)
     else:
-        label = Path(args.bundle).resolve().name
-        entry, _ = bundle_entry(args.bundle, label, profile, args.strict_provider)
-    return _run(args, "eval", settings, [entry], None)
+        spec = _bundle_spec(args.bundle, Path(args.bundle).resolve().name, args)
+    entry, _ = entry_from_spec(spec, {})
+    return _run(args, "eval", settings, [entry], None, ray)
 
 
 def cmd_profile(args: argparse.Namespace) -> int:
     """The reference, then each compared model, on the same episodes, with deltas and fidelity."""
-    if not args.reference:
+    shipped = not (args.reference or args.bundle or args.compare_reference)
+    if not shipped and not args.reference:
         raise MemVLNError("profile needs --reference CKPT (the model the others are compared with)")
-    if not (args.bundle or args.compare_reference):
+    if not (shipped or args.bundle or args.compare_reference):
         raise MemVLNError("profile needs a model to compare; expected --bundle DIR (repeatable)")
-    settings, profile = _settings(args)
+    settings, _ = _settings(args)
+    ray = _ray_options(args)
+    if shipped:
+        args.reference = str(defaults.default_checkpoint())
+        args.bundle = [str(defaults.default_bundle())]  # exported once, as `memvln-edge run` does
+        print(
+            f"memvln-edge profile: no model given; the shipped MiniWorld policy {args.reference} "
+            f"as the reference and its default bundle {args.bundle[0]} (as `memvln-edge run`)",
+            file=sys.stderr,
+        )
     cache: dict = {}
     taken = {"reference"}
-    ref, ref_tokens = reference_entry(args.reference, "--reference", args.dtype, "reference", cache)
+    ref_spec = _reference_spec(args.reference, "--reference", "reference", args)
+    ref, ref_tokens = entry_from_spec(ref_spec, cache)
     models = [ref]
     for path in args.compare_reference:
-        entry, tokens = reference_entry(
-            path, "--compare-reference", args.dtype, _unique("reference-compare", taken), cache
+        label = _unique("reference-compare", taken)
+        entry, tokens = entry_from_spec(
+            _reference_spec(path, "--compare-reference", label, args), cache
         )
         check_vocabulary(
             Path(path), tokens, Path(args.reference), ref_tokens, "--compare-reference"
@@ -294,10 +481,10 @@ def cmd_profile(args: argparse.Namespace) -> int:
         models.append(entry)
     for path in args.bundle:
         label = _unique(Path(path).resolve().name, taken)
-        entry, tokens = bundle_entry(path, label, profile, args.strict_provider)
+        entry, tokens = entry_from_spec(_bundle_spec(path, label, args), cache)
         check_vocabulary(Path(path), tokens, Path(args.reference), ref_tokens)
         models.append(entry)
-    return _run(args, "profile", settings, models, ref.label)
+    return _run(args, "profile", settings, models, ref.label, ray)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -105,6 +105,8 @@ class ModelEntry:
 
     ``identity`` is what makes its results its own (checkpoint digest and dtype, bundle manifest
     digest): it goes into the config hash. ``info`` is reported as is (precision, size on disk).
+    ``spec`` is the JSON-able recipe the entry was built from (``commands.entry_from_spec``): what
+    a Ray worker rebuilds the same model from; None for an entry made in Python with a factory.
     """
 
     label: str
@@ -113,6 +115,7 @@ class ModelEntry:
     factory: Callable[[], Policy]
     path: str | None = None
     info: dict[str, Any] = field(default_factory=dict)
+    spec: dict[str, Any] | None = None
 
 
 @dataclass
@@ -191,7 +194,11 @@ class ModelRun:
 
 @dataclass
 class EvalRun:
+    """A finished run; ``rss_note`` replaces the report's note on ``peak_rss_bytes`` when the
+    figures come from elsewhere than this process (Ray workers)."""
+
     settings: EvalSettings
     episodes: list[Episode]
     reference: str | None
     models: dict[str, ModelRun] = field(default_factory=dict)
+    rss_note: str | None = None

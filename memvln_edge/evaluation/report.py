@@ -223,7 +223,7 @@ def build_report(
                 "env": settings.env_spec,
                 "bootstrap_resamples": n_resamples,
                 "bootstrap_seed": bootstrap_seed,
-                "rss_note": RSS_NOTE,
+                "rss_note": run.rss_note or RSS_NOTE,
             },
             "episodes": [ep.episode_id for ep in run.episodes],
             "reference": run.reference,

@@ -246,6 +246,18 @@ def _progress(items: Iterable, desc: str, enabled: bool) -> Iterable:
     return tqdm(items, desc=desc, unit="episode", file=sys.stderr, leave=False)
 
 
+def check_models(
+    settings: EvalSettings, models: Sequence[ModelEntry], reference: str | None
+) -> None:
+    """Raise MemVLNError for bad settings, no or duplicate labels, a reference not first."""
+    settings.validate()
+    labels = [m.label for m in models]
+    if not models or len(set(labels)) != len(labels):
+        raise MemVLNError(f"models {labels} are not valid; expected at least one, unique labels")
+    if reference is not None and labels[0] != reference:
+        raise MemVLNError(f"reference {reference!r} must be the first model; got {labels}")
+
+
 def run_models(
     settings: EvalSettings,
     models: Sequence[ModelEntry],
@@ -260,12 +272,7 @@ def run_models(
     Blocks for the whole run. Raises MemVLNError for bad settings or an incompatible OUT;
     KeyboardInterrupt propagates after the finished episodes are on disk.
     """
-    settings.validate()
-    labels = [m.label for m in models]
-    if not models or len(set(labels)) != len(labels):
-        raise MemVLNError(f"models {labels} are not valid; expected at least one, unique labels")
-    if reference is not None and labels[0] != reference:
-        raise MemVLNError(f"reference {reference!r} must be the first model; got {labels}")
+    check_models(settings, models, reference)
     episodes = settings.episode_set()
     store = ResultStore(Path(out), settings, models, overwrite)
     run = EvalRun(settings, episodes, reference)
