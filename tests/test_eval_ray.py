@@ -51,6 +51,7 @@ NOT_RESULTS = {
 @pytest.fixture(scope="module")
 def local_ray():
     """One local Ray of 2 CPUs for the module; `--ray` uses it instead of starting its own."""
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR)
     yield ray
     ray.shutdown()

@@ -147,6 +147,9 @@ def _connect(ray: Any, address: str | None) -> bool:
     quiet = {"log_to_driver": False, "logging_level": logging.WARNING}
     try:
         if target is None:  # a local Ray in-process, with this machine's cores
+            # Ray's usage statistics go to usage-stats.ray.io; a run of ours reports nothing
+            # (docs/packages.md, "Network"), unless the user turned them on for themselves.
+            os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
             ray.init(address="local", include_dashboard=False, **quiet)
         else:
             ray.init(address=target, **quiet)
