@@ -213,6 +213,35 @@ def test_interrupted_run_resumes_without_redoing_episodes(tmp_path):
     assert third.resets == 0
 
 
+def test_sharded_plan_asks_only_for_what_the_store_lacks(tmp_path):
+    """What a --ray run sends a worker per episode, from the same results.jsonl (no Ray here)."""
+    from memvln_edge.evaluation.sharded import _plan
+    from memvln_edge.evaluation.store import ResultStore
+
+    ref = ModelEntry("ref", "reference", {"weights": "v1"}, RandomPolicy)
+    cmp = ModelEntry("cmp", "bundle", {"manifest": "m"}, RandomPolicy)
+    store = ResultStore(tmp_path, SETTINGS, [ref, cmp], overwrite=False)
+    ref_key, cmp_key = store.key_hash("ref"), store.key_hash("cmp")
+    fid_key = store.key_hash("cmp", "ref")
+    store.put("episode", "ref", "hallway-0", ref_key, {"ran": "ref-0"})
+    store.put("episode", "ref", "hallway-1", ref_key, {"ran": "ref-1"})
+    store.put("episode", "cmp", "hallway-1", cmp_key, {"ran": "cmp-1"})
+    for kind, label, key in (("episode", "ref", ref_key), ("episode", "cmp", cmp_key)):
+        store.put(kind, label, "hallway-2", key, {})
+    store.put("fidelity", "cmp", "hallway-2", fid_key, {})
+    tasks = {t.episode_id: t for t in _plan(store, SETTINGS.episode_set(), [ref, cmp], "ref")}
+    assert sorted(tasks) == ["hallway-0", "hallway-1", "hallway-3"]  # hallway-2 is complete
+    t0, t1, t3 = tasks["hallway-0"], tasks["hallway-1"], tasks["hallway-3"]
+    assert (t0.closed_loop, t0.fidelity, t0.reference_result) == (
+        ["cmp"],
+        ["cmp"],
+        {"ran": "ref-0"},
+    )
+    assert (t1.closed_loop, t1.fidelity, t1.reference_result) == ([], ["cmp"], {"ran": "ref-1"})
+    assert (t3.closed_loop, t3.fidelity, t3.reference_result) == (["ref", "cmp"], ["cmp"], None)
+    assert t3.seed == 3
+
+
 def test_rerun_with_other_settings_refuses_unless_overwrite(tmp_path):
     run_models(SETTINGS, [_entry(RandomPolicy())], tmp_path, progress=False)
     other = EvalSettings(**{**SETTINGS.__dict__, "max_steps": 7})

@@ -504,7 +504,8 @@ def _collect(
         worker = pool.any_ready()
         for m in models:
             fast[m.label] = pool.call(worker, "fast_action", m.label)["fast_action"]
-    stats = [json.loads(pool.ray.get(w.actor.stats.remote())) for w in pool.workers if w.ready]
+    replies = [pool._reply(w.actor.stats.remote()) for w in pool.workers if w.ready]
+    stats = [r for r in replies if r is not None]  # a worker that died idle has none
     peaks = [s["peak_rss_bytes"] for s in stats if s["peak_rss_bytes"]]
     run = EvalRun(settings, episodes, reference, rss_note=RSS_NOTE)
     names = next((w.policies for w in pool.workers if w.policies), {})
