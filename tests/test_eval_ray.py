@@ -52,9 +52,12 @@ NOT_RESULTS = {
 def local_ray():
     """One local Ray of 2 CPUs for the module; `--ray` uses it instead of starting its own."""
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR)
     yield ray
     ray.shutdown()
+    for sig, handler in handlers.items():  # ray.init replaced SIGTERM's for the whole process
+        signal.signal(sig, handler)
 
 
 @pytest.fixture

@@ -102,7 +102,6 @@ class Worker:
     pid: int | None = None
     ready: bool = False
     policies: dict[str, str] = field(default_factory=dict)
-    peak_rss: int | None = None
 
 
 @dataclass
@@ -308,31 +307,38 @@ class _Pool:
         except (RayActorError, WorkerCrashedError, ObjectLostError):
             return None
 
+    def _next(self, queue: deque) -> tuple[Worker, _Task, dict[str, Any]] | None:
+        """Wait for one reply. A worker's where/prepare reply or its death is handled here (a
+        lost episode goes back to ``queue``); an episode's reply is returned."""
+        (ref,), _ = self.ray.wait(list(self.pending), num_returns=1)
+        kind, worker, task = self.pending.pop(ref)
+        reply = self._reply(ref)
+        if reply is None:
+            self._lost(worker, task, queue)
+            return None
+        if kind == "where":
+            worker.node, worker.pid = reply["node"], reply["pid"]
+            return None
+        self._raise_error(reply)
+        if kind == "prepare":
+            worker.ready, worker.policies = True, reply["policies"]
+            return None
+        return worker, task, reply
+
     def run(self, tasks: list[_Task], bar: Any) -> None:
         """Block until every task's lines are stored. Raises MemVLNError / WorkerFailed."""
         queue = deque(tasks)
         while queue or any(kind == "episode" for kind, _, _ in self.pending.values()):
-            if not self.workers:
-                raise WorkerFailed("every Ray worker is gone; expected at least one alive")
             self._dispatch(queue)
-            (ref,), _ = self.ray.wait(list(self.pending), num_returns=1)
-            kind, worker, task = self.pending.pop(ref)
-            reply = self._reply(ref)
-            if reply is None:
-                self._lost(worker, task, queue)
-            elif kind == "where":
-                worker.node, worker.pid = reply["node"], reply["pid"]
-            elif kind == "prepare":
-                self._raise_error(reply)
-                worker.ready, worker.policies = True, reply["policies"]
-            else:
-                self._raise_error(reply)
-                self._store(reply)
-                worker.peak_rss = reply.get("peak_rss_bytes")
-                bar.update(1)
-                self._dispatch(queue)  # before the callback: the worker has its next episode
-                if self.on_result is not None:
-                    self.on_result(task.episode_id, worker)
+            done = self._next(queue)
+            if done is None:
+                continue
+            worker, task, reply = done
+            self._store(reply)
+            bar.update(1)
+            self._dispatch(queue)  # before the callback: the worker has its next episode
+            if self.on_result is not None:
+                self.on_result(task.episode_id, worker)
 
     def _lost(self, worker: Worker, task: _Task | None, queue: deque) -> None:
         self._kill(worker)
@@ -378,22 +384,11 @@ class _Pool:
 
     def any_ready(self) -> Worker:
         """A prepared worker (starting one when none is left), for the per-model measurements."""
-        while True:
-            ready = [w for w in self.workers if w.ready]
-            if ready:
-                return ready[0]
+        while not any(w.ready for w in self.workers):
             if not self.workers:
                 self._spawn()
-            (ref,), _ = self.ray.wait(list(self.pending), num_returns=1)
-            kind, worker, _ = self.pending.pop(ref)
-            reply = self._reply(ref)
-            if reply is None:
-                self._lost(worker, None, deque())
-            elif kind == "where":
-                worker.node, worker.pid = reply["node"], reply["pid"]
-            elif kind == "prepare":
-                self._raise_error(reply)
-                worker.ready, worker.policies = True, reply["policies"]
+            self._next(deque())  # no episode is in flight after run(): only where/prepare
+        return next(w for w in self.workers if w.ready)
 
     def call(self, worker: Worker, method: str, *args: Any) -> dict[str, Any]:
         reply = self._reply(getattr(worker.actor, method).remote(*args))

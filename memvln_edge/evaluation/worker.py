@@ -117,7 +117,7 @@ class EpisodeWorker:
         """Run one episode (``{"seed", "episode_id", "closed_loop": [labels], "fidelity":
         [labels], "reference_result": stored data or null}``) for the models it names.
 
-        ``{"episode_id", "items": [{"kind", "model", "data"}], "peak_rss_bytes"}``, or an error.
+        ``{"episode_id", "items": [{"kind", "model", "data"}]}``, or an error.
         """
         spec = json.loads(task)
         return self._guarded(lambda: self._episode(spec), spec.get("episode_id"))
@@ -192,11 +192,7 @@ class EpisodeWorker:
         for label in task["fidelity"]:
             fid = replay_episode(self.env, episode, runs[self.reference], self.policies[label])
             items.append({"kind": "fidelity", "model": label, "data": fid.to_json()})
-        return {
-            "episode_id": episode.episode_id,
-            "items": items,
-            "peak_rss_bytes": peak_rss_bytes(),
-        }
+        return {"episode_id": episode.episode_id, "items": items}
 
     def _fast_action(self, label: str) -> dict[str, Any] | None:
         s = self.settings
