@@ -346,7 +346,7 @@ def test_eval_and_profile_without_a_model_use_the_shipped_policy(
 
     monkeypatch.setattr(defaults, "default_bundle", lambda: fp32_bundle)
     monkeypatch.setattr(defaults, "default_checkpoint", lambda: tiny_ckpt)
-    small = [*SMALL, "--episodes", "1", "--fast-action-frames", "0"]
+    small = [*SMALL, "--episodes", "1", "--max-steps", "2", "--fast-action-frames", "0"]
     assert commands.main(["eval", "--out", str(tmp_path / "e"), *small]) == 0
     err = capsys.readouterr().err
     assert f"no model given; the shipped MiniWorld policy's default bundle {fp32_bundle}" in err
