@@ -140,7 +140,8 @@ def _add_ray(p: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="R",
-        help="times an episode whose worker died is run again on a new worker (default 3)",
+        help="times an episode whose worker died is run again (default 3); a new worker "
+        "replaces each dead one",
     )
 
 

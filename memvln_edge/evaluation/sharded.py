@@ -10,8 +10,9 @@ each compared model's fidelity replay), so paired statistics never mix workers, 
 exactly what the serial runner would have stored. The driver writes a reply's lines as it
 arrives, so an interrupted sharded run resumes like a serial one, serially or sharded, and skips
 what finished. A worker that dies (its process killed, its node gone) loses only its episode in
-flight, which nothing was written for: the episode goes back to the front of the queue and a new
-worker takes over, at most ``retries`` times per episode; a line already in the store is never
+flight, which nothing was written for: the episode goes back to the front of the queue, for the
+next free worker, and a new worker takes the dead one's place, at most ``retries`` times per
+episode; a line already in the store is never
 written again. ``ray`` is imported only here and only when a sharded run starts.
 """
 
@@ -357,8 +358,8 @@ class _Pool:
         self.lost += 1
         print(
             f"{self.name}: worker {worker.index} on node {worker.node} died during episode "
-            f"{task.episode_id}; running it again on a new worker (retry {task.attempts} of "
-            f"{self.options.retries})",
+            f"{task.episode_id}; running it again on the next free worker (retry "
+            f"{task.attempts} of {self.options.retries}) and starting a new one in its place",
             file=sys.stderr,
         )
         queue.appendleft(task)
