@@ -126,7 +126,8 @@ def _add_ray(p: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         metavar="C",
-        help="CPUs each actor reserves, also its onnxruntime threads (default 1)",
+        help="CPUs each actor reserves (default 1), also its threads: torch's, and onnxruntime's "
+        "where the profile leaves them to it",
     )
     g.add_argument(
         "--ray-gpus-per-worker",
