@@ -460,11 +460,8 @@ def test_cli_interrupt_keeps_results_and_exits_130(tiny_ckpt, tmp_path, capsys, 
 
 
 @pytest.mark.slow
-def test_profile_of_an_fp32_bundle(tiny_ckpt, tmp_path):
-    from memvln_export.cli import main as export
-
-    bundle = tmp_path / "tiny-fp32"
-    assert export(["--ckpt", str(tiny_ckpt), "--out", str(bundle), "--fp32"]) == 0
+def test_profile_of_an_fp32_bundle(tiny_ckpt, fp32_bundle, tmp_path):
+    bundle = fp32_bundle  # the session's export (with the text head), not one more of its own
     out = tmp_path / "out"
     argv = ["profile", "--reference", str(tiny_ckpt), "--bundle", str(bundle), "--episodes", "2"]
     assert commands.main([*argv, "--out", str(out), *SMALL]) == 0
