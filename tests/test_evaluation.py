@@ -213,6 +213,35 @@ def test_interrupted_run_resumes_without_redoing_episodes(tmp_path):
     assert third.resets == 0
 
 
+def test_sharded_plan_asks_only_for_what_the_store_lacks(tmp_path):
+    """What a --ray run sends a worker per episode, from the same results.jsonl (no Ray here)."""
+    from memvln_edge.evaluation.sharded import _plan
+    from memvln_edge.evaluation.store import ResultStore
+
+    ref = ModelEntry("ref", "reference", {"weights": "v1"}, RandomPolicy)
+    cmp = ModelEntry("cmp", "bundle", {"manifest": "m"}, RandomPolicy)
+    store = ResultStore(tmp_path, SETTINGS, [ref, cmp], overwrite=False)
+    ref_key, cmp_key = store.key_hash("ref"), store.key_hash("cmp")
+    fid_key = store.key_hash("cmp", "ref")
+    store.put("episode", "ref", "hallway-0", ref_key, {"ran": "ref-0"})
+    store.put("episode", "ref", "hallway-1", ref_key, {"ran": "ref-1"})
+    store.put("episode", "cmp", "hallway-1", cmp_key, {"ran": "cmp-1"})
+    for kind, label, key in (("episode", "ref", ref_key), ("episode", "cmp", cmp_key)):
+        store.put(kind, label, "hallway-2", key, {})
+    store.put("fidelity", "cmp", "hallway-2", fid_key, {})
+    tasks = {t.episode_id: t for t in _plan(store, SETTINGS.episode_set(), [ref, cmp], "ref")}
+    assert sorted(tasks) == ["hallway-0", "hallway-1", "hallway-3"]  # hallway-2 is complete
+    t0, t1, t3 = tasks["hallway-0"], tasks["hallway-1"], tasks["hallway-3"]
+    assert (t0.closed_loop, t0.fidelity, t0.reference_result) == (
+        ["cmp"],
+        ["cmp"],
+        {"ran": "ref-0"},
+    )
+    assert (t1.closed_loop, t1.fidelity, t1.reference_result) == ([], ["cmp"], {"ran": "ref-1"})
+    assert (t3.closed_loop, t3.fidelity, t3.reference_result) == (["ref", "cmp"], ["cmp"], None)
+    assert t3.seed == 3
+
+
 def test_rerun_with_other_settings_refuses_unless_overwrite(tmp_path):
     run_models(SETTINGS, [_entry(RandomPolicy())], tmp_path, progress=False)
     other = EvalSettings(**{**SETTINGS.__dict__, "max_steps": 7})
@@ -267,7 +296,6 @@ def bad_bundles(fp32_bundle, tmp_path):
         (["eval", "--reference", "{ckpt}", "--max-steps", "0"], "--max-steps 0"),
         (["eval", "--bundle", "{missing}"], "not a directory"),
         (["eval", "--bundle", "{empty}"], "manifest.json: file is missing"),
-        (["eval"], "eval needs a model"),
         (["profile", "--reference", "{missing}", "--bundle", "{swapped}"], "not a directory"),
         (["profile", "--reference", "{ckpt}"], "needs a model to compare"),
         (
@@ -287,6 +315,52 @@ def test_bad_arguments_are_one_line_and_exit_2(
     assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], lines
     assert captured.out == ""
     assert not (tmp_path / "out").exists()  # refused before anything ran
+
+
+def test_ray_without_ray_installed_is_one_line_naming_the_install(
+    tiny_ckpt, tmp_path, capsys, monkeypatch
+):
+    import importlib.util
+
+    from memvln_edge.evaluation import sharded
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        sharded.importlib.util, "find_spec", lambda n, *a: None if n == "ray" else real(n, *a)
+    )
+    argv = ["eval", "--reference", str(tiny_ckpt), "--out", str(tmp_path / "out"), *SMALL]
+    assert commands.main([*argv, "--ray"]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and 'pip install "memvln-edge[ray]"' in lines[0], lines
+    assert lines[0].startswith("error: --ray needs Ray") and captured.out == ""
+    assert not (tmp_path / "out").exists()
+
+
+def test_eval_and_profile_without_a_model_use_the_shipped_policy(
+    tiny_ckpt, fp32_bundle, tmp_path, capsys, monkeypatch
+):
+    """As `run` does: the shipped policy's default bundle (and, for profile, its checkpoint as
+    the reference), said on stderr. The default export itself is tests/test_defaults.py's."""
+    from memvln_edge import defaults
+
+    monkeypatch.setattr(defaults, "default_bundle", lambda: fp32_bundle)
+    monkeypatch.setattr(defaults, "default_checkpoint", lambda: tiny_ckpt)
+    small = [*SMALL, "--episodes", "1", "--max-steps", "2", "--fast-action-frames", "0"]
+    assert commands.main(["eval", "--out", str(tmp_path / "e"), *small]) == 0
+    err = capsys.readouterr().err
+    assert f"no model given; the shipped MiniWorld policy's default bundle {fp32_bundle}" in err
+    rep = json.loads((tmp_path / "e" / "report.json").read_text())
+    assert rep["model_order"] == [fp32_bundle.name]
+    assert rep["models"][fp32_bundle.name]["path"] == str(fp32_bundle)
+
+    assert commands.main(["profile", "--out", str(tmp_path / "p"), *small]) == 0
+    err = capsys.readouterr().err
+    assert f"the shipped MiniWorld policy {tiny_ckpt} as the reference" in err
+    assert f"its default bundle {fp32_bundle}" in err
+    rep = json.loads((tmp_path / "p" / "report.json").read_text())
+    assert rep["model_order"] == ["reference", fp32_bundle.name]
+    assert rep["models"]["reference"]["path"] == str(tiny_ckpt)
 
 
 def test_list_envs(capsys):
@@ -386,11 +460,8 @@ def test_cli_interrupt_keeps_results_and_exits_130(tiny_ckpt, tmp_path, capsys, 
 
 
 @pytest.mark.slow
-def test_profile_of_an_fp32_bundle(tiny_ckpt, tmp_path):
-    from memvln_export.cli import main as export
-
-    bundle = tmp_path / "tiny-fp32"
-    assert export(["--ckpt", str(tiny_ckpt), "--out", str(bundle), "--fp32"]) == 0
+def test_profile_of_an_fp32_bundle(tiny_ckpt, fp32_bundle, tmp_path):
+    bundle = fp32_bundle  # the session's export (with the text head), not one more of its own
     out = tmp_path / "out"
     argv = ["profile", "--reference", str(tiny_ckpt), "--bundle", str(bundle), "--episodes", "2"]
     assert commands.main([*argv, "--out", str(out), *SMALL]) == 0
