@@ -30,7 +30,7 @@ from typing import Any
 
 from memvln_edge import cli, defaults
 from memvln_edge.bundle import MANIFEST, load_manifest
-from memvln_edge.checkpoint import load_checkpoint, sha256_file
+from memvln_edge.common import sha256_file
 from memvln_edge.errors import MemVLNError
 from memvln_edge.evaluation.records import EvalSettings, ModelEntry
 from memvln_edge.evaluation.report import build_report, write_report
@@ -228,6 +228,8 @@ def reference_entry(
     """A ModelEntry for a checkpoint, and its action tokens; policies of the same (checkpoint,
     dtype) share weights through ``cache``. ``threads`` > 0 sets torch's intra-op threads (for
     the whole process) when the policy is built; 0 keeps torch's default."""
+    from memvln_edge.checkpoint import load_checkpoint  # the reference side only
+
     root = _require_dir(path, flag, "a MemVLN checkpoint directory")
     ckpt = load_checkpoint(root)
     key = (str(root.resolve()), dtype)
