@@ -212,15 +212,7 @@ class DecodeInterceptor(grpc.ServerInterceptor):
 
             return run
 
-        kind = (
-            "stream_stream"
-            if handler.request_streaming and handler.response_streaming
-            else "stream_unary"
-            if handler.request_streaming
-            else "unary_stream"
-            if handler.response_streaming
-            else "unary_unary"
-        )
+        kind = _handler_kind(handler)
         wrap = streamed if handler.request_streaming else unary
         return handler._replace(request_deserializer=safe, **{kind: wrap(getattr(handler, kind))})
 
@@ -383,19 +375,17 @@ class RateInterceptor(grpc.ServerInterceptor):
 
             return run
 
-        kind = (
-            "stream_stream"
-            if handler.request_streaming and handler.response_streaming
-            else "stream_unary"
-            if handler.request_streaming
-            else "unary_stream"
-            if handler.response_streaming
-            else "unary_unary"
-        )
+        kind = _handler_kind(handler)
         behavior = wrap(
             getattr(handler, kind), handler.request_streaming, handler.response_streaming
         )
         return handler._replace(request_deserializer=None, **{kind: behavior})
+
+
+def _handler_kind(handler: Any) -> str:
+    """The RpcMethodHandler attribute that holds its behaviour: unary_unary ... stream_stream."""
+    first = "stream" if handler.request_streaming else "unary"
+    return f"{first}_{'stream' if handler.response_streaming else 'unary'}"
 
 
 def _ending(replies: Any, done: Any) -> Any:
