@@ -435,13 +435,8 @@ def test_profiler_entry_builds_the_approximate_policy(fp32_bundle):
 def test_bench_reuse_interleaves_the_models_on_the_same_frames():
     """Each model steps once per timed frame, in a rotating order, after the same fill; the
     reference's fill only pushes frames. Stats are those of the timed steps."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-    import bench_reuse
-
     from memvln_edge.policy import StepOutput
+    from tools import bench_reuse
 
     order = []
 

@@ -5,6 +5,7 @@ import os
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from memvln_edge.policy import PolicyFault
 from memvln_edge.runtime.onnx_policy import OnnxPolicy
 from memvln_export import speedbound
 
+ROOT = Path(__file__).resolve().parents[1]
 # Relative to the largest |logit| of the reference at that step: the fp32 export tolerance.
 LOGIT_RTOL = 1e-4
 
@@ -545,13 +547,11 @@ def test_a_profile_pyramid_opens_every_session_once(fp32_bundle, tmp_path, monke
 
 
 def test_profile_decoder_tool_reports_per_operator_time(fp32_bundle):
-    from pathlib import Path
-
-    tool = Path(__file__).resolve().parents[1] / "tools" / "profile_decoder.py"
-    cmd = [sys.executable, str(tool), str(fp32_bundle), "--new", "20", "--past", "5"]
+    cmd = [sys.executable, "-m", "tools.profile_decoder", str(fp32_bundle), "--new", "20"]
     proc = subprocess.run(
-        [*cmd, "--chunks", "2", "--runs", "1"], capture_output=True, text=True, timeout=120
-    )
+        [*cmd, "--past", "5", "--chunks", "2", "--runs", "1"],
+        capture_output=True, text=True, timeout=120, cwd=ROOT,
+    )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report["chunks"] == 2 and report["step_ms_median"] > 0
@@ -676,11 +676,9 @@ def test_bench_runtime_speed_bound_averages_the_steps_floors():
 
 
 def test_bench_attention_tool_checks_each_kernel_against_numpy():
-    from pathlib import Path
-
-    tool = Path(__file__).resolve().parents[1] / "tools" / "bench_attention.py"
-    cmd = [sys.executable, str(tool), "--new", "12", "--past", "5", "--repeats", "1"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    tool = [sys.executable, "-m", "tools.bench_attention"]
+    cmd = [*tool, "--new", "12", "--past", "5", "--repeats", "1"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert len(report["kernels"]) == 3
@@ -688,8 +686,9 @@ def test_bench_attention_tool_checks_each_kernel_against_numpy():
         assert kernel["max_abs_error"] < 1e-5, name  # each computes the function it is labelled
         assert kernel["ms"] > 0
     bad = subprocess.run(
-        [*cmd[:2], "--heads", "6", "--kv-heads", "4"], capture_output=True, text=True, timeout=60
-    )
+        [*tool, "--heads", "6", "--kv-heads", "4"],
+        capture_output=True, text=True, timeout=60, cwd=ROOT,
+    )  # fmt: skip
     assert bad.returncode == 2 and bad.stdout == ""
     assert bad.stderr.strip().count("\n") == 0 and "--kv-heads" in bad.stderr
 

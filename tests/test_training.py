@@ -31,17 +31,9 @@ MAX_BYTES = 20 * 1024 * 1024
 HELD_OUT_HALLWAY = list(range(10))
 
 
-def _load_tool(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "tools" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses resolve their module while the class is built
-    spec.loader.exec_module(module)
-    return module
-
-
 def _quick_train(out: Path, *extra: str) -> subprocess.CompletedProcess:
-    """tools/train_miniworld.py --quick --threads 1 [extra]; asserts it exits 0."""
-    cmd = [sys.executable, str(ROOT / "tools" / "train_miniworld.py"), "--out", str(out)]
+    """python -m tools.train_miniworld --quick --threads 1 [extra]; asserts it exits 0."""
+    cmd = [sys.executable, "-m", "tools.train_miniworld", "--out", str(out)]
     proc = subprocess.run(
         [*cmd, "--quick", "--threads", "1", *extra],
         capture_output=True,
@@ -97,8 +89,8 @@ def test_linear_patch_embed_is_the_conv_as_a_gemm():
     import torch
 
     from memvln_edge.reference import ReferencePolicy
+    from tools import train_miniworld as trainer
 
-    trainer = _load_tool("train_miniworld")
     model = ReferencePolicy(SHIPPED, dtype="fp32", device="cpu").model
     embed = model.model.visual.patch_embed
     x = torch.randn(40, embed.proj.weight[0].numel(), generator=torch.Generator().manual_seed(0))
@@ -122,8 +114,8 @@ def test_batched_vision_attention_is_the_per_image_loop_in_one_call(monkeypatch)
 
     from memvln_edge.preprocess import preprocess_frame
     from memvln_edge.reference import ReferencePolicy
+    from tools import train_miniworld as trainer
 
-    trainer = _load_tool("train_miniworld")
     policy = ReferencePolicy(SHIPPED, dtype="fp32", device="cpu")
     model, visual = policy.model, policy.model.model.visual
     rng = np.random.default_rng(0)
@@ -181,7 +173,7 @@ def test_batched_vision_attention_is_the_per_image_loop_in_one_call(monkeypatch)
 )
 def test_bad_trainer_input_is_one_line_and_writes_nothing(tmp_path, args, needle):
     out = tmp_path / "run"
-    cmd = [sys.executable, str(ROOT / "tools" / "train_miniworld.py"), "--out", str(out), *args]
+    cmd = [sys.executable, "-m", "tools.train_miniworld", "--out", str(out), *args]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert proc.returncode == 2, proc.stderr[-2000:]
     (line,) = proc.stderr.strip().splitlines()
@@ -190,8 +182,8 @@ def test_bad_trainer_input_is_one_line_and_writes_nothing(tmp_path, args, needle
 
 
 def test_rooms_twins_are_added_after_each_scene():
-    trainer = _load_tool("train_miniworld")
     from memvln_edge.sim import make_episodes
+    from tools import train_miniworld as trainer
 
     eps = make_episodes("rooms", range(1000, 1020))
     out = trainer.with_twins(eps)
@@ -203,7 +195,8 @@ def test_rooms_twins_are_added_after_each_scene():
 
 
 def test_training_plan_keeps_held_out_seeds_out():
-    trainer = _load_tool("train_miniworld")
+    from tools import train_miniworld as trainer
+
     plan = trainer.episode_plan(trainer.TrainConfig())
     for ranges in plan.values():
         for rg in ranges.values():
@@ -211,7 +204,8 @@ def test_training_plan_keeps_held_out_seeds_out():
 
 
 def test_rooms_factor_scales_only_the_rooms_episodes():
-    trainer = _load_tool("train_miniworld")
+    from tools import train_miniworld as trainer
+
     cfg = trainer.TrainConfig(episodes=150, dagger_rounds=2, dagger_episodes=60, rooms_factor=2.5)
     plan = trainer.episode_plan(cfg)
     assert [len(plan["hallway"][k]) for k in ("expert", "dagger1", "dagger2")] == [150, 60, 60]
@@ -236,7 +230,8 @@ def test_shipped_policy_beats_random_on_held_out_hallway():
     import torch
 
     torch.set_num_threads(1)
-    evaluator = _load_tool("eval_policy")
+    from tools import eval_policy as evaluator
+
     trained = evaluator.evaluate(SHIPPED, "hallway", HELD_OUT_HALLWAY, "trained", max_steps=100)
     random_ = evaluator.evaluate(None, "hallway", HELD_OUT_HALLWAY, "random", max_steps=100, seed=0)
     assert trained["sr"] > random_["sr"], (trained, random_)

@@ -18,6 +18,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from tools.common import tool
+
 
 def child(bundle: Path, arena: bool, steps: int, threads: int) -> dict:
     import numpy as np
@@ -59,8 +61,8 @@ def main(argv: list[str] | None = None) -> int:
 
     out = {"bundle": str(args.bundle), "host": host_description()}
     for setting in ("on", "off"):
-        cmd = [sys.executable, __file__, str(args.bundle), "--steps", str(args.steps),
-               "--threads", str(args.threads), "--child", setting]  # fmt: skip
+        cmd = tool("bench_decoder_memory", str(args.bundle), "--steps", str(args.steps),
+                   "--threads", str(args.threads), "--child", setting)  # fmt: skip
         proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if proc.returncode != 0:
             print(f"bench_decoder_memory: arena {setting}: {proc.stderr.strip()[-300:]}",

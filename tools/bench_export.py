@@ -23,6 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from tools.common import tool
+
 
 class _Child:
     """Popen that keeps the rusage of the waited child (Popen.wait discards it)."""
@@ -126,13 +128,7 @@ def bench_size(
 ) -> dict:
     """A released geometry (tools/make_checkpoint.py --size), exported at each precision."""
     ckpt = work / (f"ckpt_{size}" + ("_" + "x".join(layers) if layers else ""))
-    make = [
-        sys.executable,
-        str(Path(__file__).with_name("make_checkpoint.py")),
-        str(ckpt),
-        "--size",
-        size,
-    ]
+    make = tool("make_checkpoint", str(ckpt), "--size", size)
     if layers:
         make += ["--text-layers", layers[0], "--vision-layers", layers[1]]
     build_s = 0.0

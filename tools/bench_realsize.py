@@ -33,6 +33,7 @@ import numpy as np
 
 from memvln_export.cli import bundle_once
 from memvln_export.make_checkpoint import checkpoint_once
+from tools.common import tool
 
 INSTRUCTION = "go down the hallway and stop at the red box"
 
@@ -120,9 +121,9 @@ def child_main(args: argparse.Namespace) -> int:
 
 
 def run_child(kind: str, model: Path, frames_file: Path, args) -> dict:
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", kind, "--model", str(model),
-           "--frames-file", str(frames_file), "--fill", str(args.fill), "--steps", str(args.steps),
-           "--chunk", str(args.chunk)] + (["--fast-action"] if args.fast_action else [])  # fmt: skip
+    cmd = tool("bench_realsize", "--child", kind, "--model", str(model),
+                "--frames-file", str(frames_file), "--fill", str(args.fill), "--steps", str(args.steps),
+                "--chunk", str(args.chunk)) + (["--fast-action"] if args.fast_action else [])  # fmt: skip
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:

@@ -28,7 +28,6 @@ import resource
 import sys
 from pathlib import Path
 
-import bench_runtime as br  # tools/, this script's directory (on sys.path when it runs)
 import numpy as np
 
 from memvln_edge.cli import DEFAULT_INSTRUCTION
@@ -37,6 +36,7 @@ from memvln_edge.hostinfo import host_description
 from memvln_edge.runtime.onnx_policy import OnnxPolicy
 from memvln_export.cli import bundle_once
 from memvln_export.make_checkpoint import checkpoint_once
+from tools import bench_runtime as br
 
 
 def refresh_list(text: str) -> list[int] | None:

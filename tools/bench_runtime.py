@@ -38,6 +38,7 @@ import numpy as np
 from memvln_export.cli import bundle_once
 from memvln_export.make_checkpoint import checkpoint_once
 from memvln_export.speedbound import decoder_flops, gemm_gflops, speed_bound
+from tools.common import tool
 
 
 def frames(n: int, seed: int = 0) -> list[np.ndarray]:
@@ -81,9 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if any(a == "--size" or a.startswith("--size=") for a in argv):
         # Real sizes: per-model child processes and a video (tools/bench_realsize.py).
-        return subprocess.call(
-            [sys.executable, str(Path(__file__).with_name("bench_realsize.py")), *argv]
-        )
+        return subprocess.call(tool("bench_realsize", *argv))
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--work", default="runs/bench_runtime")
     parser.add_argument("--precisions", default="fp32,int8,int4")

@@ -51,7 +51,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from bench_serve import INSTRUCTIONS, build_bundle  # tools/ is first on sys.path
+
+from tools.bench_serve import INSTRUCTIONS, build_bundle
+from tools.common import tool
 
 TOKEN = "bench-abuse-token-0123456789"
 
@@ -289,7 +291,7 @@ def run_robots(
             time.sleep(0.01)
         cpu0 = cpu_s(server_pid)  # the server's CPU from the abuser's start to its end
         abuser = subprocess.Popen(
-            [sys.executable, __file__, "--abuser", target, "--abuse-rate", str(rate)],
+            tool("bench_serve_abuse", "--abuser", target, "--abuse-rate", str(rate)),
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
         )  # fmt: skip
         abuser.stdin.write(" ".join(out["sessions"]) + "\n")
@@ -345,7 +347,7 @@ def flood_only(target: str, n: int, seconds: float, rate: float, server_pid: int
     idle = (cpu_s(server_pid) - cpu0) / (time.perf_counter() - t0)
     cpu0 = cpu_s(server_pid)
     abuser = subprocess.Popen(
-        [sys.executable, __file__, "--abuser", target, "--abuse-rate", str(rate)],
+        tool("bench_serve_abuse", "--abuser", target, "--abuse-rate", str(rate)),
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
     )  # fmt: skip
     abuser.stdin.write(" ".join(r.session_id for r in robots) + "\n")

@@ -43,7 +43,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from bench_realsize import write_video  # tools/, this script's directory (on sys.path when it runs)
 
 from memvln_edge import cli
 from memvln_edge.cli import DEFAULT_INSTRUCTION
@@ -54,6 +53,7 @@ from memvln_edge.sinks import JsonlSink
 from memvln_edge.sources import make_source
 from memvln_export.cli import bundle_once
 from memvln_export.make_checkpoint import checkpoint_once
+from tools.bench_realsize import write_video
 
 RSS_GROWTH_LIMIT = 0.05
 P99_RATIO_LIMIT = 1.20

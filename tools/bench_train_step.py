@@ -26,6 +26,7 @@ from pathlib import Path
 from memvln_edge.checkpoint import load_checkpoint
 from memvln_edge.errors import MemVLNError
 from memvln_edge.hostinfo import host_description
+from tools.common import tool
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,9 +36,9 @@ def child(ckpt: str, threads: int, embed: str, attention: str, steps: int) -> di
     import torch
 
     torch.set_num_threads(threads)
-    import train_miniworld as tm  # tools/, this script's directory (on sys.path when it runs)
 
     from memvln_edge.reference import ReferencePolicy
+    from tools import train_miniworld as tm
 
     torch.manual_seed(0)
     policy = ReferencePolicy(ckpt, dtype="fp32", device="cpu")
@@ -116,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     for _ in range(args.repeats):
         for config in configs:
             proc = subprocess.run(
-                [sys.executable, __file__, "--ckpt", args.ckpt, "--steps", str(args.steps)]
+                tool("bench_train_step", "--ckpt", args.ckpt, "--steps", str(args.steps))
                 + ["--child", config],
                 capture_output=True,
                 text=True,

@@ -24,8 +24,6 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from bench_reuse import refresh_list  # tools/, this script's directory (on sys.path when it runs)
-
 from memvln_edge.defaults import SHIPPED_CHECKPOINT
 from memvln_edge.errors import MemVLNError
 from memvln_edge.evaluation.commands import bundle_entry
@@ -34,6 +32,7 @@ from memvln_edge.evaluation.report import build_report, write_report
 from memvln_edge.evaluation.runner import run_models
 from memvln_edge.profiles import load_profile
 from memvln_export.cli import bundle_once
+from tools.bench_reuse import refresh_list
 
 
 def entries(bundle: Path, profile: Any, refreshes: list[int]) -> list:
