@@ -1,7 +1,7 @@
 """tools/gpu (issue 15): the wheel's parts, node placement from onnxruntime's profiler, the report.
 
 Pure logic only, on small fake files and a two-node graph; the check itself is rehearsed with
-`tools/gpu/check --provider cpu --out DIR --small` (tools/gpu/README.md), not here.
+`python3 -m tools.gpu.check --provider cpu --out DIR --small` (tools/gpu/README.md), not here.
 """
 
 from __future__ import annotations
@@ -9,17 +9,13 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import sys
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools" / "gpu"))
+from tools.gpu import gpuparts, gpuprobe, gpureport
 
-import gpuparts  # noqa: E402
-import gpuprobe  # noqa: E402
-import gpureport  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 MiB = 2**20
 

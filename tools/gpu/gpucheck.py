@@ -1,9 +1,14 @@
-"""tools/gpu/check: the CUDA provider measured in one command (issue 15), rehearsed on the CPU.
+"""tools/gpu/check.py: the CUDA provider measured in one command (issue 15), rehearsed on the CPU.
 
-    python3 tools/gpu/check --stash --build-in-background  # first transfer call on the GPU
-    python3 tools/gpu/check --stash                       # the other transfer calls
-    python3 tools/gpu/check --out DIR                     # the last call: everything else
-    tools/gpu/check --provider cpu --out DIR --small      # here: the same path on small sizes
+    python3 -m tools.gpu.check --stash --build-in-background   # first transfer call on the GPU
+    python3 -m tools.gpu.check --stash                         # the other transfer calls
+    python3 -m tools.gpu.check --out DIR                       # the last call: everything else
+    python3 -m tools.gpu.check --provider cpu --out DIR --small  # here: the same, small sizes
+
+From the repository root. The children it starts (the background build, the measurements, the
+checkpoint maker) run as scripts from the project copy in WORK/project, which their PYTHONPATH
+names, so that they import that copy's packages and tools/ rather than the repository's, which
+the device tool re-syncs on every call.
 
 Phases, each timed into the report's phases_s:
 
@@ -41,12 +46,10 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from tools.gpu import gpuparts, gpuprobe, gpureport
+
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
-
-import gpuparts  # noqa: E402
-import gpuprobe  # noqa: E402
-import gpureport  # noqa: E402
 
 STEPS = {"full": 5, "small": 2}
 
@@ -189,7 +192,7 @@ class Check:
             if self.args.provider == "cuda":
                 raise gpuparts.PartsError(
                     f"onnxruntime-gpu wheel: {why}; expected the manifest and every part carried "
-                    "first (tools/gpu/prepare prints the calls)"
+                    "first (python3 -m tools.gpu.prepare prints the calls)"
                 )
             self.results["wheel"] = {"installed": False, "why": why}
             return None
@@ -408,7 +411,7 @@ class Check:
         if pid is not None:
             return {"build": f"already running (pid {pid})"}
         self.install(None, wheel=False)
-        argv = [sys.executable, str(self.project / "tools" / "gpu" / "check"), "--build-only",
+        argv = [sys.executable, str(self.project / "tools" / "gpu" / "check.py"), "--build-only",
                 "--provider", self.args.provider, "--work", str(self.work),
                 "--jobs", str(self.args.jobs), "--budget-s", "3000"]  # fmt: skip
         argv += ["--small"] * self.args.small + ["--with-4b"] * self.args.with_4b
@@ -545,7 +548,9 @@ def _mb(path: Path) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="tools/gpu/check", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python3 -m tools.gpu.check", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("--out", type=Path, help="folder for gpu_check.json / gpu_check.md")
     p.add_argument("--provider", choices=("cuda", "cpu"), default="cuda")
     p.add_argument("--small", action="store_true", help="cut 2B (2 text / 2 vision layers)")

@@ -1,4 +1,4 @@
-"""The child processes of tools/gpu/check: one model (or the preflight) per process, so each
+"""The child processes of tools/gpu/check.py: one model (or the preflight) per process, so each
 peak RSS and GPU memory is its own; the last line of stdout is one JSON object.
 
     gpumeasure.py preflight --provider cuda|cpu --work DIR
@@ -28,11 +28,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))  # tools/ (bench_realsize); tools/gpu is the script's own
-
-import bench_realsize  # noqa: E402
-import gpuprobe  # noqa: E402
+from tools import bench_realsize
+from tools.gpu import gpuprobe
 
 CUDA = ("CUDAExecutionProvider", "CPUExecutionProvider")
 CPU = ("CPUExecutionProvider",)

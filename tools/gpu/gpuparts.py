@@ -127,7 +127,7 @@ def join_parts(manifest: dict[str, Any], dirs: list[Path], out_dir: Path) -> Pat
         raise PartsError(
             f"{len(missing)} of {len(manifest['parts'])} wheel parts missing or altered "
             f"({', '.join(missing)}) in {where}; expected every part carried by its own call "
-            "to one warm machine (tools/gpu/prepare prints the calls)"
+            "to one warm machine (python3 -m tools.gpu.prepare prints the calls)"
         )
     out_dir.mkdir(parents=True, exist_ok=True)
     h = hashlib.sha256()
@@ -153,7 +153,7 @@ def read_manifest(path: Path) -> dict[str, Any]:
         data = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
         raise PartsError(
-            f"{path}: cannot be read ({exc}); expected the manifest tools/gpu/prepare writes"
+            f"{path}: cannot be read ({exc}); expected the manifest python3 -m tools.gpu.prepare writes"
         ) from None
     if not isinstance(data, dict) or data.get("kind") != MANIFEST_KIND:
         raise PartsError(f"{path}: not a wheel-parts manifest; expected kind {MANIFEST_KIND!r}")
@@ -244,13 +244,13 @@ def device_steps(manifest: dict[str, Any], folder: str, tree: int) -> str:
         last = i == len(parts)
         if last:
             cmd = (
-                "set -o pipefail; PYTHONUNBUFFERED=1 python3 tools/gpu/check --out $OUT 2>&1 "
+                "set -o pipefail; PYTHONUNBUFFERED=1 python3 -m tools.gpu.check --out $OUT 2>&1 "
                 "| tee $OUT/check.log"
             )
         elif i == 1:  # the checkpoints and exports need no GPU: they run while the parts travel
-            cmd = "python3 tools/gpu/check --stash --build-in-background"
+            cmd = "python3 -m tools.gpu.check --stash --build-in-background"
         else:
-            cmd = "python3 tools/gpu/check --stash"
+            cmd = "python3 -m tools.gpu.check --stash"
         carry = json.dumps([man, f"{folder}/{part['name']}"])
         timeout = 600 if last else 120
         lines.append(f"{i}. run(command={cmd!r}, carry={carry}, timeout_s={timeout})")
@@ -288,9 +288,9 @@ def prepare_main(argv: list[str] | None = None) -> int:
 
     repo = Path(__file__).resolve().parents[2]
     p = argparse.ArgumentParser(
-        prog="tools/gpu/prepare",
+        prog="python3 -m tools.gpu.prepare",
         description="Download the onnxruntime-gpu wheel, split it for the device tool, print the "
-        "calls that move it and run tools/gpu/check.",
+        "calls that move it and run python3 -m tools.gpu.check.",
     )
     p.add_argument("--dir", type=Path, default=repo / "gpu-wheel", help="ignored folder for it")
     p.add_argument("--version", default=VERSION)

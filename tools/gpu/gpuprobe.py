@@ -1,4 +1,4 @@
-"""What ran where, and how much GPU memory it took: helpers of tools/gpu/check.
+"""What ran where, and how much GPU memory it took: helpers of tools/gpu/check.py.
 
 Node placement comes from onnxruntime's own profiler: with `SessionOptions.enable_profiling` every
 executed node writes a `<node>_kernel_time` event whose args name its `op_name` and the

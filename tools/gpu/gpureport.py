@@ -1,4 +1,4 @@
-"""tools/gpu/check's report: the measured children's JSON summarised into gpu_check.json and
+"""tools/gpu/check.py's report: the measured children's JSON summarised into gpu_check.json and
 gpu_check.md. Pure functions over plain dicts (tests/test_gpu_tools.py).
 
 A model's `runs` map a label (`reference-fp16-sdpa`, `onnx-int4-reuse`, ...) to the JSON line of
