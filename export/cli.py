@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import signal
-import subprocess
 import sys
 import threading
 from pathlib import Path
@@ -312,25 +311,6 @@ def _smooth_alpha(args: argparse.Namespace, qdq: bool) -> float | None:
             raise MemVLNError("--int8-recipe/--smooth-alpha apply to dynamic --int8 only")
         return None
     return args.smooth_alpha if recipe in ("smooth", "blockwise", "token") else None
-
-
-def precision_args(token: str) -> list[str]:
-    """memvln-export flags for a benchmark's precision token: "int8" -> ["--int8"],
-    "int8:blockwise" -> ["--int8", "--int8-recipe", "blockwise"] (PRECISION[:INT8_RECIPE])."""
-    precision, _, recipe = token.partition(":")
-    return [f"--{precision}"] + (["--int8-recipe", recipe] if recipe else [])
-
-
-def bundle_once(ckpt: Path, out: Path, token: str, *extra: str) -> Path:
-    """A benchmark's bundle: `ckpt` exported to `out` with precision_args(token) and `extra`
-    flags, unless `out` already holds one (a cache). Runs memvln-export as a child, its stdout
-    discarded (a benchmark's stdout is its one JSON line)."""
-    if not (out / "manifest.json").is_file():
-        print(f"exporting {out.name} ({token}) ...", file=sys.stderr, flush=True)
-        cmd = [sys.executable, "-m", "memvln_export.cli", "--ckpt", str(ckpt), "--out", str(out)]
-        cmd += [*precision_args(token), "--overwrite", *extra]
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    return out
 
 
 def default_qdq(precision: str, profile) -> bool:

@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import argparse
 import signal
-import subprocess
 import sys
-from pathlib import Path
 
 from memvln_edge.errors import MemVLNError
 from memvln_export.geometries import (
@@ -38,15 +36,6 @@ def _terminate(signum, _frame):
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:
         raise MemVLNError(message)
-
-
-def checkpoint_once(out: Path, size: str, *flags: str) -> Path:
-    """A benchmark's checkpoint: `size` (with `flags`, e.g. --text-layers 4) written to `out`
-    by this command as a child, unless `out` already holds one (a cache)."""
-    if not (out / "memvln.json").is_file():
-        cmd = [sys.executable, "-m", "memvln_export.make_checkpoint", str(out), "--size", size]
-        subprocess.run([*cmd, "--overwrite", *flags], check=True, stdout=subprocess.DEVNULL)
-    return out
 
 
 def main(argv: list[str] | None = None) -> int:

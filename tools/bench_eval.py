@@ -37,7 +37,7 @@ from typing import Any
 from memvln_edge.defaults import SHIPPED_CHECKPOINT
 from memvln_edge.evaluation.store import RESULTS_FILE
 from memvln_edge.hostinfo import host_description
-from memvln_export.cli import bundle_once
+from tools.common import bundle_once
 
 
 def worker_counts(text: str) -> list[int]:

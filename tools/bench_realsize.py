@@ -31,23 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from memvln_export.cli import bundle_once
-from memvln_export.make_checkpoint import checkpoint_once
-from tools.common import tool
+from tools.common import bundle_once, checkpoint_once, tool, write_video
 
 INSTRUCTION = "go down the hallway and stop at the red box"
-
-
-def write_video(path: Path, n: int, seed: int = 0) -> None:
-    """A slowly panning random scene (consecutive frames differ, like a moving robot's camera)."""
-    import cv2
-
-    rng = np.random.default_rng(seed)
-    base = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (320, 240))
-    for i in range(n):
-        writer.write(np.roll(base, 7 * i, axis=1)[:, :, ::-1])
-    writer.release()
 
 
 def read_video(path: Path) -> np.ndarray:

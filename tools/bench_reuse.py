@@ -34,18 +34,7 @@ from memvln_edge.cli import DEFAULT_INSTRUCTION
 from memvln_edge.evaluation.fidelity import kl_divergence
 from memvln_edge.hostinfo import host_description
 from memvln_edge.runtime.onnx_policy import OnnxPolicy
-from memvln_export.cli import bundle_once
-from memvln_export.make_checkpoint import checkpoint_once
-from tools import bench_runtime as br
-
-
-def refresh_list(text: str) -> list[int] | None:
-    """'4,8,16,0' -> [4, 8, 16, 0]; None unless every item is an integer >= 0."""
-    try:
-        values = [int(v) for v in text.split(",")]
-    except ValueError:
-        return None
-    return values if values and min(values) >= 0 else None
+from tools.common import bundle_once, checkpoint_once, panning_frames, refresh_list, stats
 
 
 def interleaved(policies: dict, stream: list[np.ndarray], fill: int) -> dict[str, list]:
@@ -66,9 +55,6 @@ def interleaved(policies: dict, stream: list[np.ndarray], fill: int) -> dict[str
         for name in names[i % len(names) :] + names[: i % len(names)]:
             rows[name].append(policies[name].step(f))
     return rows
-
-
-stats = br.stats  # steps/s, per-stage latency and token counts of one model's timed steps
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -119,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     out = f"bundle-{args.precision}" if name == "bench" else f"{name}-{args.precision}"
     bundle = bundle_once(ckpt, work / out, args.precision, "--no-validate")
 
-    stream = br.frames(args.fill + args.steps)
+    stream = panning_frames(args.fill + args.steps)
     policies: dict[str, object] = {}
     if not args.no_reference:
         from memvln_edge.reference import ReferencePolicy

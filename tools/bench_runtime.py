@@ -35,17 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from memvln_export.cli import bundle_once
-from memvln_export.make_checkpoint import checkpoint_once
 from memvln_export.speedbound import decoder_flops, gemm_gflops, speed_bound
-from tools.common import tool
-
-
-def frames(n: int, seed: int = 0) -> list[np.ndarray]:
-    rng = np.random.default_rng(seed)
-    base = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
-    # A slowly panning scene: consecutive frames differ, like a camera on a moving robot.
-    return [np.roll(base, 7 * i, axis=1) for i in range(n)]
+from tools.common import bundle_once, checkpoint_once, panning_frames, stats, tool
 
 
 def measure(policy, stream: list[np.ndarray], fill: int, fill_push_only: bool = False) -> dict:
@@ -57,25 +48,6 @@ def measure(policy, stream: list[np.ndarray], fill: int, fill_push_only: bool = 
             policy.step(f)
     rows = [policy.step(f) for f in stream[fill:]]
     return {**stats(rows), "_rows": rows}
-
-
-def stats(rows: list) -> dict:
-    """Steps/s, per-stage latency and token counts of a model's timed steps (StepOutputs)."""
-    stages: dict[str, list[float]] = {}
-    for r in rows:
-        for k, v in r.latency_ms.items():
-            stages.setdefault(k, []).append(v)
-    total = float(np.mean(stages["total"]))
-    return {
-        "steps_per_s": 1000.0 / total,
-        # p50 over the steps that ran the stage (a tier's vision does not run every step); the
-        # mean over all steps, a step without the stage counting 0 ms, so the means add up.
-        "latency_ms_p50": {k: float(np.median(v)) for k, v in stages.items()},
-        "latency_ms_mean": {k: float(np.sum(v)) / len(rows) for k, v in stages.items()},
-        "tokens_recomputed": float(np.mean([r.tokens_recomputed for r in rows])),
-        "tokens_reused": float(np.mean([r.tokens_reused for r in rows])),
-        "actions": [r.action_id for r in rows],
-    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -117,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     from memvln_edge.reference import ReferencePolicy
     from memvln_edge.runtime.onnx_policy import OnnxPolicy
 
-    stream = frames(args.fill + args.steps)
+    stream = panning_frames(args.fill + args.steps)
     results: dict[str, dict] = {}
     ref = ReferencePolicy(ckpt, dtype="fp32", device="cpu")
     results["reference-fp32"] = measure(ref, stream, args.fill, fill_push_only=True)

@@ -51,8 +51,7 @@ def rss_mb(pid: int) -> float:
 
 
 def build_bundle(work: Path, size: str, precision: str) -> Path:
-    from memvln_export.cli import bundle_once
-    from memvln_export.make_checkpoint import checkpoint_once
+    from tools.common import bundle_once, checkpoint_once
 
     ckpt = checkpoint_once(work / f"{size}-ckpt", size)
     return bundle_once(ckpt, work / f"{size}-bundle-{precision}", precision, "--no-validate")

@@ -6,7 +6,7 @@
                                [--video-frames 300] [--sample-every 100]
 
 Builds (once, cached in --work) the bench checkpoint (`tools/make_checkpoint.py --size bench`) and
-its bundle (`memvln-export --PRECISION`), writes a panning-scene video (bench_realsize's
+its bundle (`memvln-export --PRECISION`), writes a panning-scene video (tools.common's
 write_video) and replays it in a loop through the runtime's own video source (reopened at each
 end, like a looping camera file). The policy is the one `memvln-edge run --bundle B --video V
 --profile P` builds (memvln_edge.cli.make_policy: the profile's sessions, memory check and
@@ -51,9 +51,7 @@ from memvln_edge.profiles import PyramidOverride, load_profile
 from memvln_edge.runtime.loop import ControlLoop, LoopConfig
 from memvln_edge.sinks import JsonlSink
 from memvln_edge.sources import make_source
-from memvln_export.cli import bundle_once
-from memvln_export.make_checkpoint import checkpoint_once
-from tools.bench_realsize import write_video
+from tools.common import bundle_once, checkpoint_once, write_video
 
 RSS_GROWTH_LIMIT = 0.05
 P99_RATIO_LIMIT = 1.20

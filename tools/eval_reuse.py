@@ -31,8 +31,7 @@ from memvln_edge.evaluation.records import EvalSettings
 from memvln_edge.evaluation.report import build_report, write_report
 from memvln_edge.evaluation.runner import run_models
 from memvln_edge.profiles import load_profile
-from memvln_export.cli import bundle_once
-from tools.bench_reuse import refresh_list
+from tools.common import bundle_once, refresh_list
 
 
 def entries(bundle: Path, profile: Any, refreshes: list[int]) -> list:

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from tools import bench_realsize
+from tools.common import write_video
 from tools.gpu import gpuprobe
 
 CUDA = ("CUDAExecutionProvider", "CPUExecutionProvider")
@@ -290,7 +291,7 @@ def write_frames(path: Path, n: int) -> str:
     import numpy as np
 
     video = path.with_suffix(".avi")
-    bench_realsize.write_video(video, n)
+    write_video(video, n)
     frames = bench_realsize.read_video(video)
     if len(frames) < n:
         raise RuntimeError(f"{video}: decoded {len(frames)} frames; expected {n}")
