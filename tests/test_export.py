@@ -220,14 +220,14 @@ def test_int8_quantises_matmuls_with_sqnr_above_20db(exports):
 
 
 def test_bench_runtime_counts_the_int8_bundles_weight_matmuls(exports, ckpt):
-    """The speed bound (memvln_export.speedbound, tools/bench_runtime.py) counts the weight
+    """The speed bound (tools/speedbound.py, tools/bench_runtime.py) counts the weight
     MatMuls an int8 export really has."""
     import collections
     import json
 
     import onnx
 
-    from memvln_export import speedbound as tool
+    from tools import speedbound as tool
 
     out = exports("int8")
     manifest = B.load_manifest(out)

@@ -13,7 +13,7 @@ import pytest
 from memvln_edge.memory import select_frames
 from memvln_edge.policy import PolicyFault
 from memvln_edge.runtime.onnx_policy import OnnxPolicy
-from memvln_export import speedbound
+from tools import speedbound
 
 ROOT = Path(__file__).resolve().parents[1]
 # Relative to the largest |logit| of the reference at that step: the fp32 export tolerance.

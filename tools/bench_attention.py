@@ -22,7 +22,7 @@ import numpy as np
 from onnx import TensorProto, helper
 
 from memvln_edge.hostinfo import host_description
-from memvln_export.speedbound import gqa_feeds, gqa_graph, run_times, session
+from tools.speedbound import gqa_feeds, gqa_graph, run_times, session
 
 
 def reference(q, k, v, past: int, causal: bool) -> np.ndarray:

@@ -19,7 +19,7 @@ With int8 among the precisions it also reports a "bound" for the int8 + reuse ro
 the best rates measured here. It counts only the decoder's int8 weight MatMuls (timed as the
 bundle's DynamicQuantizeLinear + MatMulInteger groups), its causal attention with the masked half
 skipped (at GroupQueryAttention's full-row rate, or the fp32 MatMul rate), and the new frame
-through the vision tower; everything else is free (memvln_export.speedbound). It is an estimate of the ceiling
+through the vision tower; everything else is free (tools/speedbound.py). It is an estimate of the ceiling
 for these kernels on this machine, not a proof about other kernels. Ends with one JSON line on
 stdout.
 """
@@ -35,8 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from memvln_export.speedbound import decoder_flops, gemm_gflops, speed_bound
 from tools.common import bundle_once, checkpoint_once, panning_frames, stats, tool
+from tools.speedbound import decoder_flops, gemm_gflops, speed_bound
 
 
 def measure(policy, stream: list[np.ndarray], fill: int, fill_push_only: bool = False) -> dict:
