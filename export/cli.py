@@ -384,6 +384,13 @@ def _accept_main(argv: list[str]) -> int:
     return 0
 
 
+def export_options(argv: list[str]) -> ExportOptions:
+    """memvln-export's command line (not --accept) as the options it would export with, after
+    every check it makes first; MemVLNError names a bad argument. For a tool that plans an
+    export without running it (tools/bench_export.py)."""
+    return _options(build_parser().parse_args(argv))
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if any(a == "--accept" or a.startswith("--accept=") for a in argv):

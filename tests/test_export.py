@@ -16,6 +16,7 @@ import onnx
 import pytest
 
 from memvln_edge import bundle as B
+from memvln_edge.errors import MemVLNError
 from memvln_export import cli, writer
 from memvln_export.tiny import make_checkpoint
 
@@ -68,6 +69,16 @@ def _float_weight_consumers(model: onnx.ModelProto) -> set[str]:
     """Nodes that read a float32 initializer directly (weights left unquantised)."""
     floats = {i.name for i in model.graph.initializer if i.data_type == onnx.TensorProto.FLOAT}
     return {n.name for n in model.graph.node if any(x in floats for x in n.input)}
+
+
+def test_export_options_check_the_command_line_as_main_does(tiny_ckpt, tmp_path):
+    """tools/bench_export.py plans an export through export_options, without exporting."""
+    argv = ["--ckpt", str(tiny_ckpt), "--out", str(tmp_path / "b"), "--int4", "--block-size", "64"]
+    opts = cli.export_options(argv)
+    assert (opts.ckpt, opts.quant.precision, opts.quant.block_size) == (tiny_ckpt, "int4", 64)
+    assert not (tmp_path / "b").exists()
+    with pytest.raises(MemVLNError, match="--block-size 64 applies to --int4"):
+        cli.export_options([*argv[:4], "--fp32", "--block-size", "64"])
 
 
 # ----------------------------------------------------------------------------- precisions

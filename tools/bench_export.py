@@ -113,14 +113,11 @@ def graph_sizes(bundle: Path) -> dict[str, int]:
 def estimate(ckpt: Path, precision: str, extra: list[str]) -> float:
     """The exporter's own memory plan (GiB) for these arguments, computed as it does."""
     from memvln_edge.checkpoint import load_checkpoint
-    from memvln_export.cli import _options as options
-    from memvln_export.cli import build_parser
+    from memvln_export.cli import export_options
     from memvln_export.writer import plan_memory
 
-    args = build_parser().parse_args(
-        ["--ckpt", str(ckpt), "--out", "/nonexistent", f"--{precision}", *extra]
-    )
-    return round(plan_memory(load_checkpoint(ckpt), options(args)).needed_bytes / 2**30, 2)
+    opts = export_options(["--ckpt", str(ckpt), "--out", "/nonexistent", f"--{precision}", *extra])
+    return round(plan_memory(load_checkpoint(ckpt), opts).needed_bytes / 2**30, 2)
 
 
 def bench_size(
