@@ -11,4 +11,4 @@ format:
 demo:
 	memvln-edge run --max-steps 20
 bench:
-	$(PY) tools/bench_runtime.py
+	$(PY) -m tools.bench_runtime

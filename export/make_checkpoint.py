@@ -1,7 +1,7 @@
 """Write a random MemVLN checkpoint (also `python -m memvln_export.make_checkpoint`).
 
-    python tools/make_checkpoint.py OUT [--size tiny|bench] [--seed N] [--shard-size 200KB]
-    python tools/make_checkpoint.py OUT --size 2b|4b|8b [--text-layers N] [--vision-layers M]
+    python -m tools.make_checkpoint OUT [--size tiny|bench] [--seed N] [--shard-size 200KB]
+    python -m tools.make_checkpoint OUT --size 2b|4b|8b [--text-layers N] [--vision-layers M]
                                         [--init normal|transformers] [--outliers]
 
 tiny / bench: small models for tests and the runtime benchmark (memvln_export.tiny). 2b / 4b / 8b:

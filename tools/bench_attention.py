@@ -1,6 +1,6 @@
 """One decoder layer's attention through each onnxruntime CPU attention kernel, at the bench shapes.
 
-    python tools/bench_attention.py [--new 1622] [--past 380] [--heads 8] [--kv-heads 4]
+    python -m tools.bench_attention [--new 1622] [--past 380] [--heads 8] [--kv-heads 4]
                                     [--head-dim 64] [--repeats 5]
 
 NEW queries after PAST cached tokens (the bench checkpoint's step, as tools/profile_decoder.py

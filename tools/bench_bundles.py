@@ -1,6 +1,6 @@
 """Bundles of one checkpoint against each other, in one process, on the same frames, interleaved.
 
-    python tools/bench_bundles.py BUNDLE [BUNDLE ...] [--steps 6] [--fill 44] [--chunk 512]
+    python -m tools.bench_bundles BUNDLE [BUNDLE ...] [--steps 6] [--fill 44] [--chunk 512]
 
 Each bundle gets an OnnxPolicy (prefix reuse on, the cpu profile's 512-token prefill chunks)
 and first sees --fill frames untimed, so the pyramid is full. The timed steps then alternate

@@ -1,7 +1,7 @@
 """Memory of a bundle's decoder over an episode of growing sequences, with and without
 onnxruntime's CPU arena (what export validation's decoder phase does to its process).
 
-    python tools/bench_decoder_memory.py BUNDLE [--steps 6] [--threads 2]
+    python -m tools.bench_decoder_memory BUNDLE [--steps 6] [--threads 2]
 
 Each setting runs in a child process of its own: OnnxPolicy (vision included) stepped on
 seeded random 480x640 frames, each step followed by a full prefill of its sequence and one

@@ -1,7 +1,7 @@
 """`memvln-edge profile` serially and sharded over Ray on one machine: episodes per minute, the
 speed-up, and whether the results lines are the same.
 
-    python tools/bench_eval.py [--work DIR] [--env miniworld:rooms] [--episodes 20] [--seed 0]
+    python -m tools.bench_eval [--work DIR] [--env miniworld:rooms] [--episodes 20] [--seed 0]
                                [--workers 1,2] [--max-steps 500] [--no-threads1]
 
 Exports the shipped MiniWorld policy (memvln_edge/data/miniworld-policy) once into --work at

@@ -1,7 +1,7 @@
 """Benchmark memvln-export: export time, peak RSS, bundle size and parity per precision.
 
-    python tools/bench_export.py [--ckpt DIR] [--precisions fp32,int8,int4,fp16] [--work DIR]
-    python tools/bench_export.py --size 2b|4b|8b [--layers 4,6] [--precisions int4,int8]
+    python -m tools.bench_export [--ckpt DIR] [--precisions fp32,int8,int4,fp16] [--work DIR]
+    python -m tools.bench_export --size 2b|4b|8b [--layers 4,6] [--precisions int4,int8]
                                  [--export-args '--validation-frames 1,1,2'] [--work DIR]
 
 Each export runs in its own child process (`python -m memvln_export.cli`), whose peak RSS is

@@ -1,6 +1,6 @@
 """One decoder-sized MatMul under each weight format, interleaved: time and SQNR.
 
-    python tools/bench_int8_kernels.py [--m 512 --k 2048 --n 6144] [--repeats 6] [--outliers]
+    python -m tools.bench_int8_kernels [--m 512 --k 2048 --n 6144] [--repeats 6] [--outliers]
 
 The 2B geometry's MLP up-projection by default (a 512-token prefill chunk, hidden 2048, MLP
 6144), random N(0, 0.02) weights and N(0, 1) activations; --outliers scales 4 input channels by

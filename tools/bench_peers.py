@@ -1,6 +1,6 @@
 """llama.cpp, onnxruntime-genai and OpenVINO beside our runtime on one checkpoint (issue 28).
 
-    python tools/bench_peers.py --ckpt runs/ck2b_tf \
+    python -m tools.bench_peers --ckpt runs/ck2b_tf \
         --bundle tok=runs/b2b_tf_tok_w7 --bundle int4=runs/b2b_tf_i4m_rtn-asym \
         [--llama-dir LLAMA_CPP] [--peers-python /work/peers-venv/bin/python \
          --builder-path /work/peers-venv/tf-builder] [--rounds 3] [--sides 512,256,128]

@@ -1,6 +1,6 @@
 """Runtime at real size: a released Qwen3-VL geometry's bundles against transformers, from a video.
 
-    python tools/bench_realsize.py --size 2b [--layers 28,24] [--precisions int8,int4]
+    python -m tools.bench_realsize --size 2b [--layers 28,24] [--precisions int8,int4]
                                    [--steps 5] [--work DIR] [--chunk 512] [--fast-action]
 
 Builds (once, cached in --work) a random bf16 checkpoint of the released geometry

@@ -1,6 +1,6 @@
 """Approximate KV reuse benchmark: steps/s of the reference, exact reuse and approximate reuse.
 
-    python tools/bench_reuse.py [--work DIR] [--precision int8] [--steps 48] [--fill 44]
+    python -m tools.bench_reuse [--work DIR] [--precision int8] [--steps 48] [--fill 44]
                                 [--refresh 4,8,16,0] [--decoder-chunk 512]
                                 [--size bench|2b|4b|8b [--layers TEXT,VISION]]
 

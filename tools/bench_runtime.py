@@ -1,8 +1,8 @@
 """Runtime benchmark: steady-state steps/s of the reference vs bundles, reuse on and off.
 
-    python tools/bench_runtime.py [--work DIR] [--precisions fp32,int8,int4] [--steps 8]
+    python -m tools.bench_runtime [--work DIR] [--precisions fp32,int8,int4] [--steps 8]
                                   [--decoder-chunks 0,512]
-    python tools/bench_runtime.py --size 2b ...   (real sizes: tools/bench_realsize.py)
+    python -m tools.bench_runtime --size 2b ...   (real sizes: tools/bench_realsize.py)
 
 On the "bench" checkpoint (29.5 M parameters, 4/8/32 frames at 512/256/128 = 2,048 visual
 tokens): exports one bundle per precision (cached in --work), then on the SAME frames measures

@@ -1,6 +1,6 @@
 """Load benchmark of memvln-edge serve on loopback: 1/2/4/8 concurrent robots on one server.
 
-    python tools/bench_serve.py [--size tiny|bench] [--precision fp32|int8] [--sessions 1,2,4,8]
+    python -m tools.bench_serve [--size tiny|bench] [--precision fp32|int8] [--sessions 1,2,4,8]
                                 [--steps 12] [--max-concurrent 2] [--work DIR] [--max-seconds 600]
 
 Builds the checkpoint of --size (tiny: 2 layers, a few tokens; bench: 29.5 M parameters, 4/8/32
@@ -182,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"skipped (over --max-seconds): {skipped}", file=sys.stderr)
     summary = {
         "bench": "serve",
-        "command": "python tools/bench_serve.py " + " ".join(argv or sys.argv[1:]),
+        "command": "python -m tools.bench_serve " + " ".join(argv or sys.argv[1:]),
         "size": args.size,
         "precision": args.precision,
         "profile": "cpu",

@@ -1,7 +1,7 @@
 """memvln-edge serve under an abusive client: 4 robots stepping over loopback, first alone, then
 while one more client does everything hostile the server must shrug off.
 
-    python tools/bench_serve_abuse.py [--size tiny|bench] [--robots 4] [--steps 40]
+    python -m tools.bench_serve_abuse [--size tiny|bench] [--robots 4] [--steps 40]
                                       [--abuse-rate R] [--max-concurrent 2] [--work DIR]
                                       [--max-seconds 600] [--rate-limit R] [--rate-burst N]
                                       [--session-rate-limit R]
@@ -486,7 +486,7 @@ def main(argv: list[str] | None = None) -> int:
     plan = memory_plan_mb(bundle, sessions)
     summary = {
         "bench": "serve_abuse",
-        "command": "python tools/bench_serve_abuse.py " + " ".join(argv or sys.argv[1:]),
+        "command": "python -m tools.bench_serve_abuse " + " ".join(argv or sys.argv[1:]),
         "size": args.size,
         "robots": args.robots,
         "steps_per_robot": args.steps,

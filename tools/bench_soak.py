@@ -1,11 +1,11 @@
 """Soak benchmark: many steps of the real control loop on the bench bundle, watching for leaks.
 
-    python tools/bench_soak.py [--work DIR] [--steps 10000] [--warmup 500] [--window 1000]
+    python -m tools.bench_soak [--work DIR] [--steps 10000] [--warmup 500] [--window 1000]
                                [--precision int8] [--profile cpu] [--counts 4,8,32]
                                [--resolutions 512,256,128]
                                [--video-frames 300] [--sample-every 100]
 
-Builds (once, cached in --work) the bench checkpoint (`tools/make_checkpoint.py --size bench`) and
+Builds (once, cached in --work) the bench checkpoint (`python -m tools.make_checkpoint --size bench`) and
 its bundle (`memvln-export --PRECISION`), writes a panning-scene video (tools.common's
 write_video) and replays it in a loop through the runtime's own video source (reopened at each
 end, like a looping camera file). The policy is the one `memvln-edge run --bundle B --video V
@@ -257,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "bench": "soak",
         "machine": host_description(),
-        "command": "python tools/bench_soak.py "
+        "command": "python -m tools.bench_soak "
         + " ".join(argv if argv is not None else sys.argv[1:]),
         "bundle": str(bundle),
         "precision": args.precision,

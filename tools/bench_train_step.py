@@ -1,6 +1,6 @@
 """Benchmark one optimisation step of tools/train_miniworld.py (not a test).
 
-    python tools/bench_train_step.py [--ckpt memvln_edge/data/miniworld-policy] [--steps 12]
+    python -m tools.bench_train_step [--ckpt memvln_edge/data/miniworld-policy] [--steps 12]
                                      [--configs 1:conv,1:linear,2:conv,2:linear,2:linear:batched]
                                      [--repeats 2]
 

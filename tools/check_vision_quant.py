@@ -1,6 +1,6 @@
 """Vision-graph parity of a quantised bundle vs its fp32 twin, on simulator frames vs white noise.
 
-    python tools/check_vision_quant.py --fp32 B32 --quant B8 [--env miniworld:rooms]
+    python -m tools.check_vision_quant --fp32 B32 --quant B8 [--env miniworld:rooms]
 
 Why it exists: quantised parity depends on the input distribution. It prints the SQNR (dB) of
 image_embeds and deepstack_embeds per tier resolution for MiniWorld frames and for white-noise

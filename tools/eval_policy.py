@@ -1,6 +1,6 @@
 """Evaluate a MemVLN checkpoint (or a random policy) on MiniWorld episodes with VLN-CE metrics.
 
-    python tools/eval_policy.py --ckpt DIR --env miniworld:hallway [--env miniworld:rooms]
+    python -m tools.eval_policy --ckpt DIR --env miniworld:hallway [--env miniworld:rooms]
                                 [--seeds 0-49] [--policy trained|random] [--shuffle-instructions]
                                 [--max-steps 500] [--seed 0] [--threads 1]
 

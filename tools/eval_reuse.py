@@ -1,6 +1,6 @@
 """Fidelity of approximate KV reuse on the shipped MiniWorld policy, against exact reuse.
 
-    python tools/eval_reuse.py [--work DIR] [--env miniworld:hallway] [--episodes 100]
+    python -m tools.eval_reuse [--work DIR] [--env miniworld:hallway] [--episodes 100]
                                [--seed 0] [--refresh 4,8,16,0] [--precision int8]
                                [--max-steps 500] [--profile cpu]
 

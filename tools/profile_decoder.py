@@ -1,6 +1,6 @@
 """Per-operator kernel time of one bundle's decoder step, from onnxruntime's own profiler.
 
-    python tools/profile_decoder.py BUNDLE [--new 1622] [--past 380] [--chunks 1] [--threads 2]
+    python -m tools.profile_decoder BUNDLE [--new 1622] [--past 380] [--chunks 1] [--threads 2]
                                            [--runs 5]
 
 Feeds random inputs of the bench shapes (NEW tokens after PAST cached ones, every new token

@@ -1,6 +1,6 @@
 """Peak memory of a command, and in which of its phases: RSS sampled with its last stderr line.
 
-    python tools/rss_trace.py [--interval 0.25] [--every 8] -- memvln-export --ckpt CK --out B --int8
+    python -m tools.rss_trace [--interval 0.25] [--every 8] -- memvln-export --ckpt CK --out B --int8
 
 Runs the command, samples the resident set (anonymous and file-backed, /proc/PID/status, the
 process and its direct children) every --interval seconds, and pairs each sample with the last

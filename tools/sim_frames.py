@@ -1,6 +1,6 @@
 """Write MiniWorld frames along expert trajectories to a folder of PNGs (calibration data).
 
-    python tools/sim_frames.py OUT [--env miniworld:rooms] [--env miniworld:hallway]
+    python -m tools.sim_frames OUT [--env miniworld:rooms] [--env miniworld:hallway]
                                [--seeds 6000-6003] [--every 1] [--resolution 96]
 
 `memvln-export --int8 --qdq --frames OUT` fits its activation scales to the first half of these

@@ -1,6 +1,6 @@
 """Train a small MemVLN policy on MiniWorld (behaviour cloning of the oracle expert, then DAgger).
 
-    python tools/train_miniworld.py --out DIR [--seed 0] [--episodes N] [--dagger-rounds K]
+    python -m tools.train_miniworld --out DIR [--seed 0] [--episodes N] [--dagger-rounds K]
                                     [--epochs E] [--threads T] [--rooms-twins] [--quick]
 
 Every decision is built by ReferencePolicy.build_inputs (episodic memory + SequenceAssembler +
