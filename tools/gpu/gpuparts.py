@@ -274,7 +274,7 @@ def device_steps(manifest: dict[str, Any], folder: str, tree: int) -> str:
 
 
 # --------------------------------------------------------------------------------------------
-# tools/gpu/prepare
+# python3 -m tools.gpu.prepare (tools/gpu/prepare.py)
 # --------------------------------------------------------------------------------------------
 
 PACKAGE = "onnxruntime-gpu"
