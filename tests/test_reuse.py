@@ -318,6 +318,33 @@ def test_forks_keep_their_own_reuse_state(fp32_bundle, frames):
     assert base.counters.decoder_calls == 0 and base._kv is None
 
 
+@pytest.mark.parametrize(
+    "kwargs",
+    [{}, {"reuse_mode": "approximate", "refresh": 4}, {"decoder_chunk": 7}, {"reuse": False}],
+    ids=["exact", "approximate-r4", "chunk7", "no-reuse"],
+)
+def test_kv_in_place_is_bit_identical_to_copied_kv(fp32_bundle, kwargs):
+    """The KV arena (GroupQueryAttention reading and writing one buffer per layer in place)
+    computes the same logits, bit for bit, and the same plans as a past fed as arrays; the
+    episode's KV stays in the arena between steps (nothing copied for an unmoved prefix)."""
+    frames = episode_frames(10)
+    in_place = OnnxPolicy(fp32_bundle, kv_in_place=True, **kwargs)
+    copied = OnnxPolicy(fp32_bundle, kv_in_place=False, **kwargs)
+    assert OnnxPolicy(fp32_bundle).kv_in_place  # the default for a fused CPU bundle
+    assert in_place.kv_in_place and not copied.kv_in_place
+    for a, b in zip(run(in_place, frames), run(copied, frames), strict=True):
+        np.testing.assert_array_equal(a.logits, b.logits)
+        assert (a.tokens_recomputed, a.tokens_reused, a.tokens_rerotated) == (
+            b.tokens_recomputed, b.tokens_reused, b.tokens_rerotated,
+        )  # fmt: skip
+    assert in_place._arena.holds(in_place._kv) and not copied._arena
+    fork = in_place.fork()
+    assert fork._arena is None  # a fork's KV is its own
+    for a, b in zip(run(fork, frames[:3]), run(copied, frames[:3]), strict=True):
+        np.testing.assert_array_equal(a.logits, b.logits)
+    assert fork._arena is not in_place._arena
+
+
 # ---------------------------------------------------------------------------- input checks
 
 

@@ -192,9 +192,19 @@ class NanDecoder:
         return getattr(self.session, name)
 
 
-def test_nan_logits_are_a_policy_fault(fp32_bundle):
-    policy = OnnxPolicy(fp32_bundle)
-    policy.runner.session = NanDecoder(policy.runner.session)
+@pytest.mark.parametrize("kv_in_place", [False, True])
+def test_nan_logits_are_a_policy_fault(fp32_bundle, kv_in_place):
+    policy = OnnxPolicy(fp32_bundle, kv_in_place=kv_in_place)
+    if kv_in_place:  # the arena's runs go through IO binding: poison what they return
+        run_in = policy.runner._run_in
+
+        def nan_run_in(feeds, arena):
+            logits, hidden = run_in(feeds, arena)
+            return np.full_like(logits, np.nan), hidden
+
+        policy.runner._run_in = nan_run_in
+    else:
+        policy.runner.session = NanDecoder(policy.runner.session)
     policy.reset("go")
     with pytest.raises(PolicyFault, match="non-finite"):
         policy.step(episode_frames(1)[0])
@@ -220,7 +230,7 @@ def test_nan_and_slow_sessions_emit_stop_first_in_the_loop(fp32_bundle):
             return self.session.run(names, feeds)
 
     for wrapper, reason in ((NanDecoder, "non-finite"), (SlowDecoder, "deadline")):
-        policy = OnnxPolicy(fp32_bundle)
+        policy = OnnxPolicy(fp32_bundle, kv_in_place=False)  # the wrappers see session.run
         policy.runner.session = wrapper(policy.runner.session)
         records, log = [], io.StringIO()
 

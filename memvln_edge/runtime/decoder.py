@@ -7,6 +7,14 @@
 One graph serves a full prefill (P = 0), the tokens after a reused prefix (past KV truncated to
 it), a prefill cut into calls that each attend to the KV of the ones before, and one appended
 token (the text-action baseline). Shapes come from the session's own static dims.
+
+A decoder whose attention is com.microsoft.GroupQueryAttention (the exporter's "fused" attention)
+can also run on a ``KVArena``: one buffer per layer, [1, kv, capacity, hd], bound as both the
+past input and the present output. GroupQueryAttention then reads the first P positions (its
+``seqlens_k``, from ``attention_mask``) and writes the n new ones after them in place, so a call
+copies no KV at all, where a past of P tokens otherwise costs a contiguous copy of the reused
+prefix and GroupQueryAttention's own copy of it into a new present (two copies of every reused
+token's KV on every step). The arithmetic is the same: the same kernel over the same values.
 """
 
 from __future__ import annotations
@@ -17,7 +25,60 @@ import numpy as np
 
 from memvln_edge.bundle import past_names, present_names
 
+PAST_PREFIX = past_names(0)[0].split(".")[0] + "."  # "past_key_values."
 KV = list[tuple[Any, Any]]  # per layer (key, value), each [1, kv_heads, tokens, head_dim]
+
+
+class KVArena:
+    """One episode's KV in place: per layer a key and a value buffer [1, kv, capacity, hd] that
+    GroupQueryAttention reads as past and writes as present (``DecoderRunner.prefill_in``).
+    ``length`` tokens are valid; ``views()`` is that KV as the arrays the rest of the runtime
+    reads (views into the buffers, no copy). Grows (one copy) when a sequence outgrows it."""
+
+    def __init__(self, runner: DecoderRunner, capacity: int) -> None:
+        self.runner = runner
+        self.length = 0
+        self.buffers: list[tuple[np.ndarray, np.ndarray]] = []
+        self._ort: list[tuple[Any, Any]] = []
+        self._views: KV | None = None
+        self.capacity = 0
+        self.ensure(capacity)
+
+    def ensure(self, capacity: int) -> None:
+        """Room for ``capacity`` tokens, keeping the valid ones."""
+        if capacity <= self.capacity:
+            return
+        import onnxruntime as ort
+
+        r, n = self.runner, self.length
+        shape = (1, r.num_kv_heads, capacity, r.head_dim)
+        old = self.buffers
+        self.buffers = [(np.zeros(shape, r.float_type), np.zeros(shape, r.float_type))
+                        for _ in range(r.num_layers)]  # fmt: skip
+        for (k, v), (k0, v0) in zip(self.buffers, old, strict=False):
+            k[:, :, :n], v[:, :, :n] = k0[:, :, :n], v0[:, :, :n]
+        self._ort = [(ort.OrtValue.ortvalue_from_numpy(k), ort.OrtValue.ortvalue_from_numpy(v))
+                     for k, v in self.buffers]  # fmt: skip
+        self.capacity = capacity
+        self._views = None
+
+    def views(self) -> KV:
+        """The valid KV, [1, kv, length, hd] per layer (the same list until the next change)."""
+        if self._views is None or self._views[0][0].shape[2] != self.length:
+            n = self.length
+            self._views = [(k[:, :, :n], v[:, :, :n]) for k, v in self.buffers]
+        return self._views
+
+    def holds(self, kv: KV | None) -> bool:
+        """Whether ``kv`` lives in this arena's buffers (its tokens are in place, from 0)."""
+        return kv is not None and np.may_share_memory(kv[0][0], self.buffers[0][0])
+
+    def put(self, layer: int, start: int, key: np.ndarray, value: np.ndarray) -> None:
+        """Write tokens [start, start + n) of one layer (numpy copes with overlapping sources)."""
+        k, v = self.buffers[layer]
+        n = key.shape[2]
+        k[:, :, start : start + n] = key
+        v[:, :, start : start + n] = value
 
 
 class DecoderOutput(NamedTuple):
@@ -49,6 +110,9 @@ class DecoderRunner:
         self.chunk = chunk
         self.outputs = ["action_logits", "last_hidden_state"]
         self.outputs += [n for i in range(self.num_layers) for n in present_names(i)]
+        # The layers whose attention is GroupQueryAttention, whose past and present can share a
+        # KVArena's buffers (the exporter's "fused" attention: every layer but the last).
+        self.shared_layers: frozenset[int] = frozenset()
 
     # -- feeds -------------------------------------------------------------------------------
     def empty_kv(self) -> KV:
@@ -123,6 +187,75 @@ class DecoderRunner:
 
     def one_token(self, embed: np.ndarray, position: int, past: KV) -> DecoderOutput:
         return self.run(self.token_feeds(embed, position, past))
+
+    # -- in place (GroupQueryAttention graphs) -------------------------------------------------
+    def prefill_in(
+        self,
+        arena: KVArena,
+        embeds: np.ndarray,
+        position_ids: np.ndarray,
+        visual_mask: np.ndarray,
+        deepstack: np.ndarray,
+        calls: int | None = None,
+    ) -> DecoderOutput:
+        """``prefill`` after the arena's ``length`` tokens, writing the new tokens' KV into it
+        (``length`` grows by n); ``presents`` are the arena's views."""
+        n = embeds.shape[0]
+        arena.ensure(arena.length + n)
+        if calls is None:
+            calls = 1 if self.chunk <= 0 else -(-n // self.chunk)
+        bounds = [round(i * n / calls) for i in range(calls + 1)]
+        v0, runs = 0, 0
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            v1 = v0 + int(visual_mask[a:b].sum())
+            feeds = self.feeds(
+                embeds[a:b], position_ids[:, a:b], visual_mask[a:b], deepstack[:, v0:v1]
+            )
+            feeds["attention_mask"] = np.ones((1, arena.length + b - a), dtype=np.int64)
+            logits, hidden = self._run_in(feeds, arena)
+            arena.length += b - a
+            v0, runs = v1, runs + 1
+        return DecoderOutput(logits, hidden, arena.views(), runs)
+
+    def one_token_in(self, arena: KVArena, embed: np.ndarray, position: int) -> DecoderOutput:
+        positions = np.full((3, 1), position, dtype=np.int64)
+        return self.prefill_in(arena, embed, positions, np.zeros(1, bool), self.no_deepstack())
+
+    def _run_in(self, feeds: dict[str, Any], arena: KVArena) -> tuple[np.ndarray, np.ndarray]:
+        """One run with every GroupQueryAttention layer's past input and present output bound to
+        the arena's buffers (the same memory: GroupQueryAttention's shared-buffer mode). The
+        other layers (the exporter's last layer, eager: its one query sees every key) read a
+        contiguous copy of their past and their new tokens' KV is copied into the arena."""
+        import onnxruntime as ort
+
+        binding = self.session.io_binding()
+        binding.bind_output("action_logits", "cpu")  # first: get_outputs() keeps bind order
+        binding.bind_output("last_hidden_state", "cpu")
+        for name, value in feeds.items():
+            if not name.startswith(PAST_PREFIX):  # the empty pasts feeds() adds
+                binding.bind_ortvalue_input(name, ort.OrtValue.ortvalue_from_numpy(value))
+        copied, bound = [], 2  # (layer, index of its present key in get_outputs())
+        for i, (k, v) in enumerate(arena._ort):
+            if i in self.shared_layers:
+                for name, value in zip(past_names(i), (k, v), strict=True):
+                    binding.bind_ortvalue_input(name, value)
+                for name, value in zip(present_names(i), (k, v), strict=True):
+                    binding.bind_ortvalue_output(name, value)
+            else:
+                for name, buf in zip(past_names(i), arena.buffers[i], strict=True):
+                    past = np.ascontiguousarray(buf[:, :, : arena.length])
+                    binding.bind_ortvalue_input(name, ort.OrtValue.ortvalue_from_numpy(past))
+                for name in present_names(i):
+                    binding.bind_output(name, "cpu")
+                copied.append((i, bound))
+            bound += 2
+        self.session.run_with_iobinding(binding)
+        out = binding.get_outputs()
+        n = arena.length
+        for i, j in copied:
+            key, value = out[j].numpy(), out[j + 1].numpy()
+            arena.put(i, n, key[:, :, n:], value[:, :, n:])
+        return out[0].numpy(), out[1].numpy()
 
     def _run(self, feeds: dict[str, Any]) -> list[Any]:
         return self.session.run(self.outputs, feeds)

@@ -34,7 +34,7 @@ from memvln_edge.errors import BundleError, one_line
 from memvln_edge.memory import TIER_NAMES, EpisodicMemory, tokens_per_frame
 from memvln_edge.policy import PolicyFault, StepOutput, argmax_action
 from memvln_edge.preprocess import preprocess_frame
-from memvln_edge.runtime.decoder import KV, DecoderOutput, DecoderRunner
+from memvln_edge.runtime.decoder import KV, DecoderOutput, DecoderRunner, KVArena
 from memvln_edge.runtime.reuse_plan import ReusePlan, plan_step
 from memvln_edge.runtime.sessions import SessionConfig, make_session
 from memvln_edge.spec import PyramidConfig
@@ -88,11 +88,15 @@ class OnnxPolicy:
         reuse_mode: str = "exact",
         refresh: int | None = None,
         vision: bool = True,
+        kv_in_place: bool | None = None,
     ) -> None:
         """``vision=False`` opens no vision session: every frame must then be stepped as a
         FrameEntry that already holds its vision outputs at each resolution the episode shows it
         at (export validation, which runs the vision graph alone in an earlier phase so that
-        one large session is resident at a time)."""
+        one large session is resident at a time). ``kv_in_place``: keep the episode's KV in one
+        buffer per layer that the decoder reads and writes in place (runtime/decoder.py,
+        KVArena); default: when the decoder's attention is GroupQueryAttention ("fused") and
+        its outputs stay on the host (no IO binding)."""
         from memvln_edge.bundle import Bundle
 
         if reuse_mode not in REUSE_MODES:
@@ -138,6 +142,13 @@ class OnnxPolicy:
         decoder = make_session(b.graph_path("decoder"), self.session_config)
         b.check_session_io("decoder", decoder)
         self.runner = DecoderRunner(decoder, io_binding, decoder_chunk)
+        if kv_in_place is None:
+            fused = b.manifest.optimizer.get("attention") == "fused"
+            kv_in_place = fused and not self.runner.io_binding
+        self.kv_in_place = bool(kv_in_place)
+        if self.kv_in_place:  # the exporter's fused layers: all but the last (eager, last-only)
+            self.runner.shared_layers = frozenset(range(self.runner.num_layers - 1))
+        self._arena: KVArena | None = None  # allocated at the first decision, one per fork
         self._lm_head = None
         self.embed_table = b.embeddings()
         self.rerotator = None
@@ -195,6 +206,7 @@ class OnnxPolicy:
             if self.vision is not None:
                 other.vision_tables = self._tables(other.pyramid)
         other.memory = EpisodicMemory(other.pyramid)
+        other._arena = None  # its own KV buffers
         other.counters = Counters()
         other._prompt, other._text_embeds = None, {}
         other._clear_decisions()
@@ -389,6 +401,8 @@ class OnnxPolicy:
         """Run the plan's compute segments in sequence order, each attending to the KV of every
         token before it: cached segments are appended (re-rotated if moved) to the KV the
         previous call returned."""
+        if self.kv_in_place:
+            return self._decode_in_place(seq, plan, timings)
         past: KV | None = None
         pending = []
         try:
@@ -411,6 +425,75 @@ class OnnxPolicy:
         self.counters.reused_tokens += plan.reused
         self.counters.rerotated_tokens += plan.rerotated
         return out.action_logits[0]
+
+    def _arena_for(self, tokens: int) -> KVArena:
+        """This policy's KV arena with room for ``tokens`` (first use: the full pyramid's
+        sequence at this prompt, so that an episode's growing sequence is not copied)."""
+        if self._arena is None:
+            d, prompt, p = self.bundle.dims, self._prompt, self.pyramid
+            text = len(prompt.head_ids) + len(prompt.tail_ids) + 16 if prompt else 128
+            full = text + sum(
+                c * (tokens_per_frame(r, d.patch_size, d.merge_size) + 2)
+                for c, r in zip(p.counts, p.resolutions, strict=True)
+            )
+            self._arena = KVArena(self.runner, max(tokens, full))
+        self._arena.ensure(tokens)
+        return self._arena
+
+    def _decode_in_place(
+        self, seq: TokenSequence, plan: ReusePlan, timings: dict[str, float]
+    ) -> np.ndarray:
+        """``_decode`` on the arena: a cached segment already where the plan wants it (the
+        exact prefix) costs nothing; one that moved is copied (re-rotated) to its new place;
+        compute segments write their KV in place. Sources are read before anything is written
+        over them when every cached segment moves left or stays (src >= start, which the
+        segments' order then guarantees); otherwise the previous KV is copied first."""
+        arena = self._arena_for(len(seq))
+        source, in_place = self._kv, arena.holds(self._kv)
+        cached = [s for s in plan.segments if not s.compute]
+        if in_place and not all(s.src >= s.start for s in cached):
+            source, in_place = [(k.copy(), v.copy()) for k, v in source], False
+        try:
+            arena.length = 0
+            for seg in plan.segments:
+                if seg.compute:
+                    out = self.runner.prefill_in(arena, *self._inputs(seq, seg.start, seg.end))
+                    self.counters.decoder_runs += out.runs
+                    continue
+                if not (in_place and seg.src == seg.start and not seg.moved):
+                    self._place(arena, source, seg, seq, timings)
+                arena.length = seg.end
+        except Exception as exc:
+            self._prev, self._kv, arena.length = None, None, 0
+            raise PolicyFault(f"decoder failed: {one_line(exc)}") from exc
+        self._kv = arena.views()
+        self.last_hidden = out.last_hidden
+        self.counters.decoder_calls += 1
+        self.counters.decoder_tokens += plan.recomputed
+        self.counters.reused_tokens += plan.reused
+        self.counters.rerotated_tokens += plan.rerotated
+        return out.action_logits[0]
+
+    def _place(
+        self, arena: KVArena, source: KV, seg: Any, seq: TokenSequence, timings: dict[str, float]
+    ) -> None:
+        """Copy one cached segment's KV from ``source`` to its place, keys re-rotated if it
+        moved."""
+        t0 = time.perf_counter()
+        turn = None
+        if seg.moved:
+            delta = (
+                seq.position_ids[:, seg.start : seg.end]
+                - self._prev.position_ids[:, seg.src : seg.src + len(seg)]
+            )
+            turn = self.rerotator.tables(delta)
+        for i, (k, v) in enumerate(source):
+            key = k[:, :, seg.src : seg.src + len(seg)]
+            if turn is not None:
+                key = self.rerotator.apply(key, *turn)
+            arena.put(i, seg.start, key, v[:, :, seg.src : seg.src + len(seg)])
+        if seg.moved or seg.src != seg.start:
+            timings["rerotate"] = timings.get("rerotate", 0.0) + _ms(t0)
 
     def _extend(
         self,
@@ -474,7 +557,11 @@ class OnnxPolicy:
         for _ in range(n_tokens - 1):
             (logits,) = self._lm_head.run(["logits"], {"last_hidden_state": hidden})
             token = int(np.argmax(logits[0]))
-            out = self.runner.one_token(self._embed((token,)), position, self._kv)
+            if self.kv_in_place:
+                arena = self._arena_for(len(seq) + n_tokens)
+                out = self.runner.one_token_in(arena, self._embed((token,)), position)
+            else:
+                out = self.runner.one_token(self._embed((token,)), position, self._kv)
             hidden, self._kv = out.last_hidden, out.presents
             position += 1
         self._prev = None  # the KV now holds generated tokens: never reuse it as a prefix
