@@ -88,6 +88,20 @@ def start_server(
     raise RuntimeError(f"serve exited ({proc.wait()}) before listening")
 
 
+class RobotFailed(RuntimeError):
+    """A robot's call was refused or failed: the run measures nothing."""
+
+    def __init__(self, errors: list[str] | None) -> None:
+        errors = errors or ["(no error recorded)"]
+        hint = ""
+        if any("session-rate-limit" in e for e in errors):
+            hint = (
+                "; a robot stepping faster than serve's --session-rate-limit is refused by "
+                "design (a fast host and a tiny model): pass --session-rate-limit 0 or a higher one"
+            )
+        super().__init__(f"a robot failed ({len(errors)} errors), first: {errors[0]}{hint}")
+
+
 def robot(target: str, index: int, steps: int, shape, out: dict, barrier) -> None:
     try:
         _robot(target, index, steps, shape, out, barrier)
@@ -301,7 +315,7 @@ def run_robots(
     try:
         barrier.wait(timeout=300)  # every robot's cold step done
     except threading.BrokenBarrierError:
-        raise RuntimeError(f"a robot failed: {out.get('errors')}") from None
+        raise RobotFailed(out.get("errors")) from None
     if abuser is None:
         cpu0 = cpu_s(server_pid)  # the server's CPU over the timed steps
     for t in threads:
@@ -312,7 +326,7 @@ def run_robots(
         report = json.loads(out_text.strip().splitlines()[-1])
     server_cpu = cpu_s(server_pid) - cpu0
     if sum(1 for k in out if isinstance(k, int)) < n:
-        raise RuntimeError(f"a robot failed: {out.get('errors')}")
+        raise RobotFailed(out.get("errors"))
     rtt = np.concatenate([out[i]["rtt"] for i in range(n)])
     wall = max(out[i]["wall_s"] for i in range(n))
     return {
@@ -434,6 +448,7 @@ def main(argv: list[str] | None = None) -> int:
     proc, port = start_server(bundle, token_file, sessions, streams, args.max_concurrent, rate)
     target = f"127.0.0.1:{port}"
     runs = []
+    failed = None
     try:
         shape = (h, w, 3)
         run_robots(
@@ -462,12 +477,17 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
         peak = status_mb(proc.pid, "VmHWM")
+    except RobotFailed as exc:
+        failed = exc
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
             proc.wait(timeout=30)
         except subprocess.TimeoutExpired:
             proc.kill()
+    if failed is not None:
+        print(f"error: {failed}", file=sys.stderr)
+        return 1
     alone = [r for r in runs if not r["abuse"]]
     abused = [r for r in runs if r["abuse"]]
     base_rate = float(np.mean([r["steps_per_s"] for r in alone])) if alone else None
