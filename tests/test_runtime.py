@@ -567,6 +567,14 @@ def test_profile_decoder_tool_reports_per_operator_time(fp32_bundle):
     assert report["chunks"] == 2 and report["step_ms_median"] > 0
     assert "GroupQueryAttention" in report["ops"]  # the fused decoder the fixture exports
     assert abs(sum(op["share"] for op in report["ops"].values()) - 1.0) < 1e-6
+    both = subprocess.run(
+        [*cmd, "--past", "5", "--runs", "2", "--kv", "both"],
+        capture_output=True, text=True, timeout=120, cwd=ROOT,
+    )  # fmt: skip
+    assert both.returncode == 0, both.stderr
+    report = json.loads(both.stdout.strip().splitlines()[-1])
+    assert set(report["step_ms"]) == {"copied", "in-place"}
+    assert all(t["min"] > 0 for t in report["step_ms"].values())
 
 
 def test_bench_runtime_speed_bound_arithmetic():

@@ -1,7 +1,7 @@
 """Per-operator kernel time of one bundle's decoder step, from onnxruntime's own profiler.
 
     python -m tools.profile_decoder BUNDLE [--new 1622] [--past 380] [--chunks 1] [--threads 2]
-                                           [--runs 5]
+                                           [--runs 5] [--kv copied|in-place|both]
 
 Feeds random inputs of the bench shapes (NEW tokens after PAST cached ones, every new token
 visual, so DeepStack runs) through the runtime's DecoderRunner, optionally as --chunks equal
@@ -31,6 +31,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--chunks", type=int, default=1, help="equal decoder calls per step")
     parser.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
     parser.add_argument("--runs", type=int, default=5, help="timed steps after one warm-up")
+    parser.add_argument(
+        "--kv",
+        choices=("copied", "in-place", "both"),
+        default="copied",
+        help="the past KV fed as arrays (copied into each present), held in one KVArena that "
+        "GroupQueryAttention reads and writes in place (fused bundles), or both, taking turns",
+    )
     args = parser.parse_args(argv)
     for key in ("new", "chunks", "threads", "runs"):
         if getattr(args, key) < 1:
@@ -44,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from memvln_edge.bundle import Bundle
     from memvln_edge.errors import MemVLNError
-    from memvln_edge.runtime.decoder import DecoderRunner
+    from memvln_edge.runtime.decoder import DecoderRunner, KVArena
     from memvln_edge.runtime.sessions import EXACT_U8S8
 
     try:
@@ -76,22 +83,39 @@ def main(argv: list[str] | None = None) -> int:
     positions = np.tile(np.arange(args.past, args.past + args.new)[None], (3, 1))
     visual = np.ones(args.new, dtype=bool)
 
-    def step() -> None:
-        runner.prefill(embeds, positions, visual, deep, past, calls=args.chunks)
+    modes = ("copied", "in-place") if args.kv == "both" else (args.kv,)
+    arena = None
+    if "in-place" in modes:
+        if bundle.manifest.optimizer.get("attention") != "fused":
+            print("error: --kv in-place needs a fused-attention bundle", file=sys.stderr)
+            return 2
+        runner.shared_layers = frozenset(range(d.num_layers - 1))  # as OnnxPolicy sets it
+        arena = KVArena(runner, args.past + args.new)
+        for i, (k, v) in enumerate(past):
+            arena.put(i, 0, k, v)
 
-    step()
-    times = []
+    def step(mode: str) -> None:
+        if mode == "copied":
+            runner.prefill(embeds, positions, visual, deep, past, calls=args.chunks)
+        else:
+            arena.length = args.past
+            runner.prefill_in(arena, embeds, positions, visual, deep, calls=args.chunks)
+
+    for mode in modes:
+        step(mode)
+    times: dict[str, list[float]] = {m: [] for m in modes}
     for _ in range(args.runs):
-        t0 = time.perf_counter()
-        step()
-        times.append((time.perf_counter() - t0) * 1000.0)
+        for mode in modes:  # taking turns
+            t0 = time.perf_counter()
+            step(mode)
+            times[mode].append((time.perf_counter() - t0) * 1000.0)
     events = json.loads(Path(sess.end_profiling()).read_text())
     per_op: collections.Counter = collections.Counter()
     for e in events:
         if e.get("cat") == "Node" and e["name"].endswith("_kernel_time"):
             per_op[e["args"]["op_name"]] += e["dur"]
     total = sum(per_op.values())
-    steps = args.runs + 1  # the profiler also saw the warm-up
+    steps = (args.runs + 1) * len(modes)  # the profiler also saw the warm-ups
     table = {
         op: {"ms_per_step": us / steps / 1000.0, "share": us / total}
         for op, us in per_op.most_common()
@@ -108,8 +132,13 @@ def main(argv: list[str] | None = None) -> int:
                 "past": args.past,
                 "chunks": args.chunks,
                 "threads": args.threads,
-                "step_ms_median": float(np.median(times)),
-                "step_ms_min": float(np.min(times)),
+                "kv": args.kv,
+                "step_ms_median": float(np.median(times[modes[0]])),
+                "step_ms_min": float(np.min(times[modes[0]])),
+                "step_ms": {
+                    m: {"median": float(np.median(t)), "min": float(np.min(t))}
+                    for m, t in times.items()
+                },
                 "ops": table,
             }
         )
