@@ -252,14 +252,20 @@ def attend(
     scale: float,
 ) -> torch.Tensor:
     """Eager grouped-query attention, the one in this file: q [B, heads, Lq, D] over k, v
-    [B, kv_heads, T, D] plus the additive ``bias`` (broadcast to [B, heads, Lq, T]) ->
-    [B, Lq, heads * D]. Query head i reads key/value head i // (heads / kv_heads)."""
+    [B, kv_heads, T, D] plus the additive ``bias`` [B, 1, Lq or 1, T] (broadcast over heads) ->
+    [B, Lq, heads * D]. Query head i reads key/value head i // (heads / kv_heads).
+
+    The queries of one key/value head are grouped into one [rep * Lq, D] matrix and multiplied
+    with that head's keys and values as they are, so no [B, heads, T, D] copy of the KV is made
+    (an Expand of the whole past per call in ONNX): the same dot products, fewer bytes moved."""
     b, heads, lq, d = q.shape
     t, rep = k.shape[2], heads // kv_heads
-    kr = k[:, :, None].expand(b, kv_heads, rep, t, d).reshape(b, heads, t, d)
-    vr = v[:, :, None].expand(b, kv_heads, rep, t, d).reshape(b, heads, t, d)
-    scores = torch.matmul(q, kr.transpose(-1, -2)) * scale + bias
-    return torch.matmul(torch.softmax(scores, dim=-1), vr).transpose(1, 2).reshape(b, lq, -1)
+    qg = q.reshape(b, kv_heads, rep * lq, d)
+    scores = torch.matmul(qg, k.transpose(-1, -2)).reshape(b, kv_heads, rep, lq, t)
+    scores = scores * scale + bias[:, :, None]
+    probs = torch.softmax(scores, dim=-1).reshape(b, kv_heads, rep * lq, t)
+    out = torch.matmul(probs, v).reshape(b, heads, lq, d)
+    return out.transpose(1, 2).reshape(b, lq, -1)
 
 
 def gqa(
