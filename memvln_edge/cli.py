@@ -24,8 +24,7 @@ from memvln_edge import sources
 from memvln_edge.assembler import check_instruction
 from memvln_edge.bundle import Bundle
 from memvln_edge.defaults import ExportInterrupted, default_bundle
-from memvln_edge.errors import MemVLNError
-from memvln_edge.evaluation.records import SettingError
+from memvln_edge.errors import MemVLNError, flagged
 from memvln_edge.factory import onnx_policy
 from memvln_edge.profiles import DeviceProfile, load_profile
 from memvln_edge.runtime import memplan
@@ -382,7 +381,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except MemVLNError as exc:  # a SettingError names fields: its flags instead
-        print(f"error: {exc.flagged() if isinstance(exc, SettingError) else exc}", file=sys.stderr)
+        print(f"error: {flagged(exc)}", file=sys.stderr)
         return 2
     except ExportInterrupted as exc:  # before any step: there was nothing to STOP
         print(f"error: {exc}", file=sys.stderr)

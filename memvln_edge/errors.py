@@ -8,7 +8,9 @@ else that escapes is a bug and keeps its traceback.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 
 class MemVLNError(ValueError):
@@ -32,6 +34,37 @@ class ProfileError(MemVLNError):
 
 class SourceError(MemVLNError):
     """A frame source that cannot be opened or read."""
+
+
+class Field(str):
+    """A setting's name inside a SettingError: its path in Python (``max_steps``, ``reuse.mode``);
+    ``flag`` is the command-line flag that sets it."""
+
+    def flag(self, flags: Mapping[str, str] | None = None) -> str:
+        """``flags[self]`` where the CLI names it so, else ``--`` and the last part, dashed."""
+        if flags and self in flags:
+            return flags[self]
+        return "--" + self.rpartition(".")[2].replace("_", "-")
+
+
+class SettingError(MemVLNError):
+    """A bad setting, named by its field (``episodes 0 is not valid; ...``): ``template`` is
+    formatted with ``parts``, the ``Field`` among them as field names; ``flagged(flags)`` is the
+    same message naming them as command-line flags (``--episodes 0 ...``), for a CLI to print.
+    Every dataclass that checks itself raises these; only a CLI maps fields to flags."""
+
+    def __init__(self, template: str, *parts: Any) -> None:
+        self.template, self.parts = template, parts
+        super().__init__(template.format(*parts))
+
+    def flagged(self, flags: Mapping[str, str] | None = None) -> MemVLNError:
+        names = (p.flag(flags) if isinstance(p, Field) else p for p in self.parts)
+        return MemVLNError(self.template.format(*names))
+
+
+def flagged(exc: MemVLNError, flags: Mapping[str, str] | None = None) -> MemVLNError:
+    """``exc`` as a CLI prints it: a SettingError's fields named as flags, any other as is."""
+    return exc.flagged(flags) if isinstance(exc, SettingError) else exc
 
 
 def one_line(exc: BaseException, limit: int = 300) -> str:

@@ -11,34 +11,13 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from memvln_edge.errors import MemVLNError
+from memvln_edge.errors import Field, SettingError
 from memvln_edge.metrics import VLNCE_MAX_STEPS
 from memvln_edge.policy import Policy
 from memvln_edge.sim import Episode, make_episodes, parse_env_spec
 
 # Bumped when the layout of a results.jsonl line changes: old lines then no longer match.
 RESULTS_VERSION = 1
-
-
-class Field(str):
-    """A setting's name inside a SettingError: the field in Python, its flag on a command line."""
-
-    def flag(self) -> str:
-        return "--" + self.replace("_", "-")
-
-
-class SettingError(MemVLNError):
-    """A bad setting, named by its field (``episodes 0 is not valid; ...``): ``template`` is
-    formatted with ``parts``, the ``Field`` among them as field names; ``flagged()`` is the same
-    message naming them as command-line flags (``--episodes 0 ...``), for a CLI to print."""
-
-    def __init__(self, template: str, *parts: Any) -> None:
-        self.template, self.parts = template, parts
-        super().__init__(template.format(*parts))
-
-    def flagged(self) -> MemVLNError:
-        flags = (p.flag() if isinstance(p, Field) else p for p in self.parts)
-        return MemVLNError(self.template.format(*flags))
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from memvln_edge.evaluation.records import EvalSettings, Field, ModelEntry, SettingError
+from memvln_edge.errors import Field, SettingError
+from memvln_edge.evaluation.records import EvalSettings, ModelEntry
 
 RESULTS_FILE = "results.jsonl"
 CONFIG_FILE = "config.json"
