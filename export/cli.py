@@ -19,9 +19,11 @@ import json
 import signal
 import sys
 import threading
+from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import Any
 
-from memvln_edge.errors import MemVLNError
+from memvln_edge.errors import Field, MemVLNError, SettingError, flagged
 from memvln_edge.profiles import load_profile
 from memvln_edge.runtime.info import GPU_PROVIDERS
 from memvln_export.calibrate import load_frames
@@ -179,138 +181,256 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 INT8_RECIPES = ("smooth", "dynamic", "blockwise", "token")
+# Field -> flag where the flag is not the field dashed (memvln_edge.flags has run's table).
+FLAGS = {"validate": "--no-validate"}
 
 
-def _options(args: argparse.Namespace):
-    keep = frozenset(k.strip() for k in args.keep_fp.split(",") if k.strip())
-    profile = None
-    if args.profile is not None:
-        profile = load_profile(args.profile)
-    qdq = args.qdq if args.qdq is not None else default_qdq(args.precision, profile)
-    args.int8_recipe_given = args.int8_recipe is not None or args.smooth_alpha is not None
-    args.int8_recipe = args.int8_recipe or "token"
-    args.smooth_alpha = DEFAULT_SMOOTH_ALPHA if args.smooth_alpha is None else args.smooth_alpha
-    if qdq and args.qdq is None and not args.quiet:
-        print(
-            f"memvln-export: --profile {args.profile} runs on CUDA/TensorRT, which have no "
-            "kernels for dynamic int8: exporting static int8 (--qdq; pass --no-qdq to override)",
-            file=sys.stderr,
+def _check(ok: bool, template: str, *parts: Any) -> None:
+    if not ok:
+        raise SettingError(template, *parts)
+
+
+@dataclass(frozen=True)
+class ExportRequest:
+    """memvln-export's flags, one field each (``from_args``), checked on their own here;
+    ``options()`` resolves the defaults a --profile sets and reads the files. Raises
+    SettingError naming fields (the CLI names their flags)."""
+
+    ckpt: Path
+    out: Path
+    precision: str
+    block_size: int = 32
+    qdq: bool | None = None  # None: static int8 for a --profile on CUDA/TensorRT
+    calibration_steps: int | None = None  # None: 8
+    frames: Path | None = None
+    int4_algorithm: str = "rtn-asym"
+    int4_form: str | None = None  # None: the profile's default
+    int4_accuracy: int = 4
+    attention: str | None = None  # None: the profile's default
+    resolutions: str = ""
+    profile: str | None = None
+    keep_fp: str = ""
+    int8_recipe: str | None = None  # None: token
+    int8_weight_bits: int | None = None  # None: 7
+    smooth_alpha: float | None = None  # None: DEFAULT_SMOOTH_ALPHA
+    text_head: bool = False
+    validate: bool = True
+    force: bool = False
+    overwrite: bool = False
+    steps: int = 6
+    validation_frames: str | None = None
+    seed: int = 0
+    threads: int = 2
+    quiet: bool = False
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> ExportRequest:
+        return cls(**{f.name: getattr(args, f.name) for f in fields(cls)})
+
+    def __post_init__(self) -> None:
+        _check(
+            self.precision == "int4" or (self.int4_form is None and self.int4_accuracy == 4),
+            "{}/{} apply to --int4 only; got --{}",
+            Field("int4_form"),
+            Field("int4_accuracy"),
+            self.precision,
         )
-    if args.precision != "int4" and (args.int4_form is not None or args.int4_accuracy != 4):
-        raise MemVLNError(
-            f"--int4-form/--int4-accuracy apply to --int4 only; got --{args.precision}"
+        recipe = self.recipe
+        _check(
+            recipe in INT8_RECIPES,
+            "{} {!r}; expected one of {}",
+            Field("int8_recipe"),
+            recipe,
+            ", ".join(INT8_RECIPES),
         )
-    int4_form = args.int4_form or default_int4_form(profile)
-    if (
-        args.int4_form is None
-        and int4_form != "mixed"
-        and args.precision == "int4"
-        and not args.quiet
-    ):
-        print(
-            f"memvln-export: --profile {args.profile} runs on CUDA/TensorRT, which have no "
-            "kernels for dynamic int8: exporting --int4-form fp16 (every decoder MatMul 4-bit "
-            "MatMulNBits computing in float16, vision in float16; pass --int4-form mixed to "
-            "override)",
-            file=sys.stderr,
+        _check(
+            self.int8_weight_bits is None or recipe == "token",
+            "{} applies to --int8 {} token only",
+            Field("int8_weight_bits"),
+            Field("int8_recipe"),
         )
-    if args.int8_weight_bits is not None and args.int8_recipe != "token":
-        raise MemVLNError("--int8-weight-bits applies to --int8 --int8-recipe token only")
-    quant = QuantConfig(
-        args.precision,
-        args.block_size,
-        args.int4_algorithm,
-        keep,
-        static=qdq,
-        smooth_alpha=_smooth_alpha(args, qdq),
-        blockwise=args.int8_recipe == "blockwise",
-        per_token=args.int8_recipe == "token" and args.precision == "int8" and not qdq,
-        int8_weight_bits=args.int8_weight_bits or 7,
-        int4_form=int4_form,
-        accuracy_level=args.int4_accuracy,
-    ).validate()
-    if not qdq and args.calibration_steps is not None:
-        raise MemVLNError("--calibration-steps applies to --int8 --qdq only")
-    calibration_steps = 8 if args.calibration_steps is None else args.calibration_steps
-    if calibration_steps < 2:
-        raise MemVLNError(
-            f"--calibration-steps {calibration_steps}; expected at least 2 (the suffix "
-            "case needs a previous step)"
+        _check(
+            self.steps >= 2,
+            "{} {}; expected at least 2 (the suffix check needs a previous step)",
+            Field("steps"),
+            self.steps,
         )
-    if args.block_size != 32 and args.precision != "int4" and not quant.blockwise:
-        raise MemVLNError(
-            f"--block-size {args.block_size} applies to --int4 and --int8 --int8-recipe "
-            f"blockwise only; got --{args.precision}"
+        _check(
+            self.threads >= 1,
+            "{} {}; expected a positive integer",
+            Field("threads"),
+            self.threads,
         )
-    if args.steps < 2:
-        raise MemVLNError(
-            f"--steps {args.steps}; expected at least 2 (the suffix check needs a previous step)"
+        self.counts  # noqa: B018 - checked now
+        self.extra_resolutions  # noqa: B018
+
+    @property
+    def recipe(self) -> str:
+        return self.int8_recipe or "token"
+
+    @property
+    def counts(self) -> tuple[int, int, int] | None:
+        """--validation-frames as three frame counts; None: the checkpoint's pyramid."""
+        text = self.validation_frames
+        if text is None:
+            return None
+        items = [x.strip() for x in text.split(",")]
+        _check(
+            len(items) == 3
+            and all(x.isascii() and x.isdigit() for x in items)
+            and int(items[0]) >= 1,
+            "{} {!r}; expected three frame counts (immediate, short-term, long-term) such as "
+            "1,1,2, the first at least 1",
+            Field("validation_frames"),
+            text,
         )
-    if args.threads < 1:
-        raise MemVLNError(f"--threads {args.threads}; expected a positive integer")
-    if not args.ckpt.is_dir():
-        raise MemVLNError(
-            f"--ckpt {args.ckpt}: not a directory; expected a MemVLN checkpoint directory"
-        )
-    extra = _extra_resolutions(args, profile)
-    images = None
-    if args.frames is not None:  # last of the checks: it decodes every image
-        images = load_frames(args.frames)
-        if qdq and len(images) < 2:
-            raise MemVLNError(
-                f"--frames {args.frames}: {len(images)} image; expected at least 2 with --qdq "
-                "(the first half of the files calibrates, the second half validates)"
+        return tuple(int(x) for x in items)  # type: ignore[return-value]
+
+    @property
+    def extra_resolutions(self) -> frozenset[int]:
+        """--resolutions, each a positive multiple of 32."""
+        extra: set[int] = set()
+        for item in (x.strip() for x in self.resolutions.split(",")):
+            if not item:
+                continue
+            _check(
+                item.isascii() and item.isdigit() and int(item) > 0 and int(item) % 32 == 0,
+                "{}: {!r} is not valid; expected positive multiples of 32 (patch 16, 2x2 "
+                "merge), e.g. 384,192,96",
+                Field("resolutions"),
+                item,
             )
-    attention = args.attention or default_attention(args.precision, profile, quant.int4_form)
-    if args.attention is None and attention != "fused" and not args.quiet:
-        print(
-            f"memvln-export: --profile {args.profile} runs on CUDA, whose GroupQueryAttention is "
-            f"float16-only: exporting this {args.precision} bundle with --attention eager "
-            "(pass --attention fused to override)",
-            file=sys.stderr,
+            extra.add(int(item))
+        return frozenset(extra)
+
+    def _note(self, text: str) -> None:
+        if not self.quiet:
+            print(f"memvln-export: {text}", file=sys.stderr)
+
+    def options(self) -> ExportOptions:
+        """The ExportOptions these flags ask for: the --profile's defaults resolved (each one
+        said on stderr), the checkpoint directory checked and --frames decoded. Raises
+        MemVLNError (one line)."""
+        profile = load_profile(self.profile) if self.profile is not None else None
+        qdq = self.qdq if self.qdq is not None else default_qdq(self.precision, profile)
+        if qdq and self.qdq is None:
+            self._note(
+                f"--profile {self.profile} runs on CUDA/TensorRT, which have no kernels for "
+                "dynamic int8: exporting static int8 (--qdq; pass --no-qdq to override)"
+            )
+        int4_form = self.int4_form or default_int4_form(profile)
+        if self.int4_form is None and int4_form != "mixed" and self.precision == "int4":
+            self._note(
+                f"--profile {self.profile} runs on CUDA/TensorRT, which have no kernels for "
+                "dynamic int8: exporting --int4-form fp16 (every decoder MatMul 4-bit "
+                "MatMulNBits computing in float16, vision in float16; pass --int4-form mixed to "
+                "override)"
+            )
+        keep = frozenset(k.strip() for k in self.keep_fp.split(",") if k.strip())
+        quant = QuantConfig(
+            self.precision,
+            self.block_size,
+            self.int4_algorithm,
+            keep,
+            static=qdq,
+            smooth_alpha=self._smooth_alpha(qdq),
+            blockwise=self.recipe == "blockwise",
+            per_token=self.recipe == "token" and self.precision == "int8" and not qdq,
+            int8_weight_bits=self.int8_weight_bits or 7,
+            int4_form=int4_form,
+            accuracy_level=self.int4_accuracy,
+        ).validate()
+        _check(
+            qdq or self.calibration_steps is None,
+            "{} applies to --int8 {} only",
+            Field("calibration_steps"),
+            Field("qdq"),
         )
-    return ExportOptions(
-        args.ckpt,
-        args.out,
-        quant,
-        force=args.force,
-        overwrite=args.overwrite,
-        steps=args.steps,
-        seed=args.seed,
-        threads=args.threads,
-        attention=attention,
-        extra_resolutions=extra,
-        calibration_steps=calibration_steps,
-        frames=images,
-        frames_source=f"{len(images)} images from {args.frames}" if images else "synthetic",
-        text_head=args.text_head,
-        validate=args.validate,
-        validation_counts=_counts(args.validation_frames),
-    )
-
-
-def _counts(text: str | None) -> tuple[int, int, int] | None:
-    if text is None:
-        return None
-    items = [x.strip() for x in text.split(",")]
-    if len(items) != 3 or not all(x.isascii() and x.isdigit() for x in items) or int(items[0]) < 1:
-        raise MemVLNError(
-            f"--validation-frames {text!r}; expected three frame counts (immediate, short-term, "
-            "long-term) such as 1,1,2, the first at least 1"
+        calibration_steps = 8 if self.calibration_steps is None else self.calibration_steps
+        _check(
+            calibration_steps >= 2,
+            "{} {}; expected at least 2 (the suffix case needs a previous step)",
+            Field("calibration_steps"),
+            calibration_steps,
         )
-    return tuple(int(x) for x in items)  # type: ignore[return-value]
+        _check(
+            self.block_size == 32 or self.precision == "int4" or quant.blockwise,
+            "{} {} applies to --int4 and --int8 {} blockwise only; got --{}",
+            Field("block_size"),
+            self.block_size,
+            Field("int8_recipe"),
+            self.precision,
+        )
+        _check(
+            self.ckpt.is_dir(),
+            "{} {}: not a directory; expected a MemVLN checkpoint directory",
+            Field("ckpt"),
+            self.ckpt,
+        )
+        extra = self.extra_resolutions | self._profile_resolutions(profile)
+        images = None
+        if self.frames is not None:  # last of the checks: it decodes every image
+            images = load_frames(self.frames)
+            _check(
+                not qdq or len(images) >= 2,
+                "{} {}: {} image; expected at least 2 with {} (the first half of the files "
+                "calibrates, the second half validates)",
+                Field("frames"),
+                self.frames,
+                len(images),
+                Field("qdq"),
+            )
+        attention = self.attention or default_attention(self.precision, profile, quant.int4_form)
+        if self.attention is None and attention != "fused":
+            self._note(
+                f"--profile {self.profile} runs on CUDA, whose GroupQueryAttention is "
+                f"float16-only: exporting this {self.precision} bundle with --attention eager "
+                "(pass --attention fused to override)"
+            )
+        return ExportOptions(
+            self.ckpt,
+            self.out,
+            quant,
+            force=self.force,
+            overwrite=self.overwrite,
+            steps=self.steps,
+            seed=self.seed,
+            threads=self.threads,
+            attention=attention,
+            extra_resolutions=tuple(sorted(extra)),
+            calibration_steps=calibration_steps,
+            frames=images,
+            frames_source=f"{len(images)} images from {self.frames}" if images else "synthetic",
+            text_head=self.text_head,
+            validate=self.validate,
+            validation_counts=self.counts,
+        )
 
+    def _smooth_alpha(self, qdq: bool) -> float | None:
+        """SmoothQuant's alpha for dynamic int8 (the default recipe), None otherwise."""
+        if self.precision != "int8" or qdq:
+            _check(
+                self.int8_recipe is None and self.smooth_alpha is None,
+                "{}/{} apply to dynamic --int8 only",
+                Field("int8_recipe"),
+                Field("smooth_alpha"),
+            )
+            return None
+        if self.recipe not in ("smooth", "blockwise", "token"):
+            return None
+        return DEFAULT_SMOOTH_ALPHA if self.smooth_alpha is None else self.smooth_alpha
 
-def _smooth_alpha(args: argparse.Namespace, qdq: bool) -> float | None:
-    """SmoothQuant's alpha for dynamic int8 (the default recipe), None otherwise."""
-    recipe = args.int8_recipe
-    if recipe not in INT8_RECIPES:
-        raise MemVLNError(f"--int8-recipe {recipe!r}; expected one of {', '.join(INT8_RECIPES)}")
-    if args.precision != "int8" or qdq:
-        if args.int8_recipe_given:
-            raise MemVLNError("--int8-recipe/--smooth-alpha apply to dynamic --int8 only")
-        return None
-    return args.smooth_alpha if recipe in ("smooth", "blockwise", "token") else None
+    def _profile_resolutions(self, profile: Any) -> frozenset[int]:
+        if profile is None:
+            return frozenset()
+        _check(
+            profile.pyramid is not None and profile.pyramid.resolutions is not None,
+            "{} {}: sets no pyramid resolutions; expected a profile with a [pyramid] resolutions "
+            "override (the checkpoint's tiers are always exported)",
+            Field("profile"),
+            self.profile,
+        )
+        return frozenset(profile.pyramid.resolutions)
 
 
 def default_qdq(precision: str, profile) -> bool:
@@ -337,28 +457,6 @@ def default_attention(precision: str, profile, int4_form: str | None = None) -> 
     on_gpu = profile is not None and any(p in GPU_PROVIDERS for p in profile.providers)
     half = precision == "fp16" or (precision == "int4" and int4_form == "fp16")
     return "eager" if on_gpu and not half else "fused"
-
-
-def _extra_resolutions(args: argparse.Namespace, profile) -> tuple[int, ...]:
-    """--resolutions plus the --profile's pyramid resolutions, each checked as one line."""
-    extra: set[int] = set()
-    for item in (x.strip() for x in args.resolutions.split(",")):
-        if not item:
-            continue
-        if not (item.isascii() and item.isdigit()) or int(item) <= 0 or int(item) % 32:
-            raise MemVLNError(
-                f"--resolutions: {item!r} is not valid; expected positive multiples of 32 "
-                "(patch 16, 2x2 merge), e.g. 384,192,96"
-            )
-        extra.add(int(item))
-    if profile is not None:
-        if profile.pyramid is None or profile.pyramid.resolutions is None:
-            raise MemVLNError(
-                f"--profile {args.profile}: sets no pyramid resolutions; expected a profile with "
-                "a [pyramid] resolutions override (the checkpoint's tiers are always exported)"
-            )
-        extra.update(profile.pyramid.resolutions)
-    return tuple(sorted(extra))
 
 
 def _terminate(signum, _frame):
@@ -388,7 +486,10 @@ def export_options(argv: list[str]) -> ExportOptions:
     """memvln-export's command line (not --accept) as the options it would export with, after
     every check it makes first; MemVLNError names a bad argument. For a tool that plans an
     export without running it (tools/bench_export.py)."""
-    return _options(build_parser().parse_args(argv))
+    try:
+        return ExportRequest.from_args(build_parser().parse_args(argv)).options()
+    except SettingError as exc:
+        raise flagged(exc, FLAGS) from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -397,9 +498,9 @@ def main(argv: list[str] | None = None) -> int:
         return _accept_main(argv)
     try:
         args = build_parser().parse_args(argv)
-        opts = _options(args)
+        opts = ExportRequest.from_args(args).options()
     except MemVLNError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {flagged(exc, FLAGS)}", file=sys.stderr)
         return 2
     previous = signal.signal(signal.SIGTERM, _terminate) if _main_thread() else None
     try:

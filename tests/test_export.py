@@ -3,6 +3,7 @@ dynamic decoder lengths, the atomic-write guarantee and the CLI's bad-input hand
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -16,7 +17,7 @@ import onnx
 import pytest
 
 from memvln_edge import bundle as B
-from memvln_edge.errors import MemVLNError
+from memvln_edge.errors import MemVLNError, SettingError
 from memvln_export import cli, writer
 from memvln_export.tiny import make_checkpoint
 
@@ -79,6 +80,25 @@ def test_export_options_check_the_command_line_as_main_does(tiny_ckpt, tmp_path)
     assert not (tmp_path / "b").exists()
     with pytest.raises(MemVLNError, match="--block-size 64 applies to --int4"):
         cli.export_options([*argv[:4], "--fp32", "--block-size", "64"])
+
+
+def test_every_export_flag_is_a_field_of_the_export_request(capsys):
+    """ExportRequest names its fields in errors; memvln-export prints the flags instead."""
+    args = cli.build_parser().parse_args(["--ckpt", "c", "--out", "o", "--int8"])
+    assert set(vars(args)) - {"accept"} == {f.name for f in dataclasses.fields(cli.ExportRequest)}
+    request = cli.ExportRequest.from_args(args)
+    assert request.precision == "int8" and request.recipe == "token"
+    with pytest.raises(SettingError) as info:
+        dataclasses.replace(request, int8_weight_bits=8, int8_recipe="smooth")
+    assert str(info.value).startswith("int8_weight_bits applies to --int8 int8_recipe token")
+    flagged = str(info.value.flagged(cli.FLAGS))
+    assert flagged.startswith("--int8-weight-bits applies to --int8 --int8-recipe token")
+    with pytest.raises(SettingError, match="^validation_frames '1,1'"):
+        dataclasses.replace(request, validation_frames="1,1")
+    assert cli.main(["--ckpt", "c", "--out", "o", "--int8", "--steps", "1"]) == 2
+    assert capsys.readouterr().err == (
+        "error: --steps 1; expected at least 2 (the suffix check needs a previous step)\n"
+    )
 
 
 # ----------------------------------------------------------------------------- precisions
