@@ -13,15 +13,13 @@ Argument parsing imports nothing heavy; grpc is imported when a command runs.
 from __future__ import annotations
 
 import ipaddress
-import os
 import signal
-import stat
 import sys
 import threading
-from pathlib import Path
 from typing import Any
 
 from memvln_edge.errors import MemVLNError
+from memvln_edge.serve.credentials import read_pem, read_token
 from memvln_edge.serve.limits import BYTES_PER_TOKEN, DEFAULT_MAX_INSTRUCTION_TOKENS
 from memvln_edge.serve.ratelimit import (
     DEFAULT_BURST,
@@ -165,58 +163,8 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-MAX_TOKEN_BYTES = 4096
-
-
-def read_token(path: str, flag: str = "--token-file") -> str:
-    """The token in ``path`` (surrounding whitespace removed): printable ASCII without spaces
-    (what gRPC metadata can carry), in a file only its owner may read. Raises MemVLNError (one
-    line, never the token itself)."""
-    try:
-        mode = os.stat(path).st_mode
-        if not stat.S_ISREG(mode):  # a FIFO would block the start
-            raise MemVLNError(
-                f"{flag} {path}: is not a regular file; expected a file with the token"
-            )
-        with open(path, "rb") as f:
-            data = f.read(MAX_TOKEN_BYTES + 1)
-    except OSError as exc:
-        raise MemVLNError(f"{flag} {path}: cannot be read ({exc.__class__.__name__})") from None
-    if mode & (stat.S_IRWXG | stat.S_IRWXO):
-        raise MemVLNError(
-            f"{flag} {path}: is readable by group or others (mode {stat.S_IMODE(mode):04o}); "
-            "expected a file only its owner may read (chmod 600; a Docker or Kubernetes secret: "
-            "mount it with mode 0400)"
-        )
-    text = data.strip()
-    bad = [i for i, c in enumerate(text) if not 0x21 <= c <= 0x7E]
-    if not text or len(data) > MAX_TOKEN_BYTES or bad:
-        why = (
-            "is empty or only whitespace"
-            if not text
-            else f"is over {MAX_TOKEN_BYTES} bytes"
-            if len(data) > MAX_TOKEN_BYTES
-            else f"has a byte that is not printable ASCII at offset {bad[0]}"
-        )
-        raise MemVLNError(
-            f"{flag} {path}: {why}; expected one line of printable ASCII without spaces "
-            "(what gRPC metadata can carry)"
-        )
-    return text.decode("ascii")
-
-
 def _bracket(host: str) -> str:
     return f"[{host}]" if ":" in host and not host.startswith("[") else host
-
-
-def _read_pem(path: str, flag: str) -> bytes:
-    try:
-        data = Path(path).read_bytes()
-    except OSError as exc:
-        raise MemVLNError(f"{flag} {path}: cannot be read ({exc.__class__.__name__})") from None
-    if b"-----BEGIN" not in data:
-        raise MemVLNError(f"{flag} {path}: is not PEM; expected a -----BEGIN ...----- block")
-    return data
 
 
 def serve_config(args: Any) -> Any:
@@ -242,7 +190,7 @@ def serve_config(args: Any) -> Any:
     token = read_token(args.token_file) if args.token_file else None
     tls = None
     if args.tls_cert:
-        tls = (_read_pem(args.tls_cert, "--tls-cert"), _read_pem(args.tls_key, "--tls-key"))
+        tls = (read_pem(args.tls_cert, "--tls-cert"), read_pem(args.tls_key, "--tls-key"))
     return ServeConfig(
         host=args.host,
         port=args.port,

@@ -39,6 +39,7 @@ from memvln_edge.errors import MemVLNError
 from memvln_edge.executor import ExecutorConfig
 from memvln_edge.policy import PolicyFault, StepOutput
 from memvln_edge.runtime.loop import ControlLoop
+from memvln_edge.serve.credentials import read_pem, read_token
 from memvln_edge.sources.base import backoff_delays
 
 TARGET = re.compile(r"(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(?P<port>\d{1,5})")
@@ -482,8 +483,6 @@ class RemoteLoop(ControlLoop):
 
 def remote_policy(args: Any, profile: Any) -> RemotePolicy:
     """`run --server`'s policy. Raises MemVLNError for options that need a local model."""
-    from memvln_edge.serve.cli import read_token
-
     for flag, given in (
         ("--bundle", args.bundle is not None),
         ("--reference", args.reference is not None),
@@ -498,9 +497,7 @@ def remote_policy(args: Any, profile: Any) -> RemotePolicy:
     token = read_token(args.token_file) if args.token_file else None
     ca = None
     if args.server_ca:
-        from memvln_edge.serve.cli import _read_pem
-
-        ca = _read_pem(args.server_ca, "--server-ca")
+        ca = read_pem(args.server_ca, "--server-ca")
     deadline = args.deadline_ms if args.deadline_ms is not None else profile.deadline_ms
     return RemotePolicy(
         args.server,

@@ -1,0 +1,61 @@
+"""Reading credentials: a bearer token file and PEM files (certificates, keys, a CA), each checked
+before anything listens or connects. Every failure is one MemVLNError line naming the flag and
+the file, never the token itself."""
+
+from __future__ import annotations
+
+import os
+import stat
+from pathlib import Path
+
+from memvln_edge.errors import MemVLNError
+
+MAX_TOKEN_BYTES = 4096
+
+
+def read_token(path: str, flag: str = "--token-file") -> str:
+    """The token in ``path`` (surrounding whitespace removed): printable ASCII without spaces
+    (what gRPC metadata can carry), in a file only its owner may read. Raises MemVLNError (one
+    line, never the token itself)."""
+    try:
+        mode = os.stat(path).st_mode
+        if not stat.S_ISREG(mode):  # a FIFO would block the start
+            raise MemVLNError(
+                f"{flag} {path}: is not a regular file; expected a file with the token"
+            )
+        with open(path, "rb") as f:
+            data = f.read(MAX_TOKEN_BYTES + 1)
+    except OSError as exc:
+        raise MemVLNError(f"{flag} {path}: cannot be read ({exc.__class__.__name__})") from None
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise MemVLNError(
+            f"{flag} {path}: is readable by group or others (mode {stat.S_IMODE(mode):04o}); "
+            "expected a file only its owner may read (chmod 600; a Docker or Kubernetes secret: "
+            "mount it with mode 0400)"
+        )
+    text = data.strip()
+    bad = [i for i, c in enumerate(text) if not 0x21 <= c <= 0x7E]
+    if not text or len(data) > MAX_TOKEN_BYTES or bad:
+        why = (
+            "is empty or only whitespace"
+            if not text
+            else f"is over {MAX_TOKEN_BYTES} bytes"
+            if len(data) > MAX_TOKEN_BYTES
+            else f"has a byte that is not printable ASCII at offset {bad[0]}"
+        )
+        raise MemVLNError(
+            f"{flag} {path}: {why}; expected one line of printable ASCII without spaces "
+            "(what gRPC metadata can carry)"
+        )
+    return text.decode("ascii")
+
+
+def read_pem(path: str, flag: str) -> bytes:
+    """The bytes of a PEM file (one -----BEGIN ...----- block at least). Raises MemVLNError."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise MemVLNError(f"{flag} {path}: cannot be read ({exc.__class__.__name__})") from None
+    if b"-----BEGIN" not in data:
+        raise MemVLNError(f"{flag} {path}: is not PEM; expected a -----BEGIN ...----- block")
+    return data
