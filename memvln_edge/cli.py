@@ -20,18 +20,16 @@ from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
-from memvln_edge import sources
 from memvln_edge.assembler import check_instruction
-from memvln_edge.bundle import Bundle
-from memvln_edge.defaults import ExportInterrupted, default_bundle
+from memvln_edge.defaults import ExportInterrupted
 from memvln_edge.errors import MemVLNError, flagged
-from memvln_edge.factory import onnx_policy
-from memvln_edge.profiles import DeviceProfile, load_profile
-from memvln_edge.runtime import memplan
-from memvln_edge.runtime.info import available_mb, bundle_info, profile_pyramid
+from memvln_edge.factory import make_policy
+from memvln_edge.flags import FLAGS, add_bundle_flags, add_server_flags, from_args
+from memvln_edge.policy_spec import PolicySpec
+from memvln_edge.profiles import load_profile
+from memvln_edge.runtime.info import bundle_info
 from memvln_edge.runtime.loop import ControlLoop, LoopConfig, describe
-from memvln_edge.serve.cli import add_run_options, add_serve
-from memvln_edge.serve.client import remote_policy
+from memvln_edge.serve.cli import add_serve
 from memvln_edge.serve.limits import (
     DEFAULT_MAX_INSTRUCTION_TOKENS,
     check_instruction_length,
@@ -40,9 +38,8 @@ from memvln_edge.serve.limits import (
 )
 from memvln_edge.serve.ros2 import add_ros2  # rclpy is imported when it runs
 from memvln_edge.sinks import make_sinks
-from memvln_edge.sources.rosbag import RosbagSource
+from memvln_edge.sources.spec import SourceSpec, source_for
 
-SOURCE_FLAGS = ("camera", "video", "images", "sim", "rosbag")
 DEFAULT_INSTRUCTION = "go down the hallway and stop at the red box"
 
 
@@ -123,28 +120,8 @@ def _add_run(sub: Any) -> None:
         help="--video: replay at the file's frame rate, like a camera (and with its deadline)",
     )
     p.add_argument("--seed", type=int, default=0, help="--sim: episode seed")
-    add_run_options(p)  # run --server (no grpc import here)
+    add_server_flags(p)  # run --server (no grpc import here)
     p.set_defaults(func=cmd_run)
-
-
-def add_bundle_flags(p: argparse.ArgumentParser) -> None:
-    """How a bundle runs over its profile (run, eval and profile; applied by with_reuse)."""
-    p.add_argument("--strict-provider", action="store_true", help="refuse to fall back to CPU")
-    p.add_argument(
-        "--reuse",
-        choices=("exact", "approximate"),
-        default=None,
-        help="bundle: KV reuse across steps, exact (the unchanged prefix) or approximate (every "
-        "frame still held, keys re-rotated; docs/reuse.md). Default: the profile's (exact)",
-    )
-    p.add_argument(
-        "--refresh",
-        type=int,
-        default=None,
-        metavar="N",
-        help="--reuse approximate: an exact step every N steps (1 = all exact, 0 = never; "
-        "default: the profile's refresh)",
-    )
 
 
 def _add_info(sub: Any) -> None:
@@ -155,7 +132,7 @@ def _add_info(sub: Any) -> None:
 
 
 def _add_evaluation(sub: Any) -> None:
-    from memvln_edge.evaluation import commands  # it imports this module (with_reuse)
+    from memvln_edge.evaluation import commands  # it imports this module (main)
 
     commands.add_eval(sub)
     commands.add_profile(sub)
@@ -181,98 +158,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # -- run -------------------------------------------------------------------------------------
-def make_policy(args: Any, profile: DeviceProfile, sessions: int = 1) -> Any:
-    """The policy named on the command line (or the embedded default bundle); its memory plan
-    counts `sessions` episodes' KV (a server's --max-sessions)."""
-    if args.reference:
-        if getattr(args, "reuse", None) or getattr(args, "refresh", None) is not None:
-            raise MemVLNError(
-                "--reuse/--refresh are bundle options; expected them with --bundle DIR (the "
-                "reference recomputes every step)"
-            )
-        from memvln_edge.reference import ReferencePolicy  # torch: never on the runtime path
-
-        return ReferencePolicy(
-            args.reference,
-            dtype=args.dtype,
-            quantisation=args.quantisation,
-            text_action=args.text_action,
-        )
-    if args.text_action:
-        raise MemVLNError(
-            "--text-action is a reference-policy mode; expected it with --reference CKPT"
-        )
-    profile = with_reuse(args, profile)
-    bundle = args.bundle if args.bundle is not None else default_bundle()
-    check_memory(bundle, profile, sessions)  # before any session loads a weight
-    return onnx_policy(bundle, profile, strict=args.strict_provider, reuse=not args.no_reuse)
-
-
-def with_reuse(args: Any, profile: DeviceProfile) -> DeviceProfile:
-    """The profile with --reuse/--refresh over its reuse/refresh (run, eval and profile take
-    both); raises MemVLNError (one line) for a combination that means nothing."""
-    mode = getattr(args, "reuse", None) or profile.reuse
-    refresh = getattr(args, "refresh", None)
-    if refresh is not None and refresh < 0:
-        raise MemVLNError(
-            f"--refresh {refresh} is not valid; expected N >= 0 (an exact step every N steps; "
-            "0 = never)"
-        )
-    if refresh is not None and mode != "approximate":
-        raise MemVLNError(
-            f"--refresh {refresh} is an approximate-reuse option; expected it with --reuse "
-            'approximate (or a profile with reuse = "approximate")'
-        )
-    if mode == "approximate" and getattr(args, "no_reuse", False):
-        raise MemVLNError(
-            "--no-reuse and approximate reuse contradict each other; expected one of them"
-        )
-    return replace(profile, reuse=mode, refresh=profile.refresh if refresh is None else refresh)
-
-
-def check_memory(bundle: Any, profile: Any, sessions: int = 1) -> None:
-    """Refuse (one line) a bundle whose memory plan on the profile's pyramid, with `sessions`
-    episodes' KV cache resident at once, exceeds the profile's memory_mb (or, without one, this
-    host's available memory)."""
-    b = Bundle.open(bundle, verify=False)
-    plan = memplan.plan(
-        memplan.bundle_shapes(b),
-        memplan.bundle_weights_mb(b),
-        0.0,
-        profile_pyramid(b.spec.pyramid, profile),
-        profile.decoder_chunk or 0,
-    )
-    kv = plan["kv_cache_mb"] * sessions
-    total = plan["total_mb"] + kv - plan["kv_cache_mb"]
-    avail = available_mb(profile)
-    if avail is not None and total > avail:
-        where = f"--profile {profile.name}'s memory_mb" if profile.memory_mb else "available memory"
-        raise MemVLNError(
-            f"--bundle {bundle}: its memory plan is {total:,.0f} MiB (weights "
-            f"{plan['weights_mb']:,.0f}, KV {kv:,.0f}"
-            + (f" for {sessions} sessions" if sessions > 1 else "")
-            + f", activations and arena "
-            f"{plan['activations_mb'] + plan['arena_mb']:,.0f}) and the {where} is {avail:,.0f} "
-            "MiB; expected a smaller precision or pyramid (memvln-edge info shows the plan)"
-        )
-
-
-def make_source(args: Any, profile: Any, resolution: int | None = None) -> Any:
-    make = sources.make_source
-    if args.camera is not None:
-        device: Any = int(args.camera) if args.camera.isdigit() else args.camera
-        cam = profile.camera
-        return make("camera", device, width=cam.width, height=cam.height, fps=cam.fps)
-    if args.video is not None:
-        return make("video", args.video, realtime=args.realtime)
-    if args.images is not None:
-        return make("images", args.images)
-    if args.rosbag is not None:
-        return RosbagSource(args.rosbag, topic=args.topic)
-    # Frames rendered at the policy's largest tier: the resolution a sim-trained policy saw.
-    return make("sim", args.sim or "miniworld", seed=args.seed, resolution=resolution)
-
-
 def deadline_for(source: Any, profile: Any, override: float | None) -> float | None:
     """The step deadline: ``--deadline-ms`` if given; else the profile's for a live source (a
     camera, a realtime video), whose frames go by while the policy thinks; else none. A replayed
@@ -283,42 +168,23 @@ def deadline_for(source: Any, profile: Any, override: float | None) -> float | N
 
 
 def cmd_run(args: Any) -> int:
-    check_limit(args.max_instruction_tokens, "--max-instruction-tokens", 1, 100_000)
+    check_limit(args.max_instruction_tokens, "max_instruction_tokens", 1, 100_000)
     if args.instruction is not None:
         check_instruction(args.instruction, "--instruction")
         # The bytes now (before anything loads), the tokens once the tokenizer is loaded.
         check_instruction_length(None, args.instruction, args.max_instruction_tokens)
-    if args.realtime and args.video is None:
-        raise MemVLNError("--realtime is a --video option; expected it with --video FILE")
-    if args.seed < 0:  # numpy and gymnasium seeds are non-negative
-        raise MemVLNError(f"--seed {args.seed} is not valid; expected an integer >= 0")
-    no_source = all(getattr(args, f) is None for f in SOURCE_FLAGS)
+    source_spec = from_args(SourceSpec, args)
     # Checks the numbers (--max-steps, --deadline-ms, --read-timeout) before any model loads.
-    config = LoopConfig(
-        instruction="",
-        max_steps=args.max_steps if args.max_steps is not None else (50 if no_source else None),
-        ignore_stop=args.ignore_stop,
-        deadline_ms=args.deadline_ms,
-        read_timeout_s=args.read_timeout,
-        on_fault=args.on_fault,
-    )
+    steps = args.max_steps if args.max_steps is not None else (50 if source_spec.default else None)
+    config = from_args(LoopConfig, args, instruction="", max_steps=steps)
+    spec = from_args(PolicySpec, args)
     profile = load_profile(args.profile)
+    policy = make_policy(spec, profile)
+    source = source_for(source_spec, profile, resolution=max(policy.pyramid.resolutions))
     instruction = args.instruction
-    remote = args.server is not None  # the policy runs on a memvln-edge serve
-    if not remote:
-        for flag, value in (
-            ("--token-file", args.token_file),
-            ("--server-ca", args.server_ca),
-            ("--frame-format", args.frame_format != "raw"),
-        ):
-            if value:
-                raise MemVLNError(
-                    f"{flag} is a --server option; expected it with --server HOST:PORT"
-                )
-    policy = remote_policy(args, profile) if remote else make_policy(args, profile)
-    source = make_source(args, profile, resolution=max(policy.pyramid.resolutions))
     if instruction is None:
-        instruction = getattr(source, "instruction", None) if no_source or args.sim else None
+        if source_spec.default or source_spec.sim:
+            instruction = getattr(source, "instruction", None)
         instruction = instruction or DEFAULT_INSTRUCTION
     # A remote policy's server applies its own bound; a local bundle's tokenizer counts here.
     check_instruction_length(
@@ -381,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except MemVLNError as exc:  # a SettingError names fields: its flags instead
-        print(f"error: {flagged(exc)}", file=sys.stderr)
+        print(f"error: {flagged(exc, FLAGS)}", file=sys.stderr)
         return 2
     except ExportInterrupted as exc:  # before any step: there was nothing to STOP
         print(f"error: {exc}", file=sys.stderr)

@@ -23,6 +23,7 @@ import tomllib
 
 from memvln_edge.errors import MemVLNError, ProfileError, where
 from memvln_edge.executor import ExecutorConfig
+from memvln_edge.policy_spec import DEFAULT_REFRESH, check_refresh
 
 Precision = Literal["fp32", "fp16", "int8", "int4"]
 GraphOptimization = Literal["disable", "basic", "extended", "all"]
@@ -184,7 +185,7 @@ class DeviceProfile:
     # "approximate" (every frame still held, re-rotated); refresh: under approximate reuse an
     # exact step every this many steps (1 = all exact, 0 = never).
     reuse: ReuseMode = "exact"
-    refresh: int = 8
+    refresh: int = DEFAULT_REFRESH
     # MiB the model may hold on this device (weights, KV, activations, arenas); `run` refuses a
     # bundle whose memory plan exceeds it. None: this host's available memory.
     memory_mb: float | None = None
@@ -207,11 +208,7 @@ class DeviceProfile:
                 f"decoder_chunk {self.decoder_chunk} is not valid; expected >= 0 "
                 "(tokens per decoder call when prefilling; 0 = one call)"
             )
-        if self.refresh < 0:
-            raise MemVLNError(
-                f"refresh {self.refresh} is not valid; expected >= 0 (an exact step every N "
-                "steps under approximate reuse; 0 = never)"
-            )
+        check_refresh(self.refresh, "refresh")
         if self.memory_mb is not None and not (
             math.isfinite(self.memory_mb) and self.memory_mb > 0
         ):

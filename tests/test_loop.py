@@ -253,9 +253,9 @@ def test_jsonl_sink_output_is_one_object_per_line():
 def test_bad_loop_config():
     from memvln_edge.errors import MemVLNError
 
-    with pytest.raises(MemVLNError, match="on-fault"):
+    with pytest.raises(MemVLNError, match="^on_fault "):
         LoopConfig("go", on_fault="panic")
-    with pytest.raises(MemVLNError, match="max-steps"):
+    with pytest.raises(MemVLNError, match="^max_steps "):
         LoopConfig("go", max_steps=0)
 
 
@@ -511,9 +511,9 @@ def test_reset_failures():
 def test_bad_read_timeout_and_deadline(timeout):
     from memvln_edge.errors import MemVLNError
 
-    with pytest.raises(MemVLNError, match="--read-timeout"):
+    with pytest.raises(MemVLNError, match="^read_timeout_s "):
         LoopConfig("go", read_timeout_s=timeout)
-    with pytest.raises(MemVLNError, match="--deadline-ms"):
+    with pytest.raises(MemVLNError, match="^deadline_ms "):
         LoopConfig("go", deadline_ms=-timeout if timeout == 0 else -abs(timeout))
 
 
@@ -543,7 +543,7 @@ def cli(monkeypatch, tmp_path, capsys):
         policy = policy or CliPolicy([1])
         monkeypatch.setattr(cli_module, "make_policy", lambda a, p: policy)
         if source is not None:
-            monkeypatch.setattr(cli_module, "make_source", lambda a, p, resolution=None: source)
+            monkeypatch.setattr(cli_module, "source_for", lambda a, p, resolution=None: source)
         args = [str(folder) if a == "FRAMES" else a for a in args]
         rc = cli_module.main(["run", "--instruction", "go", *args])
         out, err = capsys.readouterr()

@@ -443,14 +443,11 @@ def test_bad_reuse_flags_are_one_line_and_exit_2(fp32_bundle, tmp_path, args, ne
 def test_profiler_entry_builds_the_approximate_policy(fp32_bundle):
     """`memvln-edge eval/profile --reuse approximate --refresh 2`: the bundle entry's policy
     and the identity its resumable results are keyed on."""
-    from types import SimpleNamespace
-
-    from memvln_edge.cli import with_reuse
     from memvln_edge.evaluation.commands import bundle_entry
+    from memvln_edge.policy_spec import ReuseConfig
     from memvln_edge.profiles import load_profile
 
-    args = SimpleNamespace(reuse="approximate", refresh=2, no_reuse=False)
-    profile = with_reuse(args, load_profile("cpu"))
+    profile = ReuseConfig(mode="approximate", refresh=2).over(load_profile("cpu"))
     entry, _ = bundle_entry(str(fp32_bundle), "b", profile)
     policy = entry.factory()
     assert (policy.reuse_mode, policy.refresh) == ("approximate", 2)

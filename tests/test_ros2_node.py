@@ -310,10 +310,10 @@ def run_peer(
 
 def expected_actions(bundle: Path, frames: list[np.ndarray]) -> list[int]:
     """The bundle's own actions on these frames, one episode, as `run --bundle` builds it."""
-    from memvln_edge import cli
+    from memvln_edge.factory import make_policy
+    from memvln_edge.policy_spec import PolicySpec
 
-    policy = cli.make_policy(cli.build_parser().parse_args(["run", "--bundle", str(bundle)]),
-                             load_profile("cpu"))  # fmt: skip
+    policy = make_policy(PolicySpec(bundle=str(bundle)), load_profile("cpu"))
     policy.reset(INSTRUCTION)
     return [policy.step(f).action_id for f in frames]
 

@@ -429,8 +429,8 @@ def test_memory_check_counts_every_session_a_server_may_hold(fp32_bundle):
     import dataclasses
 
     from memvln_edge.bundle import Bundle
-    from memvln_edge.cli import check_memory
     from memvln_edge.errors import MemVLNError
+    from memvln_edge.factory import check_memory
     from memvln_edge.profiles import load_profile
     from memvln_edge.runtime import memplan
     from memvln_edge.runtime.info import profile_pyramid
@@ -506,10 +506,9 @@ def test_sigterm_emits_stop_and_exits_cleanly(fp32_bundle, tmp_path):
 def test_profile_decoder_chunk_reaches_the_policy(fp32_bundle, tmp_path):
     """decoder_chunk from a profile TOML: run's make_policy and the profiler's bundle entry both
     build the OnnxPolicy with it, and the profiler keys its resumable results on it."""
-    from types import SimpleNamespace
-
-    from memvln_edge.cli import make_policy
     from memvln_edge.evaluation.commands import bundle_entry
+    from memvln_edge.factory import make_policy
+    from memvln_edge.policy_spec import PolicySpec
     from memvln_edge.profiles import load_profile
 
     path = tmp_path / "chunked.toml"
@@ -518,11 +517,7 @@ def test_profile_decoder_chunk_reaches_the_policy(fp32_bundle, tmp_path):
         "decoder_chunk = 16\n"
     )
     profile = load_profile(path)
-    args = SimpleNamespace(
-        reference=None, text_action=False, bundle=str(fp32_bundle), strict_provider=False,
-        no_reuse=False,
-    )  # fmt: skip
-    policy = make_policy(args, profile)
+    policy = make_policy(PolicySpec(bundle=str(fp32_bundle)), profile)
     assert policy.decoder_chunk == 16 and policy.name.endswith("-chunk16")
     entry, _ = bundle_entry(str(fp32_bundle), "b", profile)
     assert entry.factory().decoder_chunk == 16 and entry.identity["decoder_chunk"] == 16
@@ -533,11 +528,10 @@ def test_profile_decoder_chunk_reaches_the_policy(fp32_bundle, tmp_path):
 def test_a_profile_pyramid_opens_every_session_once(fp32_bundle, tmp_path, monkeypatch):
     """run's make_policy merges the profile's [pyramid] before it builds the policy
     (memvln_edge.factory): one session per graph, and --strict-provider reaches them."""
-    from types import SimpleNamespace
-
     import onnxruntime as ort
 
-    from memvln_edge.cli import make_policy
+    from memvln_edge.factory import make_policy
+    from memvln_edge.policy_spec import PolicySpec
     from memvln_edge.profiles import load_profile
 
     opened, real = [], ort.InferenceSession
@@ -547,11 +541,8 @@ def test_a_profile_pyramid_opens_every_session_once(fp32_bundle, tmp_path, monke
         'providers = ["CPUExecutionProvider"]\nprecision = "fp32"\ndeadline_ms = 500\n'
         "[pyramid]\ncounts = [1, 1, 1]\n"
     )
-    args = SimpleNamespace(
-        reference=None, text_action=False, bundle=str(fp32_bundle), strict_provider=True,
-        no_reuse=False,
-    )  # fmt: skip
-    policy = make_policy(args, load_profile(path))
+    spec = PolicySpec(bundle=str(fp32_bundle), strict_provider=True)
+    policy = make_policy(spec, load_profile(path))
     assert policy.pyramid.counts == (1, 1, 1) and policy.session_config.strict
     assert len(opened) == len(set(opened)) == 2  # vision.onnx (every tier) and decoder.onnx
 

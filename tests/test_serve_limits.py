@@ -97,10 +97,10 @@ def test_pyramids_past_the_servers_limits_are_refused_before_any_work(server, st
 
 def test_server_limits_are_checked_at_start(base_policy):
     for config, text in (
-        ({"max_resolution": 800}, "--max-resolution 800 is not valid; expected an integer 32..768"),
-        ({"max_instruction_tokens": 0}, "--max-instruction-tokens 0 is not valid"),
-        ({"max_streams": 0}, "--max-streams 0 is not valid"),
-        ({"stream_idle_s": float("inf")}, "--stream-idle-s inf is not valid"),
+        ({"max_resolution": 800}, "max_resolution 800 is not valid; expected an integer 32..768"),
+        ({"max_instruction_tokens": 0}, "max_instruction_tokens 0 is not valid"),
+        ({"max_streams": 0}, "max_streams 0 is not valid"),
+        ({"stream_idle_s": float("inf")}, "stream_idle_s inf is not valid"),
     ):
         with pytest.raises(MemVLNError, match=text.replace("(", r"\(").replace(".", r"\.")):
             ServeConfig(**config)

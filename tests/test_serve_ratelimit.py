@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from memvln_edge.cli import main
-from memvln_edge.errors import MemVLNError
+from memvln_edge.errors import MemVLNError, SettingError
+from memvln_edge.flags import FLAGS
 from memvln_edge.serve.ratelimit import (
     REFUSED_COST,
     RateConfig,
@@ -98,17 +99,18 @@ def test_x_forwarded_for_counts_only_from_a_trusted_proxy():
 
 
 @pytest.mark.parametrize(
-    ("fields", "message"),
+    ("fields", "message", "flagged"),
     [
-        ({"rate": -1.0}, "--rate-limit -1.0 is not valid"),
-        ({"rate": float("inf")}, "--rate-limit inf is not valid"),
-        ({"session_rate": float("nan")}, "--session-rate-limit nan is not valid"),
-        ({"burst": 0}, "--rate-burst 0 is not valid"),
+        ({"rate": -1.0}, "rate.rate -1.0 is not valid", "--rate-limit -1.0 is not valid"),
+        ({"rate": float("inf")}, "rate.rate inf is not valid", "--rate-limit inf is not valid"),
+        ({"session_rate": float("nan")}, "rate.session_rate nan", "--session-rate-limit nan"),
+        ({"burst": 0}, "rate.burst 0 is not valid", "--rate-burst 0 is not valid"),
     ],
 )
-def test_bad_limits_are_refused_naming_the_flag(fields, message):
-    with pytest.raises(MemVLNError, match=message):
+def test_bad_limits_are_refused_naming_the_field_and_the_cli_its_flag(fields, message, flagged):
+    with pytest.raises(SettingError, match=message) as info:
         RateConfig(**fields)
+    assert str(info.value.flagged(FLAGS)).startswith(flagged)
 
 
 @pytest.mark.parametrize(

@@ -16,12 +16,15 @@ import pytest
 from memvln_edge.cli import build_parser, main
 from memvln_edge.errors import MemVLNError
 from memvln_edge.executor import ExecutorConfig
+from memvln_edge.factory import make_policy
+from memvln_edge.flags import from_args
 from memvln_edge.policy import StepOutput
+from memvln_edge.policy_spec import PolicySpec
 from memvln_edge.profiles import load_profile
 from memvln_edge.runtime.loop import ControlLoop, LoopConfig
 from memvln_edge.serve import ros2
-from memvln_edge.serve.client import RemotePolicy, remote_policy
-from memvln_edge.serve.ros2 import CmdVelSink, TopicSource, make_policy
+from memvln_edge.serve.client import RemotePolicy
+from memvln_edge.serve.ros2 import CmdVelSink, TopicSource
 from memvln_edge.sources import SourceTimeout
 
 
@@ -214,8 +217,9 @@ def test_ros2_server_builds_the_remote_policy_run_server_builds(server_files):
     ca, token = server_files
     flags = ["--server", "127.0.0.1:50051", "--server-ca", ca, "--token-file", token,
              "--deadline-ms", "750", "--frame-format", "png"]  # fmt: skip
-    policy = make_policy(ros2_args(*flags), load_profile("cpu"))
-    run = remote_policy(build_parser().parse_args(["run", *flags]), load_profile("cpu"))
+    policy = make_policy(from_args(PolicySpec, ros2_args(*flags)), load_profile("cpu"))
+    run_args = build_parser().parse_args(["run", *flags])
+    run = make_policy(from_args(PolicySpec, run_args), load_profile("cpu"))
     assert isinstance(policy, RemotePolicy)
     assert policy.ca == Path(ca).read_bytes() and policy.token == "s3cret"
     mine = (policy.target, policy.ca, policy.token, policy.deadline_s, policy.frame_format)

@@ -9,7 +9,7 @@ Builds (once, cached in --work) the bench checkpoint (`python -m tools.make_chec
 its bundle (`memvln-export --PRECISION`), writes a panning-scene video (tools.common's
 write_video) and replays it in a loop through the runtime's own video source (reopened at each
 end, like a looping camera file). The policy is the one `memvln-edge run --bundle B --video V
---profile P` builds (memvln_edge.cli.make_policy: the profile's sessions, memory check and
+--profile P` builds (memvln_edge.factory.make_policy: the profile's sessions, memory check and
 pyramid; --counts and --resolutions override it, as a profile's [pyramid] table does),
 driven by the real control loop (memvln_edge.runtime.loop.ControlLoop, --ignore-stop so the
 run lasts, no deadline: a replayed file waits for the policy) into a JSONL file sink.
@@ -44,9 +44,10 @@ from pathlib import Path
 
 import numpy as np
 
-from memvln_edge import cli
 from memvln_edge.cli import DEFAULT_INSTRUCTION
+from memvln_edge.factory import make_policy
 from memvln_edge.hostinfo import host_description
+from memvln_edge.policy_spec import PolicySpec
 from memvln_edge.profiles import PyramidOverride, load_profile
 from memvln_edge.runtime.loop import ControlLoop, LoopConfig
 from memvln_edge.sinks import JsonlSink
@@ -204,11 +205,8 @@ def main(argv: list[str] | None = None) -> int:
                 }
             ),
         )
-    run_args = cli.build_parser().parse_args(
-        ["run", "--bundle", str(bundle), "--video", str(video), "--profile", args.profile]
-    )
     t_load = time.perf_counter()
-    policy = cli.make_policy(run_args, profile)
+    policy = make_policy(PolicySpec(bundle=str(bundle)), profile)
     load_s = time.perf_counter() - t_load
     source = make_source("video", str(video), loop=True)
     sink = SamplingSink(

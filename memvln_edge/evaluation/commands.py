@@ -25,7 +25,6 @@ import dataclasses
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 from memvln_edge import cli, defaults
@@ -38,7 +37,9 @@ from memvln_edge.evaluation.runner import run_models
 from memvln_edge.evaluation.sharded import RayOptions, WorkerFailed, require_ray, run_models_ray
 from memvln_edge.evaluation.store import RESULTS_FILE
 from memvln_edge.factory import onnx_policy
+from memvln_edge.flags import add_bundle_flags, from_args
 from memvln_edge.metrics import VLNCE_MAX_STEPS
+from memvln_edge.policy_spec import ReuseConfig
 from memvln_edge.profiles import DeviceProfile, load_profile
 from memvln_edge.sim import list_families
 
@@ -62,7 +63,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--resolution", type=int, default=128, help="simulator frame side (default 128)")
     p.add_argument("--profile", default="cpu", help="device profile for bundles (default: cpu)")
-    cli.add_bundle_flags(p)
+    add_bundle_flags(p)
     p.add_argument(
         "--dtype",
         default="fp32",
@@ -283,8 +284,8 @@ def bundle_profile(spec: dict[str, Any], threads: int = 0) -> DeviceProfile:
     its intra-op threads: the spec's ``threads`` (--threads) if set, else ``threads`` (a Ray
     worker's CPUs) where the profile leaves them to onnxruntime (0 = every core of the node,
     which several workers on one node would share)."""
-    args = SimpleNamespace(reuse=spec.get("reuse"), refresh=spec.get("refresh"))
-    profile = cli.with_reuse(args, load_profile(spec["profile"]))
+    reuse = ReuseConfig(mode=spec.get("reuse"), refresh=spec.get("refresh"))
+    profile = reuse.over(load_profile(spec["profile"]))
     if spec.get("threads"):
         threads = spec["threads"]
     elif profile.threads.intra_op != 0:
@@ -385,7 +386,7 @@ def _settings(args: argparse.Namespace) -> tuple[EvalSettings, DeviceProfile]:
         raise MemVLNError(f"--bootstrap {args.bootstrap!r} is not valid; expected an integer >= 1")
     if not args.out:
         raise MemVLNError("--out is required; expected an output directory")
-    return settings, cli.with_reuse(args, load_profile(args.profile))
+    return settings, from_args(ReuseConfig, args, "reuse.").over(load_profile(args.profile))
 
 
 def _run(

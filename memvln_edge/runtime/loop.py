@@ -32,7 +32,7 @@ from typing import IO, Any
 import numpy as np
 
 from memvln_edge.actions import ACTIONS, STOP_ID
-from memvln_edge.errors import MemVLNError, SourceError
+from memvln_edge.errors import Field, MemVLNError, SettingError, SourceError
 from memvln_edge.errors import one_line as describe  # the name the loop's callers use
 from memvln_edge.executor import Executor, ExecutorConfig
 from memvln_edge.sinks import SinkError, to_json
@@ -54,8 +54,8 @@ EXIT_OK, EXIT_FAULT, EXIT_INTERRUPTED = 0, 1, 130
 @dataclass(frozen=True)
 class LoopConfig:
     """What the loop runs and how it reacts. ``deadline_ms`` None means no deadline (a source
-    that waits for the policy: a replayed file, a simulator). Raises MemVLNError naming the
-    option for a bad value."""
+    that waits for the policy: a replayed file, a simulator). Raises SettingError naming the
+    field for a bad value."""
 
     instruction: str
     max_steps: int | None = None
@@ -69,24 +69,32 @@ class LoopConfig:
 
     def __post_init__(self) -> None:
         if self.on_fault not in ON_FAULT:
-            raise MemVLNError(
-                f"--on-fault {self.on_fault!r} is not valid; expected one of {', '.join(ON_FAULT)}"
+            raise SettingError(
+                "{} {!r} is not valid; expected one of {}",
+                Field("on_fault"),
+                self.on_fault,
+                ", ".join(ON_FAULT),
             )
         if self.max_steps is not None and self.max_steps < 1:
-            raise MemVLNError(
-                f"--max-steps {self.max_steps} is not valid; expected a positive integer"
+            raise SettingError(
+                "{} {} is not valid; expected a positive integer",
+                Field("max_steps"),
+                self.max_steps,
             )
         if self.deadline_ms is not None and not self.deadline_ms > 0:
-            raise MemVLNError(
-                f"--deadline-ms {self.deadline_ms} is not valid; expected a positive number"
+            raise SettingError(
+                "{} {} is not valid; expected a positive number",
+                Field("deadline_ms"),
+                self.deadline_ms,
             )
         # A negative or NaN timeout would reach time.sleep / Condition.wait as a ValueError;
         # an infinite one could block a stalled camera forever.
         timeout = self.read_timeout_s
         if isinstance(timeout, bool) or not (math.isfinite(timeout) and timeout > 0):
-            raise MemVLNError(
-                f"--read-timeout {timeout} is not valid; expected a positive finite number "
-                "of seconds"
+            raise SettingError(
+                "{} {} is not valid; expected a positive finite number of seconds",
+                Field("read_timeout_s"),
+                timeout,
             )
 
 

@@ -33,17 +33,13 @@ from memvln_edge.assembler import EpisodePrompt, TokenSequence
 from memvln_edge.errors import BundleError, one_line
 from memvln_edge.memory import TIER_NAMES, EpisodicMemory, tokens_per_frame
 from memvln_edge.policy import PolicyFault, StepOutput, argmax_action
+from memvln_edge.policy_spec import DEFAULT_REFRESH, REUSE_MODES, check_refresh
 from memvln_edge.preprocess import preprocess_frame
 from memvln_edge.runtime.decoder import KV, DecoderOutput, DecoderRunner, KVArena
 from memvln_edge.runtime.reuse_plan import ReusePlan, plan_step
 from memvln_edge.runtime.sessions import SessionConfig, make_session
 from memvln_edge.spec import PyramidConfig
 from memvln_edge.vision_tables import vision_tables
-
-REUSE_MODES = ("exact", "approximate")
-# Exact steps every this many steps under approximate reuse unless told otherwise (docs/reuse.md,
-# "Choosing refresh": the measured speed/fidelity trade-off).
-DEFAULT_REFRESH = 8
 
 
 @dataclass(eq=False)
@@ -103,8 +99,7 @@ class OnnxPolicy:
             raise ValueError(f"reuse_mode {reuse_mode!r}; expected one of {', '.join(REUSE_MODES)}")
         if refresh is None:
             refresh = DEFAULT_REFRESH if reuse_mode == "approximate" else 1
-        if not isinstance(refresh, int) or isinstance(refresh, bool) or refresh < 0:
-            raise ValueError(f"refresh {refresh!r}; expected an integer >= 0 (0 = never)")
+        check_refresh(refresh, "refresh")
         if reuse_mode == "approximate" and not reuse:
             raise ValueError("reuse_mode 'approximate' needs reuse=True (it reuses more, not less)")
         self.reuse_mode = reuse_mode

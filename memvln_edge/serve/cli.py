@@ -1,4 +1,4 @@
-"""The `serve` subcommand and the `run --server` options (hooked into memvln_edge.cli).
+"""The `serve` subcommand (hooked into memvln_edge.cli).
 
     memvln-edge serve --bundle B [--profile P] [--host 127.0.0.1] [--port 50051]
                       [--token-file F] [--tls-cert C --tls-key K] [--max-sessions N]
@@ -12,13 +12,14 @@ Argument parsing imports nothing heavy; grpc is imported when a command runs.
 
 from __future__ import annotations
 
-import ipaddress
 import signal
 import sys
 import threading
 from typing import Any
 
 from memvln_edge.errors import MemVLNError
+from memvln_edge.flags import from_args
+from memvln_edge.policy_spec import PolicySpec
 from memvln_edge.serve.credentials import read_pem, read_token
 from memvln_edge.serve.limits import BYTES_PER_TOKEN, DEFAULT_MAX_INSTRUCTION_TOKENS
 from memvln_edge.serve.ratelimit import (
@@ -137,32 +138,6 @@ def add_serve(sub: Any) -> None:
     p.set_defaults(func=cmd_serve)
 
 
-def add_run_options(p: Any) -> None:
-    """`run --server HOST:PORT`: the policy runs on a `memvln-edge serve`."""
-    p.add_argument(
-        "--server",
-        metavar="HOST:PORT",
-        help="run the policy on a memvln-edge serve (instead of --bundle/--reference)",
-    )
-    p.add_argument("--token-file", help="--server: file holding the server's bearer token")
-    p.add_argument("--server-ca", help="--server: PEM CA certificate to talk TLS to the server")
-    p.add_argument(
-        "--frame-format",
-        default="raw",
-        choices=("raw", "png", "jpeg"),
-        help="--server: how frames travel (raw and png are exact; jpeg is lossy)",
-    )
-
-
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
-
-
 def _bracket(host: str) -> str:
     return f"[{host}]" if ":" in host and not host.startswith("[") else host
 
@@ -172,42 +147,15 @@ def serve_config(args: Any) -> Any:
     from memvln_edge.serve.ratelimit import RateConfig, parse_proxies
     from memvln_edge.serve.server import ServeConfig
 
-    if not is_loopback(args.host) and args.token_file is None:
-        raise MemVLNError(
-            f"--host {args.host} listens beyond this machine; expected --token-file F as well "
-            "(every call must then carry its bearer token), or the default --host 127.0.0.1"
-        )
     if (args.tls_cert is None) != (args.tls_key is None):
         raise MemVLNError("--tls-cert and --tls-key go together; expected both or neither")
-    if args.metrics_port is not None and not (0 <= args.metrics_port <= 65535):
-        raise MemVLNError(f"--metrics-port {args.metrics_port} is not valid; expected 0..65535")
-    rate = RateConfig(
-        rate=args.rate_limit,
-        burst=args.rate_burst,
-        session_rate=args.session_rate_limit,
-        proxies=parse_proxies(args.trusted_proxy or ()),
-    )
+    proxies = parse_proxies(args.trusted_proxy or ())
+    rate = from_args(RateConfig, args, "rate.", proxies=proxies)
     token = read_token(args.token_file) if args.token_file else None
     tls = None
     if args.tls_cert:
-        tls = (read_pem(args.tls_cert, "--tls-cert"), read_pem(args.tls_key, "--tls-key"))
-    return ServeConfig(
-        host=args.host,
-        port=args.port,
-        max_sessions=args.max_sessions,
-        max_concurrent=args.max_concurrent,
-        session_ttl_s=args.session_ttl,
-        max_pixels=args.max_pixels,
-        max_message_bytes=args.max_message_bytes,
-        token=token,
-        tls=tls,
-        max_resolution=args.max_resolution,
-        max_frames=args.max_frames,
-        max_instruction_tokens=args.max_instruction_tokens,
-        max_streams=args.max_streams,
-        stream_idle_s=args.stream_idle_s,
-        rate=rate,
-    )
+        tls = (read_pem(args.tls_cert, "tls_cert"), read_pem(args.tls_key, "tls_key"))
+    return from_args(ServeConfig, args, token=token, tls=tls, rate=rate)
 
 
 def load_base_policy(
@@ -215,12 +163,10 @@ def load_base_policy(
 ) -> Any:
     """The policy `memvln-edge run --bundle B --profile P` would build, so a session over the
     server acts exactly like a local run; its memory check counts `sessions` episodes' KV."""
-    from memvln_edge import cli
+    from memvln_edge.factory import make_policy
 
-    # run's own parser, so every option of run keeps its default here.
-    args = cli.build_parser().parse_args(["run", "--bundle", str(bundle)])
-    args.strict_provider = strict_provider
-    return cli.make_policy(args, profile, sessions)
+    spec = PolicySpec(bundle=str(bundle), strict_provider=strict_provider)
+    return make_policy(spec, profile, sessions)
 
 
 def cmd_serve(args: Any) -> int:

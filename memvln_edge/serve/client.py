@@ -25,7 +25,6 @@ clock) and network_ms = round trip - time inside the server (each difference on 
 from __future__ import annotations
 
 import contextlib
-import re
 import sys
 import time
 import uuid
@@ -38,11 +37,11 @@ import numpy as np
 from memvln_edge.errors import MemVLNError
 from memvln_edge.executor import ExecutorConfig
 from memvln_edge.policy import PolicyFault, StepOutput
+from memvln_edge.policy_spec import RemoteSpec, parse_target
 from memvln_edge.runtime.loop import ControlLoop
 from memvln_edge.serve.credentials import read_pem, read_token
 from memvln_edge.sources.base import backoff_delays
 
-TARGET = re.compile(r"(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(?P<port>\d{1,5})")
 FIRST_STEP_TIMEOUT_S = 10.0  # the first step may warm a cold server's sessions
 
 
@@ -103,15 +102,6 @@ class RemoteStepOutput(StepOutput):
             "server_reply_time": self.server_reply_time,
             "network_ms": self.network_ms,
         }
-
-
-def parse_target(value: str) -> str:
-    m = TARGET.fullmatch(value or "")
-    if m is None or not (0 < int(m["port"]) <= 65535):
-        raise MemVLNError(
-            f"--server {value!r} is not valid; expected HOST:PORT, e.g. 127.0.0.1:50051"
-        )
-    return value
 
 
 class RemotePolicy:
@@ -481,30 +471,18 @@ class RemoteLoop(ControlLoop):
             self.policy.close()
 
 
-def remote_policy(args: Any, profile: Any) -> RemotePolicy:
-    """`run --server`'s policy. Raises MemVLNError for options that need a local model."""
-    for flag, given in (
-        ("--bundle", args.bundle is not None),
-        ("--reference", args.reference is not None),
-        ("--text-action", args.text_action),
-        ("--no-reuse", args.no_reuse),
-    ):
-        if given:
-            raise MemVLNError(
-                f"{flag} and --server exclude each other: the server holds the model; expected "
-                "one of them"
-            )
-    token = read_token(args.token_file) if args.token_file else None
-    ca = None
-    if args.server_ca:
-        ca = read_pem(args.server_ca, "--server-ca")
-    deadline = args.deadline_ms if args.deadline_ms is not None else profile.deadline_ms
+def remote_policy(spec: RemoteSpec, profile: Any) -> RemotePolicy:
+    """The policy over ``spec.server`` (`run --server`, `ros2 --server`): its token and CA read
+    now, its deadline (else the profile's), the profile's executor and pyramid.
+    Raises SettingError (one line, naming the spec's fields) for unreadable credentials."""
+    token = read_token(spec.token_file, "remote.token_file") if spec.token_file else None
+    ca = read_pem(spec.server_ca, "remote.server_ca") if spec.server_ca else None
     return RemotePolicy(
-        args.server,
+        spec.server,
         token=token,
         ca=ca,
-        deadline_ms=deadline,
+        deadline_ms=profile.deadline_ms if spec.deadline_ms is None else spec.deadline_ms,
         executor=profile.executor,
         pyramid=profile.pyramid,
-        frame_format=args.frame_format,
+        frame_format=spec.frame_format,
     )

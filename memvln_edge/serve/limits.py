@@ -19,7 +19,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from memvln_edge.errors import MemVLNError
+from memvln_edge.errors import Field, MemVLNError, SettingError
 from memvln_edge.profiles import MAX_RESOLUTION
 
 # A released instruction (R2R, RxR) is at most a few hundred tokens; 512 leaves room for a long
@@ -65,8 +65,8 @@ def check_instruction_length(
     return tokens
 
 
-def check_limit(value: int, flag: str, low: int = 1, high: int | None = None) -> int:
-    """``value`` if it is an integer in [low, high]; else MemVLNError naming ``flag``."""
+def check_limit(value: int, name: str, low: int = 1, high: int | None = None) -> int:
+    """``value`` if it is an integer in [low, high]; else SettingError naming field ``name``."""
     if (
         isinstance(value, bool)
         or not isinstance(value, int)
@@ -74,7 +74,9 @@ def check_limit(value: int, flag: str, low: int = 1, high: int | None = None) ->
         or (high is not None and value > high)
     ):
         bound = f"{low}..{high}" if high is not None else f">= {low}"
-        raise MemVLNError(f"{flag} {value!r} is not valid; expected an integer {bound}")
+        raise SettingError(
+            "{} {!r} is not valid; expected an integer {}", Field(name), value, bound
+        )
     return value
 
 

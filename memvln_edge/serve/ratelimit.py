@@ -33,7 +33,7 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from memvln_edge.errors import MemVLNError
+from memvln_edge.errors import Field, MemVLNError, SettingError
 
 # `memvln-edge serve` defaults. A robot makes a handful of unbound calls per episode (Info,
 # StartEpisode, a reconnect's Info), so 20/s with a burst of 40 refuses no fleet behind one
@@ -236,7 +236,8 @@ def client_key(peer: str, metadata: Sequence[tuple[str, Any]] = (), proxies: Seq
 
 @dataclass(frozen=True)
 class RateConfig:
-    """The limits; 0 turns one off. Raises MemVLNError naming the flag."""
+    """The limits; 0 turns one off. Raises SettingError naming the field (as ServeConfig's
+    ``rate``: ``rate.burst``; the CLI names its flag, ``--rate-burst``)."""
 
     rate: float = 0.0
     burst: int = DEFAULT_BURST
@@ -245,16 +246,18 @@ class RateConfig:
     max_clients: int = MAX_CLIENTS
 
     def __post_init__(self) -> None:
-        for flag, value in (
-            ("--rate-limit", self.rate),
-            ("--session-rate-limit", self.session_rate),
-        ):
+        for name in ("rate", "session_rate"):
+            value = getattr(self, name)
             if isinstance(value, bool) or not (0 <= value < float("inf")):
-                raise MemVLNError(
-                    f"{flag} {value!r} is not valid; expected calls a second >= 0 (0: no limit)"
+                raise SettingError(
+                    "{} {!r} is not valid; expected calls a second >= 0 (0: no limit)",
+                    Field(f"rate.{name}"),
+                    value,
                 )
         if isinstance(self.burst, bool) or not isinstance(self.burst, int) or self.burst < 1:
-            raise MemVLNError(f"--rate-burst {self.burst!r} is not valid; expected an integer >= 1")
+            raise SettingError(
+                "{} {!r} is not valid; expected an integer >= 1", Field("rate.burst"), self.burst
+            )
 
     @property
     def session_burst(self) -> float:

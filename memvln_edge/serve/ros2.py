@@ -29,6 +29,8 @@ from typing import Any
 from memvln_edge.actions import to_velocity
 from memvln_edge.errors import MemVLNError, one_line
 from memvln_edge.executor import ExecutorConfig
+from memvln_edge.flags import add_bundle_flags, add_server_flags, from_args
+from memvln_edge.policy_spec import PolicySpec
 from memvln_edge.serve.limits import (
     DEFAULT_MAX_INSTRUCTION_TOKENS,
     check_instruction_length,
@@ -42,19 +44,6 @@ IMAGE_DEPTH = 1  # newest image only: a decision on an old frame steers by the p
 CMD_VEL_DEPTH = 10
 ACK_TIMEOUT_S = 2.0  # the last zero Twist: how long to wait for subscribers to acknowledge it
 JOIN_TIMEOUT_S = 10.0  # after a signal: how long the loop may take to emit its STOP and end
-# `run` options the policy is built from (run's own builders read them; every other run option
-# keeps run's default).
-POLICY_OPTIONS = (
-    "bundle",
-    "server",
-    "token_file",
-    "server_ca",
-    "frame_format",
-    "deadline_ms",
-    "strict_provider",
-    "reuse",
-    "refresh",
-)
 
 
 class TopicSource(FrameSource):
@@ -188,9 +177,6 @@ launch file: docs/ros2/memvln_edge.launch.py; docs/deployment.md, "The ROS 2 nod
 
 
 def add_ros2(sub: Any) -> None:
-    from memvln_edge.cli import add_bundle_flags
-    from memvln_edge.serve.cli import add_run_options
-
     p = sub.add_parser(
         "ros2",
         help="a ROS 2 node: sensor_msgs/Image in, Twist on cmd_vel out",
@@ -246,7 +232,7 @@ def add_ros2(sub: Any) -> None:
         help="where step records go: '-' (stdout, the default), file:PATH or udp:HOST:PORT",
     )
     add_bundle_flags(p)
-    add_run_options(p)
+    add_server_flags(p)
     p.add_argument(
         "--ros-args",
         nargs=argparse.REMAINDER,
@@ -255,28 +241,6 @@ def add_ros2(sub: Any) -> None:
         "-r cmd_vel:=/diff_drive/cmd_vel",
     )
     p.set_defaults(func=cmd_ros2)
-
-
-def make_policy(args: Any, profile: Any) -> Any:
-    """The policy `memvln-edge run` builds from the same options: over --server through
-    ``remote_policy`` (TLS with --server-ca, the token, the deadline, reconnects), else the
-    bundle through ``make_policy``. Raises MemVLNError (one line) for a bad combination."""
-    from memvln_edge import cli
-    from memvln_edge.serve.client import remote_policy
-
-    run_args = cli.build_parser().parse_args(["run"])
-    for name in POLICY_OPTIONS:
-        setattr(run_args, name, getattr(args, name))
-    if args.server is not None:
-        return remote_policy(run_args, profile)
-    for flag, given in (
-        ("--token-file", args.token_file),
-        ("--server-ca", args.server_ca),
-        ("--frame-format", args.frame_format != "raw"),
-    ):
-        if given:
-            raise MemVLNError(f"{flag} is a --server option; expected it with --server HOST:PORT")
-    return cli.make_policy(run_args, profile)
 
 
 def _rclpy() -> SimpleNamespace:
@@ -424,6 +388,7 @@ def cmd_ros2(args: Any) -> int:
     """Spins the node in this thread, the control loop in another; ends with the loop, or with
     SIGINT/SIGTERM (exit 0). Exit 1: the loop ended by a fault; 2: bad options (one line)."""
     from memvln_edge.assembler import check_instruction
+    from memvln_edge.factory import make_policy
     from memvln_edge.profiles import load_profile
     from memvln_edge.runtime.loop import ControlLoop, LoopConfig, describe
     from memvln_edge.sinks import MultiSink, make_sinks
@@ -431,20 +396,18 @@ def cmd_ros2(args: Any) -> int:
     check_instruction(args.instruction, "--instruction")
     # As `run`: the bytes before anything loads, the tokens once a local bundle's tokenizer is
     # loaded (a --server counts them itself, and refuses StartEpisode past its own bound).
-    check_limit(args.max_instruction_tokens, "--max-instruction-tokens", 1, 100_000)
+    check_limit(args.max_instruction_tokens, "max_instruction_tokens", 1, 100_000)
     check_instruction_length(None, args.instruction, args.max_instruction_tokens)
     ros = _rclpy()
     profile = load_profile(args.profile)
-    config = LoopConfig(  # checks the numbers before any model loads
-        instruction=args.instruction,
-        max_steps=args.max_steps,
+    config = from_args(  # checks the numbers before any model loads
+        LoopConfig,
+        args,
         deadline_ms=args.deadline_ms if args.deadline_ms is not None else profile.deadline_ms,
-        read_timeout_s=args.read_timeout,
-        on_fault=args.on_fault,
         executor=profile.executor,
     )
     records = make_sinks(args.sink or ["-"])
-    policy = make_policy(args, profile)
+    policy = make_policy(from_args(PolicySpec, args), profile)  # run's, from ros2's flags
     check_instruction_length(
         getattr(policy, "assembler", None), args.instruction, args.max_instruction_tokens
     )

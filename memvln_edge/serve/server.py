@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import hmac
+import ipaddress
 import json
 import math
 import queue
@@ -34,7 +35,7 @@ from typing import Any
 import grpc
 
 from memvln_edge.actions import ACTIONS
-from memvln_edge.errors import MemVLNError, one_line
+from memvln_edge.errors import Field, MemVLNError, SettingError, one_line
 from memvln_edge.executor import Executor, ExecutorConfig
 from memvln_edge.policy import PolicyFault
 from memvln_edge.serve import memvln_pb2 as pb
@@ -77,7 +78,7 @@ STREAM_IDLE_S = 30.0  # a camera stream sends frames many times a second
 
 @dataclass(frozen=True)
 class ServeConfig:
-    """How the server listens and what it admits. Raises MemVLNError naming the bad option."""
+    """How the server listens and what it admits. Raises SettingError naming the bad field."""
 
     host: str = "127.0.0.1"
     port: int = 50051
@@ -86,13 +87,13 @@ class ServeConfig:
     session_ttl_s: float = 300.0
     max_pixels: int = 2048 * 2048
     max_message_bytes: int = 16 * 1024 * 1024
-    token: str | None = None
+    token: str | None = None  # needed to listen beyond loopback
     tls: tuple[bytes, bytes] | None = None  # (certificate chain, private key), PEM
     # None: the loaded pyramid's largest side / frame count (a session may not ask for more).
     max_resolution: int | None = None
     max_frames: int | None = None
     max_instruction_tokens: int = DEFAULT_MAX_INSTRUCTION_TOKENS
-    max_streams: int | None = None  # None: --max-sessions
+    max_streams: int | None = None  # None: max_sessions
     stream_idle_s: float = STREAM_IDLE_S
     # MiB for the model and every session (the profile's memory_mb or the host's available
     # memory at start); None: sessions' memory plans are not counted.
@@ -100,33 +101,61 @@ class ServeConfig:
     # Per-client and per-session rate limits (ratelimit.py). Off here (0); `memvln-edge serve`
     # turns them on with its --rate-limit / --session-rate-limit defaults.
     rate: RateConfig = RateConfig()
+    metrics_port: int | None = None  # Prometheus /metrics on host (the CLI serves it); None: off
 
     def __post_init__(self) -> None:
         for name in ("max_sessions", "max_concurrent", "max_pixels", "max_message_bytes"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise MemVLNError(
-                    f"--{name.replace('_', '-')} {value!r} is not valid; expected a positive integer"
+                raise SettingError(
+                    "{} {!r} is not valid; expected a positive integer", Field(name), value
                 )
-        check_limit(self.max_instruction_tokens, "--max-instruction-tokens", 1, 100_000)
+        check_limit(self.max_instruction_tokens, "max_instruction_tokens", 1, 100_000)
         if self.max_resolution is not None:
-            check_limit(self.max_resolution, "--max-resolution", 32, MAX_RESOLUTION)
+            check_limit(self.max_resolution, "max_resolution", 32, MAX_RESOLUTION)
         for name in ("max_frames", "max_streams"):
             if getattr(self, name) is not None:
-                check_limit(getattr(self, name), f"--{name.replace('_', '-')}", 1, 100_000)
+                check_limit(getattr(self, name), name, 1, 100_000)
         if not (self.stream_idle_s > 0 and self.stream_idle_s < float("inf")):
-            raise MemVLNError(
-                f"--stream-idle-s {self.stream_idle_s} is not valid; expected a positive number "
-                "of s"
+            raise SettingError(
+                "{} {} is not valid; expected a positive number of s",
+                Field("stream_idle_s"),
+                self.stream_idle_s,
             )
         if self.memory_mb is not None and not (0 < self.memory_mb < float("inf")):
             raise MemVLNError(f"memory_mb {self.memory_mb} is not valid; expected positive MiB")
         if not (0 <= self.port <= 65535):
-            raise MemVLNError(f"--port {self.port} is not valid; expected 0..65535 (0 = any free)")
-        if not (self.session_ttl_s > 0 and self.session_ttl_s < float("inf")):
-            raise MemVLNError(
-                f"--session-ttl {self.session_ttl_s} is not valid; expected a positive number of s"
+            raise SettingError(
+                "{} {} is not valid; expected 0..65535 (0 = any free)", Field("port"), self.port
             )
+        if self.metrics_port is not None and not (0 <= self.metrics_port <= 65535):
+            raise SettingError(
+                "{} {} is not valid; expected 0..65535", Field("metrics_port"), self.metrics_port
+            )
+        if not (self.session_ttl_s > 0 and self.session_ttl_s < float("inf")):
+            raise SettingError(
+                "{} {} is not valid; expected a positive number of s",
+                Field("session_ttl_s"),
+                self.session_ttl_s,
+            )
+        if not is_loopback(self.host) and self.token is None:
+            raise SettingError(
+                "{} {} listens beyond this machine; expected {} F as well (every call must then "
+                "carry its bearer token), or the default {} 127.0.0.1",
+                Field("host"),
+                self.host,
+                Field("token"),
+                Field("host"),
+            )
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
 
 
 # -- authentication and decoding ---------------------------------------------------------------
