@@ -21,8 +21,9 @@ from dataclasses import replace
 from typing import Any
 
 from memvln_edge.assembler import check_instruction
-from memvln_edge.defaults import ExportInterrupted
+from memvln_edge.defaults import DEFAULT_INSTRUCTION, ExportInterrupted
 from memvln_edge.errors import MemVLNError, flagged
+from memvln_edge.evaluation.commands import add_eval, add_profile
 from memvln_edge.factory import make_policy
 from memvln_edge.flags import FLAGS, add_bundle_flags, add_server_flags, from_args
 from memvln_edge.policy_spec import PolicySpec
@@ -39,8 +40,6 @@ from memvln_edge.serve.limits import (
 from memvln_edge.serve.ros2 import add_ros2  # rclpy is imported when it runs
 from memvln_edge.sinks import make_sinks
 from memvln_edge.sources.spec import SourceSpec, source_for
-
-DEFAULT_INSTRUCTION = "go down the hallway and stop at the red box"
 
 
 def _add_run(sub: Any) -> None:
@@ -131,14 +130,14 @@ def _add_info(sub: Any) -> None:
     p.set_defaults(func=cmd_info)
 
 
-def _add_evaluation(sub: Any) -> None:
-    from memvln_edge.evaluation import commands  # it imports this module (main)
-
-    commands.add_eval(sub)
-    commands.add_profile(sub)
-
-
-COMMANDS: list[Callable[[Any], None]] = [_add_run, _add_info, _add_evaluation, add_serve, add_ros2]
+COMMANDS: list[Callable[[Any], None]] = [
+    _add_run,
+    _add_info,
+    add_eval,
+    add_profile,
+    add_serve,
+    add_ros2,
+]
 
 
 class _Parser(argparse.ArgumentParser):

@@ -32,6 +32,7 @@ from memvln_edge.bundle import FORMAT_VERSION as BUNDLE_FORMAT_VERSION
 from memvln_edge.checkpoint import load_checkpoint
 from memvln_edge.errors import MemVLNError
 
+DEFAULT_INSTRUCTION = "go down the hallway and stop at the red box"  # `run` without one
 SHIPPED_CHECKPOINT = Path(__file__).parent / "data" / "miniworld-policy"
 DEFAULT_PRECISION = "int8"
 CACHE_ENV = "MEMVLN_EDGE_CACHE"

@@ -16,6 +16,7 @@ import signal
 
 import pytest
 
+from memvln_edge import cli
 from memvln_edge.evaluation import commands, sharded
 from memvln_edge.evaluation.store import CONFIG_FILE, RESULTS_FILE
 
@@ -112,7 +113,7 @@ def test_sharded_profile_resumes_a_serial_run_survives_a_kill_and_matches(
 ):
     serial, sharded_out = tmp_path / "serial", tmp_path / "sharded"
     argv = _profile(tiny_ckpt, serial, "--episodes", "4", "--fast-action-frames", "1")
-    assert commands.main([*argv, "--threads", "1"]) == 0
+    assert cli.main([*argv, "--threads", "1"]) == 0
 
     # A serial run interrupted after its first episode: its config and first episode's lines.
     sharded_out.mkdir()
@@ -139,7 +140,7 @@ def test_sharded_profile_resumes_a_serial_run_survives_a_kill_and_matches(
     )
     capsys.readouterr()
     argv = _profile(tiny_ckpt, sharded_out, "--episodes", "4", "--fast-action-frames", "1")
-    assert commands.main([*argv, "--ray", "--ray-workers", "2"]) == 0
+    assert cli.main([*argv, "--ray", "--ray-workers", "2"]) == 0
     err = capsys.readouterr().err
     assert killed and f"worker {killed[0]} on node " in err and "running it again" in err
     assert "3 episodes on 3 Ray workers" in err and "1 run again after a lost worker" in err
@@ -159,7 +160,7 @@ def test_sharded_profile_resumes_a_serial_run_survives_a_kill_and_matches(
     # A rerun skips everything: no worker starts (no fast-action timing asked for).
     before = (sharded_out / RESULTS_FILE).read_text()
     argv = _profile(tiny_ckpt, sharded_out, "--episodes", "4", "--fast-action-frames", "0")
-    assert commands.main([*argv, "--ray"]) == 0
+    assert cli.main([*argv, "--ray"]) == 0
     assert "nothing ran on Ray" in capsys.readouterr().err
     assert (sharded_out / RESULTS_FILE).read_text() == before
 
@@ -176,7 +177,7 @@ def test_a_file_that_differs_on_a_node_is_one_line_naming_node_and_file(
 
     monkeypatch.setattr(sharded, "model_files", driver_saw_other_bytes)
     argv = ["eval", "--reference", str(tiny_ckpt), "--episodes", "2", "--out", str(tmp_path)]
-    assert commands.main([*argv, *SMALL, "--ray"]) == 2
+    assert cli.main([*argv, *SMALL, "--ray"]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1, lines
     line = lines[0]
@@ -200,7 +201,7 @@ def test_bad_ray_options_are_one_line_and_exit_2(
     local_ray, tiny_ckpt, tmp_path, capsys, extra, message
 ):
     argv = ["eval", "--reference", str(tiny_ckpt), "--out", str(tmp_path / "out"), *SMALL]
-    assert commands.main([*argv, *extra]) == 2
+    assert cli.main([*argv, *extra]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], lines
     assert not (tmp_path / "out").exists()  # refused before anything was written

@@ -8,9 +8,10 @@ import math
 import numpy as np
 import pytest
 
+from memvln_edge import cli
 from memvln_edge.actions import NUM_ACTIONS, to_low_level
 from memvln_edge.errors import MemVLNError
-from memvln_edge.evaluation import commands, fidelity, report, stats
+from memvln_edge.evaluation import commands, fidelity, models, report, stats
 from memvln_edge.evaluation.records import EvalSettings, ModelEntry
 from memvln_edge.evaluation.runner import run_models, run_policy_episode
 from memvln_edge.evaluation.store import RESULTS_FILE
@@ -152,7 +153,7 @@ def test_profile_reference_against_itself(tiny_ckpt, tmp_path, capsys):
         str(out),
         *SMALL,
     ]
-    assert commands.main(argv) == 0
+    assert cli.main(argv) == 0
     for name in ("report.json", "report.md", "latency.png", "sr.png"):
         assert (out / name).stat().st_size > 0
     rep = json.loads((out / "report.json").read_text())
@@ -267,7 +268,7 @@ def test_cli_refuses_other_settings_in_one_line(tiny_ckpt, tmp_path, capsys):
         str(tmp_path),
         *SMALL,
     ]
-    assert commands.main(argv) == 2
+    assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and "--overwrite" in err[0]
 
@@ -309,7 +310,7 @@ def test_bad_arguments_are_one_line_and_exit_2(
 ):
     names = {"ckpt": tiny_ckpt, **bad_bundles}
     argv = [a.format(**names) for a in argv] + ["--out", str(tmp_path / "out")]
-    assert commands.main(argv) == 2
+    assert cli.main(argv) == 2
     captured = capsys.readouterr()
     lines = captured.err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], lines
@@ -329,7 +330,7 @@ def test_ray_without_ray_installed_is_one_line_naming_the_install(
         sharded.importlib.util, "find_spec", lambda n, *a: None if n == "ray" else real(n, *a)
     )
     argv = ["eval", "--reference", str(tiny_ckpt), "--out", str(tmp_path / "out"), *SMALL]
-    assert commands.main([*argv, "--ray"]) == 2
+    assert cli.main([*argv, "--ray"]) == 2
     captured = capsys.readouterr()
     lines = captured.err.strip().splitlines()
     assert len(lines) == 1 and 'pip install "memvln-edge[ray]"' in lines[0], lines
@@ -347,14 +348,14 @@ def test_eval_and_profile_without_a_model_use_the_shipped_policy(
     monkeypatch.setattr(defaults, "default_bundle", lambda: fp32_bundle)
     monkeypatch.setattr(defaults, "default_checkpoint", lambda: tiny_ckpt)
     small = [*SMALL, "--episodes", "1", "--max-steps", "2", "--fast-action-frames", "0"]
-    assert commands.main(["eval", "--out", str(tmp_path / "e"), *small]) == 0
+    assert cli.main(["eval", "--out", str(tmp_path / "e"), *small]) == 0
     err = capsys.readouterr().err
     assert f"no model given; the shipped MiniWorld policy's default bundle {fp32_bundle}" in err
     rep = json.loads((tmp_path / "e" / "report.json").read_text())
     assert rep["model_order"] == [fp32_bundle.name]
     assert rep["models"][fp32_bundle.name]["path"] == str(fp32_bundle)
 
-    assert commands.main(["profile", "--out", str(tmp_path / "p"), *small]) == 0
+    assert cli.main(["profile", "--out", str(tmp_path / "p"), *small]) == 0
     err = capsys.readouterr().err
     assert f"the shipped MiniWorld policy {tiny_ckpt} as the reference" in err
     assert f"its default bundle {fp32_bundle}" in err
@@ -364,7 +365,7 @@ def test_eval_and_profile_without_a_model_use_the_shipped_policy(
 
 
 def test_list_envs(capsys):
-    assert commands.main(["eval", "--list-envs"]) == 0
+    assert cli.main(["eval", "--list-envs"]) == 0
     assert capsys.readouterr().out.split() == list_families()
 
 
@@ -374,14 +375,14 @@ def test_bundle_entries_read_the_bundle_contract(fp32_bundle, tiny_ckpt, tmp_pat
     from memvln_edge.profiles import load_profile
 
     cpu = load_profile("cpu")
-    entry, tokens = commands.bundle_entry(str(fp32_bundle), "b", cpu)
+    entry, tokens = models.bundle_entry(str(fp32_bundle), "b", cpu)
     assert tokens == load_checkpoint(tiny_ckpt).spec.action_tokens
-    assert entry.info["bundle_size_bytes"] == commands.directory_size(fp32_bundle)
+    assert entry.info["bundle_size_bytes"] == models.directory_size(fp32_bundle)
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "manifest.json").write_text(json.dumps({"precision": "int8"}))
     with pytest.raises(MemVLNError, match="manifest.json"):
-        commands.bundle_entry(str(tmp_path / "bad"), "b", cpu)
-    assert commands.directory_size(tmp_path / "bad") == len(json.dumps({"precision": "int8"}))
+        models.bundle_entry(str(tmp_path / "bad"), "b", cpu)
+    assert models.directory_size(tmp_path / "bad") == len(json.dumps({"precision": "int8"}))
 
 
 # -- statistics -----------------------------------------------------------------------------
@@ -451,7 +452,7 @@ def test_cli_interrupt_keeps_results_and_exits_130(tiny_ckpt, tmp_path, capsys, 
 
     monkeypatch.setattr(commands, "run_models", interrupted)
     argv = ["eval", "--reference", str(tiny_ckpt), "--out", str(tmp_path), *SMALL]
-    assert commands.main(argv) == commands.EXIT_INTERRUPTED
+    assert cli.main(argv) == commands.EXIT_INTERRUPTED
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [
         f"interrupted: finished episodes are kept in {tmp_path / RESULTS_FILE}; "
@@ -464,7 +465,7 @@ def test_profile_of_an_fp32_bundle(tiny_ckpt, fp32_bundle, tmp_path):
     bundle = fp32_bundle  # the session's export (with the text head), not one more of its own
     out = tmp_path / "out"
     argv = ["profile", "--reference", str(tiny_ckpt), "--bundle", str(bundle), "--episodes", "2"]
-    assert commands.main([*argv, "--out", str(out), *SMALL]) == 0
+    assert cli.main([*argv, "--out", str(out), *SMALL]) == 0
     rep = json.loads((out / "report.json").read_text())
     report.validate_report(rep)
     b = rep["models"]["tiny-fp32"]
@@ -473,7 +474,7 @@ def test_profile_of_an_fp32_bundle(tiny_ckpt, fp32_bundle, tmp_path):
     chunk = load_profile("cpu").decoder_chunk  # the profile's prefill chunking names the policy
     assert b["kind"] == "bundle" and b["precision"] == "fp32"
     assert b["policy"] == "onnx-fp32" + (f"-chunk{chunk}" if chunk else "")
-    assert b["bundle_size_bytes"] == commands.directory_size(bundle)
+    assert b["bundle_size_bytes"] == models.directory_size(bundle)
     assert b["action_agreement"] == 1.0 and b["logit_sqnr_db"] > 60  # fp32 export parity
     assert b["tokens_reused_mean"] > 0  # the runtime reuses the unchanged prefix
     assert b["fidelity"]["steps"] == rep["models"]["reference"]["decisions"]

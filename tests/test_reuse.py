@@ -443,7 +443,7 @@ def test_bad_reuse_flags_are_one_line_and_exit_2(fp32_bundle, tmp_path, args, ne
 def test_profiler_entry_builds_the_approximate_policy(fp32_bundle):
     """`memvln-edge eval/profile --reuse approximate --refresh 2`: the bundle entry's policy
     and the identity its resumable results are keyed on."""
-    from memvln_edge.evaluation.commands import bundle_entry
+    from memvln_edge.evaluation.models import bundle_entry
     from memvln_edge.policy_spec import ReuseConfig
     from memvln_edge.profiles import load_profile
 

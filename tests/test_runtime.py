@@ -506,7 +506,7 @@ def test_sigterm_emits_stop_and_exits_cleanly(fp32_bundle, tmp_path):
 def test_profile_decoder_chunk_reaches_the_policy(fp32_bundle, tmp_path):
     """decoder_chunk from a profile TOML: run's make_policy and the profiler's bundle entry both
     build the OnnxPolicy with it, and the profiler keys its resumable results on it."""
-    from memvln_edge.evaluation.commands import bundle_entry
+    from memvln_edge.evaluation.models import bundle_entry
     from memvln_edge.factory import make_policy
     from memvln_edge.policy_spec import PolicySpec
     from memvln_edge.profiles import load_profile

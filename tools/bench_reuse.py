@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from memvln_edge.cli import DEFAULT_INSTRUCTION
+from memvln_edge.defaults import DEFAULT_INSTRUCTION
 from memvln_edge.evaluation.fidelity import kl_divergence
 from memvln_edge.hostinfo import host_description
 from memvln_edge.runtime.onnx_policy import OnnxPolicy

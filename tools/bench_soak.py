@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from memvln_edge.cli import DEFAULT_INSTRUCTION
+from memvln_edge.defaults import DEFAULT_INSTRUCTION
 from memvln_edge.factory import make_policy
 from memvln_edge.hostinfo import host_description
 from memvln_edge.policy_spec import PolicySpec

@@ -26,7 +26,7 @@ from typing import Any
 
 from memvln_edge.defaults import SHIPPED_CHECKPOINT
 from memvln_edge.errors import MemVLNError
-from memvln_edge.evaluation.commands import bundle_entry
+from memvln_edge.evaluation.models import bundle_entry
 from memvln_edge.evaluation.records import EvalSettings
 from memvln_edge.evaluation.report import build_report, write_report
 from memvln_edge.evaluation.runner import run_models

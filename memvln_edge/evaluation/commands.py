@@ -15,28 +15,25 @@ shards the episodes over Ray actors (``memvln_edge.evaluation.sharded``) into th
 ``memvln_edge.cli`` adds them to its parser with ``add_eval`` and ``add_profile``; each
 subcommand's ``func`` returns the exit status. Bad input raises MemVLNError (the CLI prints
 ``error: ...`` and exits 2, naming flags where a SettingError names fields) before any model is
-loaded. ``main(argv)`` runs them standalone.
+loaded. The models come from ``memvln_edge.evaluation.models``.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from memvln_edge import cli, defaults
-from memvln_edge.bundle import MANIFEST, load_manifest
-from memvln_edge.common import sha256_file
+from memvln_edge import defaults
 from memvln_edge.errors import MemVLNError
-from memvln_edge.evaluation.records import EvalSettings, ModelEntry
+from memvln_edge.evaluation.models import entry_from_spec
+from memvln_edge.evaluation.records import EvalSettings
 from memvln_edge.evaluation.report import build_report, write_report
 from memvln_edge.evaluation.runner import run_models
 from memvln_edge.evaluation.sharded import RayOptions, WorkerFailed, require_ray, run_models_ray
 from memvln_edge.evaluation.store import RESULTS_FILE
-from memvln_edge.factory import onnx_policy
 from memvln_edge.flags import add_bundle_flags, from_args
 from memvln_edge.metrics import VLNCE_MAX_STEPS
 from memvln_edge.policy_spec import ReuseConfig
@@ -182,18 +179,6 @@ def add_profile(sub: Any) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def _require_dir(path: str, flag: str, what: str) -> Path:
-    p = Path(path)
-    if not p.is_dir():
-        raise MemVLNError(f"{flag} {path}: not a directory; expected {what}")
-    return p
-
-
-def directory_size(path: str | Path) -> int:
-    """Bytes on disk of a bundle: the sum of the sizes of every file under it."""
-    return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
-
-
 def check_vocabulary(
     model: Path,
     model_tokens: Sequence[str],
@@ -221,102 +206,6 @@ def _unique(label: str, taken: set[str]) -> str:
         out, k = f"{label}-{k}", k + 1
     taken.add(out)
     return out
-
-
-def reference_entry(
-    path: str, flag: str, dtype: str, label: str, cache: dict, threads: int = 0
-) -> tuple[ModelEntry, tuple[str, ...]]:
-    """A ModelEntry for a checkpoint, and its action tokens; policies of the same (checkpoint,
-    dtype) share weights through ``cache``. ``threads`` > 0 sets torch's intra-op threads (for
-    the whole process) when the policy is built; 0 keeps torch's default."""
-    from memvln_edge.checkpoint import load_checkpoint  # the reference side only
-
-    root = _require_dir(path, flag, "a MemVLN checkpoint directory")
-    ckpt = load_checkpoint(root)
-    key = (str(root.resolve()), dtype)
-
-    def factory():
-        from memvln_edge.reference import ReferencePolicy  # torch, only when a reference runs
-
-        if threads > 0:
-            import torch
-
-            torch.set_num_threads(threads)
-        policy = ReferencePolicy(ckpt, dtype=dtype, model=cache.get(key))
-        cache[key] = policy.model
-        return policy
-
-    entry = ModelEntry(
-        label,
-        "reference",
-        {"checkpoint": ckpt.digest(), "dtype": dtype},
-        factory,
-        str(root),
-        {"precision": dtype},
-    )
-    return entry, tuple(ckpt.spec.action_tokens)
-
-
-def bundle_entry(
-    path: str, label: str, profile: DeviceProfile, strict: bool = False
-) -> tuple[ModelEntry, tuple[str, ...]]:
-    """A ModelEntry for a bundle run with ``profile`` (memvln_edge.factory), and its action
-    tokens; ``strict`` refuses a provider the onnxruntime build lacks. The profile's ``[pyramid]``
-    is not applied: the bundle keeps its own, the reference's, so the comparison is like for like.
-    """
-    profile = dataclasses.replace(profile, pyramid=None)
-    root = _require_dir(path, "--bundle", "an exported bundle directory")
-    manifest = load_manifest(root, verify=False)
-    info = {"precision": manifest.precision, "bundle_size_bytes": directory_size(root)}
-    identity: dict[str, Any] = {"manifest": sha256_file(root / MANIFEST)}
-    if profile.decoder_chunk:  # chunked int8 logits differ in the last bits: not the same run
-        identity["decoder_chunk"] = profile.decoder_chunk
-    if profile.reuse == "approximate":  # other logits: not the same run either
-        identity["reuse"] = {"mode": profile.reuse, "refresh": profile.refresh}
-    entry = ModelEntry(
-        label, "bundle", identity, lambda: onnx_policy(root, profile, strict), str(root), info
-    )
-    return entry, tuple(manifest.spec.action_tokens)
-
-
-def bundle_profile(spec: dict[str, Any], threads: int = 0) -> DeviceProfile:
-    """The profile a bundle spec runs with: its --profile with --reuse/--refresh over it, and
-    its intra-op threads: the spec's ``threads`` (--threads) if set, else ``threads`` (a Ray
-    worker's CPUs) where the profile leaves them to onnxruntime (0 = every core of the node,
-    which several workers on one node would share)."""
-    reuse = ReuseConfig(mode=spec.get("reuse"), refresh=spec.get("refresh"))
-    profile = reuse.over(load_profile(spec["profile"]))
-    if spec.get("threads"):
-        threads = spec["threads"]
-    elif profile.threads.intra_op != 0:
-        threads = 0
-    if threads > 0:
-        profile = dataclasses.replace(
-            profile, threads=dataclasses.replace(profile.threads, intra_op=threads)
-        )
-    return profile
-
-
-def entry_from_spec(
-    spec: dict[str, Any], cache: dict, threads: int = 0
-) -> tuple[ModelEntry, tuple[str, ...]]:
-    """A ModelEntry (and its action tokens) from its JSON-able spec: what the CLI builds its
-    entries from and what a Ray worker rebuilds them from, with ``threads`` (the worker's CPUs)
-    where the spec sets none. Raises MemVLNError (one line)."""
-    if spec["kind"] == "reference":
-        entry, tokens = reference_entry(
-            spec["path"],
-            spec["flag"],
-            spec["dtype"],
-            spec["label"],
-            cache,
-            spec.get("threads") or threads,
-        )
-    else:
-        profile = bundle_profile(spec, threads)
-        entry, tokens = bundle_entry(spec["path"], spec["label"], profile, spec["strict"])
-    entry.spec = spec
-    return entry, tokens
 
 
 def _reference_spec(path: str, flag: str, label: str, args: argparse.Namespace) -> dict:
@@ -490,12 +379,3 @@ def cmd_profile(args: argparse.Namespace) -> int:
         check_vocabulary(Path(path), tokens, Path(args.reference), ref_tokens)
         models.append(entry)
     return _run(args, "profile", settings, models, ref.label, ray)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Standalone entry point (``python -m memvln_edge.evaluation.commands``): memvln-edge's."""
-    return cli.main(argv)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -84,7 +84,7 @@ class ModelEntry:
 
     ``identity`` is what makes its results its own (checkpoint digest and dtype, bundle manifest
     digest): it goes into the config hash. ``info`` is reported as is (precision, size on disk).
-    ``spec`` is the JSON-able recipe the entry was built from (``commands.entry_from_spec``): what
+    ``spec`` is the JSON-able recipe the entry was built from (``models.entry_from_spec``): what
     a Ray worker rebuilds the same model from; None for an entry made in Python with a factory.
     """
 

@@ -203,7 +203,7 @@ def _worker_models(models: Sequence[ModelEntry]) -> str:
         if m.spec is None:
             raise MemVLNError(
                 f"model {m.label!r} has no spec; expected entries from "
-                "commands.entry_from_spec for a sharded run"
+                "models.entry_from_spec for a sharded run"
             )
         spec = {**m.spec, "path": str(Path(m.spec["path"]).resolve())}
         if spec["kind"] == "bundle" and Path(spec["profile"]).is_file():
@@ -437,7 +437,7 @@ def run_models_ray(
 ) -> EvalRun:
     """``runner.run_models`` over Ray actors: the same results lines, the same EvalRun.
 
-    Every entry needs its ``spec`` (``commands.entry_from_spec``), whose paths every node must
+    Every entry needs its ``spec`` (``models.entry_from_spec``), whose paths every node must
     see. ``on_result(episode_id, worker)`` is called after each episode's lines are stored (the
     worker has its next episode by then). Blocks for the whole run. Raises MemVLNError for bad
     settings, an incompatible OUT, a cluster that cannot hold the workers, or a worker's one-line

@@ -84,7 +84,7 @@ class EpisodeWorker:
     """Holds one env and every model of a run; runs whole episodes (see the module docstring).
 
     ``settings`` is ``EvalSettings`` as JSON; ``models`` a JSON list, in model order, of
-    ``{"spec": ..., "identity": ..., "files": ...}`` (``commands.entry_from_spec``'s spec, the
+    ``{"spec": ..., "identity": ..., "files": ...}`` (``models.entry_from_spec``'s spec, the
     driver's identity of that model and ``model_files``); ``threads`` the intra-op threads of a
     bundle whose profile leaves them to onnxruntime (this worker's CPUs). Nothing loads before
     ``prepare``; every method blocks until done.
@@ -153,7 +153,7 @@ class EpisodeWorker:
             )
 
     def _prepare(self) -> dict[str, Any]:
-        from memvln_edge.evaluation.commands import entry_from_spec  # it imports the CLI
+        from memvln_edge.evaluation.models import entry_from_spec  # the factory: onnxruntime
 
         cache: dict = {}
         for model in self.models:
