@@ -182,7 +182,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 INT8_RECIPES = ("smooth", "dynamic", "blockwise", "token")
 # Field -> flag where the flag is not the field dashed (memvln_edge.flags has run's table).
-FLAGS = {"validate": "--no-validate"}
+FLAGS = {
+    "validate": "--no-validate",
+    # QuantConfig's fields (export/quantize.py), checked again behind this request's own checks
+    "static": "--qdq",
+    "blockwise": "--int8-recipe blockwise",
+    "per_token": "--int8-recipe token",
+    "algorithm": "--int4-algorithm",
+    "accuracy_level": "--int4-accuracy",
+}
 
 
 def _check(ok: bool, template: str, *parts: Any) -> None:

@@ -43,7 +43,7 @@ import numpy as np
 import onnx
 
 from memvln_edge.bundle import Quantisation
-from memvln_edge.errors import MemVLNError
+from memvln_edge.errors import Field, SettingError
 from memvln_export.trace import TracedGraph, quiet_loggers
 
 KEEP_FP_CHOICES = ("first", "last", "vision")
@@ -84,7 +84,7 @@ DEFAULT_SMOOTH_ALPHA = 0.5  # dynamic int8's default recipe: SmoothQuant (memvln
 
 @dataclass(frozen=True)
 class QuantConfig:
-    """What precision pass to apply; validate() raises MemVLNError naming the bad value."""
+    """What precision pass to apply; validate() raises SettingError naming the bad field."""
 
     precision: str = "fp32"
     block_size: int = 32
@@ -104,57 +104,46 @@ class QuantConfig:
     accuracy_level: int = 4  # int4 only (MatMulNBits accuracy_level)
 
     def validate(self) -> QuantConfig:
-        if self.precision not in QUANTISERS:
-            raise MemVLNError(
-                f"precision {self.precision!r} is unknown; expected one of {', '.join(QUANTISERS)}"
-            )
-        if self.static and self.precision != "int8":
-            raise MemVLNError(f"--qdq (static int8) applies to --int8 only; got --{self.precision}")
+        """This config, or SettingError naming fields (memvln-export names them as its flags:
+        export/cli.py FLAGS)."""
+
+        def check(ok: bool, template: str, *parts: object) -> None:
+            if not ok:
+                raise SettingError(template, *parts)
+
+        int8_only = "{} applies to int8 exports only; got precision {!r}"
+        p = self.precision
+        check(p in QUANTISERS, "{} {!r} is unknown; expected one of " + ", ".join(QUANTISERS),
+              Field("precision"), p)  # fmt: skip
+        check(not self.static or p == "int8", int8_only, Field("static"), p)
         if self.smooth_alpha is not None:
-            if self.precision != "int8":
-                raise MemVLNError(
-                    f"--int8-recipe smooth applies to --int8 only; got --{self.precision}"
-                )
-            if not 0.0 < self.smooth_alpha < 1.0:
-                raise MemVLNError(
-                    f"--smooth-alpha {self.smooth_alpha}; expected a number in (0, 1)"
-                )
-        if self.blockwise and (self.precision != "int8" or self.static):
-            raise MemVLNError(
-                f"--int8-recipe blockwise applies to dynamic --int8 only; got --{self.precision}"
-                + (" --qdq" if self.static else "")
-            )
-        if self.per_token and (self.precision != "int8" or self.static or self.blockwise):
-            raise MemVLNError(
-                f"--int8-recipe token applies to dynamic --int8 only; got --{self.precision}"
-                + (" --qdq" if self.static else "")
-            )
-        if self.block_size not in BLOCK_SIZES:
-            raise MemVLNError(
-                f"--block-size {self.block_size}; expected a power of two 16..256 ({', '.join(map(str, BLOCK_SIZES))})"
-            )
-        if self.algorithm not in INT4_ALGORITHMS:
-            raise MemVLNError(
-                f"--int4-algorithm {self.algorithm!r}; expected one of {', '.join(INT4_ALGORITHMS)}"
-            )
-        if self.int8_weight_bits not in (7, 8):
-            raise MemVLNError(f"--int8-weight-bits {self.int8_weight_bits}; expected 7 or 8")
-        if self.int8_weight_bits != 7 and not self.per_token:
-            raise MemVLNError("--int8-weight-bits applies to --int8 --int8-recipe token only")
-        if self.int4_form not in INT4_FORMS:
-            raise MemVLNError(
-                f"--int4-form {self.int4_form!r}; expected one of {', '.join(INT4_FORMS)}"
-            )
-        if self.accuracy_level not in ACCURACY_LEVELS:
-            raise MemVLNError(
-                f"--int4-accuracy {self.accuracy_level}; expected one of "
-                f"{', '.join(map(str, ACCURACY_LEVELS))}"
-            )
+            check(p == "int8", int8_only, Field("smooth_alpha"), p)
+            check(0.0 < self.smooth_alpha < 1.0, "{} {}; expected a number in (0, 1)",
+                  Field("smooth_alpha"), self.smooth_alpha)  # fmt: skip
+        for name in ("blockwise", "per_token"):
+            check(
+                not getattr(self, name) or (p == "int8" and not self.static),
+                "{} applies to dynamic int8 only; got precision {!r}{}",
+                Field(name), p, " with static" if self.static else "",
+            )  # fmt: skip
+        check(not (self.blockwise and self.per_token), "{} and {} exclude each other",
+              Field("blockwise"), Field("per_token"))  # fmt: skip
+        check(self.block_size in BLOCK_SIZES, "{} {}; expected a power of two 16..256 ({})",
+              Field("block_size"), self.block_size, ", ".join(map(str, BLOCK_SIZES)))  # fmt: skip
+        check(self.algorithm in INT4_ALGORITHMS, "{} {!r}; expected one of {}",
+              Field("algorithm"), self.algorithm, ", ".join(INT4_ALGORITHMS))  # fmt: skip
+        check(self.int8_weight_bits in (7, 8), "{} {}; expected 7 or 8",
+              Field("int8_weight_bits"), self.int8_weight_bits)  # fmt: skip
+        check(self.int8_weight_bits == 7 or self.per_token, "{} applies to {} only",
+              Field("int8_weight_bits"), Field("per_token"))  # fmt: skip
+        check(self.int4_form in INT4_FORMS, "{} {!r}; expected one of {}",
+              Field("int4_form"), self.int4_form, ", ".join(INT4_FORMS))  # fmt: skip
+        check(self.accuracy_level in ACCURACY_LEVELS, "{} {}; expected one of {}",
+              Field("accuracy_level"), self.accuracy_level,
+              ", ".join(map(str, ACCURACY_LEVELS)))  # fmt: skip
         bad = sorted(self.keep_fp - set(KEEP_FP_CHOICES))
-        if bad:
-            raise MemVLNError(
-                f"--keep-fp {','.join(bad)}; expected a comma list of {', '.join(KEEP_FP_CHOICES)}"
-            )
+        check(not bad, "{} {}; expected a comma list of {}",
+              Field("keep_fp"), ",".join(bad), ", ".join(KEEP_FP_CHOICES))  # fmt: skip
         return self
 
 

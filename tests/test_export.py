@@ -825,7 +825,7 @@ def test_cli_rejects_bad_input_with_one_line(ckpt, tmp_path, capsys):
     assert "multiples of 32" in _bad([*base, "--int8", "--resolutions", "96,100"], capsys)
     assert "sets no pyramid resolutions" in _bad([*base, "--int8", "--profile", "cpu"], capsys)
     assert "nope" in _bad([*base, "--int8", "--profile", "nope"], capsys)
-    assert "applies to --int8 only" in _bad([*base, "--int4", "--qdq"], capsys)
+    assert "--qdq applies to int8 exports only" in _bad([*base, "--int4", "--qdq"], capsys)
     assert "--int8 --qdq only" in _bad([*base, "--int8", "--calibration-steps", "4"], capsys)
     one = tmp_path / "one"
     one.mkdir()
