@@ -28,6 +28,10 @@ FLAGS: dict[str, str] = {
     "rate.rate": "--rate-limit",
     "rate.session_rate": "--session-rate-limit",
     "rate.burst": "--rate-burst",
+    "ray.workers": "--ray-workers",
+    "ray.cpus_per_worker": "--ray-cpus-per-worker",
+    "ray.gpus_per_worker": "--ray-gpus-per-worker",
+    "ray.retries": "--ray-retries",
 }
 
 T = TypeVar("T")

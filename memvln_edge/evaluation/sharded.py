@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from memvln_edge.errors import MemVLNError
+from memvln_edge.errors import Field, MemVLNError, SettingError
 from memvln_edge.evaluation.records import (
     EpisodeFidelity,
     EpisodeResult,
@@ -73,23 +73,32 @@ class RayOptions:
     gpus_per_worker: float = 0.0
     retries: int = 3
 
-    def validate(self) -> RayOptions:
-        """Raises MemVLNError naming the flag; returns self."""
+    def __post_init__(self) -> None:
+        """Raises SettingError naming the field (``ray.workers``; the CLI: ``--ray-workers``)."""
         if self.workers is not None and self.workers < 1:
-            raise MemVLNError(f"--ray-workers {self.workers} is not valid; expected N >= 1")
-        for flag, value, low in (
-            ("--ray-cpus-per-worker", self.cpus_per_worker, 0.0),
-            ("--ray-gpus-per-worker", self.gpus_per_worker, 0.0),
+            raise SettingError(
+                "{} {} is not valid; expected N >= 1", Field("ray.workers"), self.workers
+            )
+        for name, value in (
+            ("ray.cpus_per_worker", self.cpus_per_worker),
+            ("ray.gpus_per_worker", self.gpus_per_worker),
         ):
-            if not math.isfinite(value) or value < low:
-                raise MemVLNError(f"{flag} {value:g} is not valid; expected a number >= {low:g}")
+            if not math.isfinite(value) or value < 0:
+                raise SettingError(
+                    "{} {:g} is not valid; expected a number >= 0", Field(name), value
+                )
         if self.cpus_per_worker == 0 and self.gpus_per_worker == 0:
-            raise MemVLNError(
-                "--ray-cpus-per-worker 0 with no GPU is not valid; expected a worker to reserve "
-                "CPUs or GPUs"
+            raise SettingError(
+                "{} 0 with no GPU is not valid; expected a worker to reserve CPUs or GPUs",
+                Field("ray.cpus_per_worker"),
             )
         if self.retries < 0:
-            raise MemVLNError(f"--ray-retries {self.retries} is not valid; expected R >= 0")
+            raise SettingError(
+                "{} {} is not valid; expected R >= 0", Field("ray.retries"), self.retries
+            )
+
+    def validate(self) -> RayOptions:
+        """Checked at construction (``__post_init__``); returns self."""
         return self
 
 
