@@ -19,12 +19,12 @@ so reruns skip it:
 
 Then, each round, every runtime takes its turn (the order reversed every other round) on (a) a
 2,300-token prefill, (b) one token at 2,300 context, (c) the vision tower on one frame per side.
-llama.cpp runs through llama-bench and llama-mtmd-cli, ours through tools/profile_decoder.py and
-the runtime's vision session, onnxruntime-genai and OpenVINO through this file's --worker mode
-under --peers-python (a separate venv: the peers never enter our requirements). Progress on
-stderr; the last stdout line is one JSON object. A ratio is the peer's rate (tokens/s or
-images/s) over ours at the matched precision, per round and as median [min, max]: above 1 means
-the peer is faster.
+llama.cpp runs through llama-bench and llama-mtmd-cli, ours through tools/profile_decoder.py (the
+KV in place where the runtime holds it so) and the runtime's vision session, onnxruntime-genai and
+OpenVINO through this file's --worker mode under --peers-python (a separate venv: the peers
+never enter our requirements). Progress on stderr; the last stdout line is one JSON object. A
+ratio is the peer's rate (tokens/s or images/s) over ours at the matched precision, per round
+and as median [min, max]: above 1 means the peer is faster.
 
 --fidelity-steps N (default 8; 0 skips it) then replays an N-step episode: the transformers
 reference's text-model inputs at each step go into OpenVINO's language model and into an
@@ -225,6 +225,11 @@ def ours_decoder(bundle: Path, decode: bool) -> float:
         if decode
         else ["--new", PREFILL, "--past", 0, "--runs", PREFILL_RUNS]
     )
+    # The KV as the runtime holds it: in place for a fused (GroupQueryAttention) bundle, which
+    # is OnnxPolicy's default there (docs/architecture.md, "The KV in place").
+    manifest = json.loads((Path(bundle) / "manifest.json").read_text())
+    fused = manifest.get("optimizer", {}).get("attention") == "fused"
+    args += ["--kv", "in-place" if fused else "copied"]
     out = run(
         [sys.executable, ROOT / "tools/profile_decoder.py", bundle, *args, "--threads", THREADS]
     )
