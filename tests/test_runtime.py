@@ -548,22 +548,20 @@ def test_a_profile_pyramid_opens_every_session_once(fp32_bundle, tmp_path, monke
 
 
 def test_profile_decoder_tool_reports_per_operator_time(fp32_bundle):
-    cmd = [sys.executable, "-m", "tools.profile_decoder", str(fp32_bundle), "--new", "20"]
-    proc = subprocess.run(
-        [*cmd, "--past", "5", "--chunks", "2", "--runs", "1"],
-        capture_output=True, text=True, timeout=120, cwd=ROOT,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
-    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    def profile(*args):
+        proc = subprocess.run(
+            [sys.executable, "-m", "tools.profile_decoder", str(fp32_bundle), "--new", "20",
+             "--past", "5", *args],
+            capture_output=True, text=True, timeout=120, cwd=ROOT,
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr
+        return json.loads(proc.stdout.strip().splitlines()[-1])
+
+    report = profile("--chunks", "2", "--runs", "1")
     assert report["chunks"] == 2 and report["step_ms_median"] > 0
     assert "GroupQueryAttention" in report["ops"]  # the fused decoder the fixture exports
     assert abs(sum(op["share"] for op in report["ops"].values()) - 1.0) < 1e-6
-    both = subprocess.run(
-        [*cmd, "--past", "5", "--runs", "2", "--kv", "both"],
-        capture_output=True, text=True, timeout=120, cwd=ROOT,
-    )  # fmt: skip
-    assert both.returncode == 0, both.stderr
-    report = json.loads(both.stdout.strip().splitlines()[-1])
+    report = profile("--runs", "2", "--kv", "both")
     assert set(report["step_ms"]) == {"copied", "in-place"}
     assert all(t["min"] > 0 for t in report["step_ms"].values())
 

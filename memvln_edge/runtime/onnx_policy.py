@@ -413,13 +413,7 @@ class OnnxPolicy:
         except Exception as exc:
             self._prev, self._kv = None, None
             raise PolicyFault(f"decoder failed: {one_line(exc)}") from exc
-        self._kv = past
-        self.last_hidden = out.last_hidden
-        self.counters.decoder_calls += 1
-        self.counters.decoder_tokens += plan.recomputed
-        self.counters.reused_tokens += plan.reused
-        self.counters.rerotated_tokens += plan.rerotated
-        return out.action_logits[0]
+        return self._decoded(past, plan, out)
 
     def _arena_for(self, tokens: int) -> KVArena:
         """This policy's KV arena with room for ``tokens`` (first use: the full pyramid's
@@ -461,7 +455,11 @@ class OnnxPolicy:
         except Exception as exc:
             self._prev, self._kv, arena.length = None, None, 0
             raise PolicyFault(f"decoder failed: {one_line(exc)}") from exc
-        self._kv = arena.views()
+        return self._decoded(arena.views(), plan, out)
+
+    def _decoded(self, kv: KV, plan: ReusePlan, out: DecoderOutput) -> np.ndarray:
+        """A decision's KV, last hidden state and counters kept; its ten action logits."""
+        self._kv = kv
         self.last_hidden = out.last_hidden
         self.counters.decoder_calls += 1
         self.counters.decoder_tokens += plan.recomputed
