@@ -564,6 +564,7 @@ def test_profile_decoder_tool_reports_per_operator_time(fp32_bundle):
     report = profile("--runs", "2", "--kv", "both")
     assert set(report["step_ms"]) == {"copied", "in-place"}
     assert all(t["min"] > 0 for t in report["step_ms"].values())
+    assert profile("--runs", "1", "--kv", "runtime")["kv"] == "in-place"  # as OnnxPolicy runs it
 
 
 def test_bench_runtime_speed_bound_arithmetic():

@@ -225,11 +225,7 @@ def ours_decoder(bundle: Path, decode: bool) -> float:
         if decode
         else ["--new", PREFILL, "--past", 0, "--runs", PREFILL_RUNS]
     )
-    # The KV as the runtime holds it: in place for a fused (GroupQueryAttention) bundle, which
-    # is OnnxPolicy's default there (docs/architecture.md, "The KV in place").
-    manifest = json.loads((Path(bundle) / "manifest.json").read_text())
-    fused = manifest.get("optimizer", {}).get("attention") == "fused"
-    args += ["--kv", "in-place" if fused else "copied"]
+    args += ["--kv", "runtime"]  # the KV as OnnxPolicy holds it (in place where fused)
     out = run(
         [sys.executable, ROOT / "tools/profile_decoder.py", bundle, *args, "--threads", THREADS]
     )

@@ -1,7 +1,7 @@
 """Per-operator kernel time of one bundle's decoder step, from onnxruntime's own profiler.
 
     python -m tools.profile_decoder BUNDLE [--new 1622] [--past 380] [--chunks 1] [--threads 2]
-                                           [--runs 5] [--kv copied|in-place|both]
+                                           [--runs 5] [--kv copied|in-place|both|runtime]
 
 Feeds random inputs of the bench shapes (NEW tokens after PAST cached ones, every new token
 visual, so DeepStack runs) through the runtime's DecoderRunner, optionally as --chunks equal
@@ -33,10 +33,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=5, help="timed steps after one warm-up")
     parser.add_argument(
         "--kv",
-        choices=("copied", "in-place", "both"),
+        choices=("copied", "in-place", "both", "runtime"),
         default="copied",
         help="the past KV fed as arrays (copied into each present), held in one KVArena that "
-        "GroupQueryAttention reads and writes in place (fused bundles), or both, taking turns",
+        "GroupQueryAttention reads and writes in place (fused bundles), both, taking turns, or "
+        "as OnnxPolicy holds it for this bundle (in place where fused)",
     )
     args = parser.parse_args(argv)
     for key in ("new", "chunks", "threads", "runs"):
@@ -51,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from memvln_edge.bundle import Bundle
     from memvln_edge.errors import MemVLNError
-    from memvln_edge.runtime.decoder import DecoderRunner, KVArena
+    from memvln_edge.runtime.decoder import DecoderRunner, KVArena, kv_in_place_by_default
     from memvln_edge.runtime.sessions import EXACT_U8S8
 
     try:
@@ -83,13 +84,16 @@ def main(argv: list[str] | None = None) -> int:
     positions = np.tile(np.arange(args.past, args.past + args.new)[None], (3, 1))
     visual = np.ones(args.new, dtype=bool)
 
-    modes = ("copied", "in-place") if args.kv == "both" else (args.kv,)
+    kv = args.kv
+    if kv == "runtime":
+        kv = "in-place" if kv_in_place_by_default(bundle.manifest.optimizer, False) else "copied"
+    modes = ("copied", "in-place") if kv == "both" else (kv,)
     arena = None
     if "in-place" in modes:
         if bundle.manifest.optimizer.get("attention") != "fused":
             print("error: --kv in-place needs a fused-attention bundle", file=sys.stderr)
             return 2
-        runner.shared_layers = frozenset(range(d.num_layers - 1))  # as OnnxPolicy sets it
+        runner.share_kv()
         arena = KVArena(runner, args.past + args.new)
         for i, (k, v) in enumerate(past):
             arena.put(i, 0, k, v)
@@ -132,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
                 "past": args.past,
                 "chunks": args.chunks,
                 "threads": args.threads,
-                "kv": args.kv,
+                "kv": kv,
                 "step_ms_median": float(np.median(times[modes[0]])),
                 "step_ms_min": float(np.min(times[modes[0]])),
                 "step_ms": {

@@ -81,6 +81,12 @@ class KVArena:
         v[:, :, start : start + n] = value
 
 
+def kv_in_place_by_default(optimizer: dict[str, Any], io_binding: bool) -> bool:
+    """Whether a bundle's decoder runs on a KVArena unless told otherwise: its attention is
+    GroupQueryAttention (the exporter's "fused") and its outputs stay on the host."""
+    return optimizer.get("attention") == "fused" and not io_binding
+
+
 class DecoderOutput(NamedTuple):
     action_logits: np.ndarray  # [1, 10], the last position's
     last_hidden: np.ndarray  # [1, H], final-norm hidden of the last position
@@ -110,9 +116,16 @@ class DecoderRunner:
         self.chunk = chunk
         self.outputs = ["action_logits", "last_hidden_state"]
         self.outputs += [n for i in range(self.num_layers) for n in present_names(i)]
-        # The layers whose attention is GroupQueryAttention, whose past and present can share a
-        # KVArena's buffers (the exporter's "fused" attention: every layer but the last).
+        # The layers whose past and present share a KVArena's buffers (share_kv()); the others
+        # run on a KVArena through a contiguous copy of their past.
         self.shared_layers: frozenset[int] = frozenset()
+
+    def share_kv(self) -> None:
+        """Bind a KVArena in place for the exporter's fused (GroupQueryAttention) layers: every
+        layer but the last, which is eager and computes the last position only. (Where the last
+        layer is fused too, as when every layer takes DeepStack, it runs through the copy, which
+        is correct for any layer.)"""
+        self.shared_layers = frozenset(range(self.num_layers - 1))
 
     # -- feeds -------------------------------------------------------------------------------
     def empty_kv(self) -> KV:

@@ -35,7 +35,13 @@ from memvln_edge.memory import TIER_NAMES, EpisodicMemory, tokens_per_frame
 from memvln_edge.policy import PolicyFault, StepOutput, argmax_action
 from memvln_edge.policy_spec import DEFAULT_REFRESH, REUSE_MODES, check_refresh
 from memvln_edge.preprocess import preprocess_frame
-from memvln_edge.runtime.decoder import KV, DecoderOutput, DecoderRunner, KVArena
+from memvln_edge.runtime.decoder import (
+    KV,
+    DecoderOutput,
+    DecoderRunner,
+    KVArena,
+    kv_in_place_by_default,
+)
 from memvln_edge.runtime.reuse_plan import ReusePlan, plan_step
 from memvln_edge.runtime.sessions import SessionConfig, make_session
 from memvln_edge.spec import PyramidConfig
@@ -138,11 +144,10 @@ class OnnxPolicy:
         b.check_session_io("decoder", decoder)
         self.runner = DecoderRunner(decoder, io_binding, decoder_chunk)
         if kv_in_place is None:
-            fused = b.manifest.optimizer.get("attention") == "fused"
-            kv_in_place = fused and not self.runner.io_binding
+            kv_in_place = kv_in_place_by_default(b.manifest.optimizer, self.runner.io_binding)
         self.kv_in_place = bool(kv_in_place)
-        if self.kv_in_place:  # the exporter's fused layers: all but the last (eager, last-only)
-            self.runner.shared_layers = frozenset(range(self.runner.num_layers - 1))
+        if self.kv_in_place:
+            self.runner.share_kv()
         self._arena: KVArena | None = None  # allocated at the first decision, one per fork
         self._lm_head = None
         self.embed_table = b.embeddings()
