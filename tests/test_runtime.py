@@ -210,6 +210,19 @@ def test_nan_logits_are_a_policy_fault(fp32_bundle, kv_in_place):
         policy.step(episode_frames(1)[0])
 
 
+def test_a_kv_arena_that_cannot_be_allocated_is_a_policy_fault(fp32_bundle):
+    policy = OnnxPolicy(fp32_bundle, kv_in_place=True)
+
+    def no_memory(tokens):
+        raise MemoryError("cannot allocate")
+
+    policy._arena_for = no_memory
+    policy.reset("go")
+    with pytest.raises(PolicyFault, match="MemoryError"):
+        policy.step(episode_frames(1)[0])
+    assert policy._kv is None
+
+
 def test_nan_and_slow_sessions_emit_stop_first_in_the_loop(fp32_bundle):
     import io
 

@@ -442,12 +442,13 @@ class OnnxPolicy:
         compute segments write their KV in place. Sources are read before anything is written
         over them when every cached segment moves left or stays (src >= start, which the
         segments' order then guarantees); otherwise the previous KV is copied first."""
-        arena = self._arena_for(len(seq))
-        source, in_place = self._kv, arena.holds(self._kv)
-        cached = [s for s in plan.segments if not s.compute]
-        if in_place and not all(s.src >= s.start for s in cached):
-            source, in_place = [(k.copy(), v.copy()) for k, v in source], False
-        try:
+        arena = None
+        try:  # allocating the arena or a copy of the KV can fail too: a policy fault
+            arena = self._arena_for(len(seq))
+            source, in_place = self._kv, arena.holds(self._kv)
+            cached = [s for s in plan.segments if not s.compute]
+            if in_place and not all(s.src >= s.start for s in cached):
+                source, in_place = [(k.copy(), v.copy()) for k, v in source], False
             arena.length = 0
             for seg in plan.segments:
                 if seg.compute:
@@ -458,7 +459,9 @@ class OnnxPolicy:
                     self._place(arena, source, seg, seq, timings)
                 arena.length = seg.end
         except Exception as exc:
-            self._prev, self._kv, arena.length = None, None, 0
+            self._prev, self._kv = None, None
+            if arena is not None:
+                arena.length = 0
             raise PolicyFault(f"decoder failed: {one_line(exc)}") from exc
         return self._decoded(arena.views(), plan, out)
 
