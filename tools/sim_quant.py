@@ -1,0 +1,253 @@
+"""Fake-quant simulation of int8 recipes on a checkpoint at any depth, in minutes, not exports.
+
+    python -m tools.sim_quant CKPT --config w7a8/w8a8 --config w8a7/w8a7 [--steps 2]
+                              [--validation-frames 1,1,2] [--seed 0]
+
+Each config is TEXT/VISION, each side one of:
+
+    wWaA  symmetric per-output-channel W-bit weights, symmetric per-token (row) A-bit activations
+          (the `token` recipe's arithmetic: w7a8 is its decoder, w8a8 its vision graph); W or
+          A 0 leaves that operand float32
+    ...+s the inputs of GELU-fed Linears (`linear_fc2`: the vision MLPs and mergers) shifted by
+          GELU's lower bound and quantised unsigned per token (zero point 0, 0..2^A-1)
+    ...+C bias correction: the weights' rounding error times the input's mean over the tokens
+          of a calibration episode (other frames and instruction) added to the output
+    ...+c the same with the mean of the call's own tokens (an oracle: the bound on +C)
+    bW    W-bit weights and int8 activations in blocks of 32 along K (MatMulNBits,
+          accuracy_level 4: the `blockwise` recipe)
+    fp    float32
+
+Every nn.Linear of the decoder layers (TEXT) and of the vision tower, its mergers included
+(VISION), computes with its weights and inputs rounded that way; the action rows of the head stay
+float32 as in a bundle. The episode is the export's validation episode (memvln_export.validate:
+same seed, smooth random scenes, the checkpoint's pyramid or --validation-frames), the model
+transformers' own with its layers streamed from disk (memvln_export.streamref), so the full 2B
+fits. Per config it prints the SQNR (dB) of the ten action logits and of the last position's
+final-norm hidden state against float32, the prefill case, over the steps; then one JSON line.
+
+What it leaves out: SmoothQuant's scales (the token recipe folds them in first; on checkpoints
+without outlier channels they move little), onnxruntime's own rounding and op order. So it ranks
+recipes; an export's parity report is the measurement.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import re
+import sys
+import time
+
+import numpy as np
+
+SIDE = re.compile(r"^(?:w(\d)a(\d)|b(\d)|fp)(\+[scC]+)?$")
+
+
+GELU_MIN = 0.1701  # min of x * Phi(x) (and of its tanh approximation), at x ~ -0.75
+
+
+def parse_side(text: str) -> tuple[str, int, int] | None:
+    m = SIDE.match(text)
+    if not m:
+        raise ValueError(f"{text!r}; expected wWaA, bW or fp")
+    flags = m.group(4) or ""
+    shift = "s" in flags
+    correct = "oracle" if "c" in flags else "calibrated" if "C" in flags else None
+    if text.startswith("fp"):
+        return None
+    if m.group(3):
+        return ("block", int(m.group(3)), 8, shift, correct)
+    w, a = int(m.group(1)), int(m.group(2))
+    if not (w == 0 or 2 <= w <= 8) or not (a == 0 or 2 <= a <= 8):
+        raise ValueError(f"{text!r}: bits must be 2..8 (0: that operand stays float32)")
+    return ("channel", w, a, shift, correct)
+
+
+def parse_config(text: str) -> tuple[tuple | None, tuple | None]:
+    parts = text.split("/")
+    if len(parts) != 2:
+        raise ValueError(f"{text!r}; expected TEXT/VISION, e.g. w7a8/w8a8")
+    return parse_side(parts[0]), parse_side(parts[1])
+
+
+def sqnr(ref: np.ndarray, x: np.ndarray) -> float:
+    ref, x = ref.astype(np.float64), x.astype(np.float64)
+    noise = ((ref - x) ** 2).sum()
+    return float("inf") if noise == 0 else float(10 * np.log10((ref**2).sum() / noise))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("ckpt")
+    parser.add_argument("--config", action="append", required=True, help="TEXT/VISION")
+    parser.add_argument("--steps", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--validation-frames", default=None, help="e.g. 1,1,2")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--calibration-steps", type=int, default=2, help="for +C")
+    args = parser.parse_args(argv)
+    try:
+        configs = {c: parse_config(c) for c in args.config}
+    except ValueError as exc:
+        print(f"sim_quant: --config {exc}", file=sys.stderr)
+        return 2
+    if args.steps < 1:
+        print(f"sim_quant: --steps {args.steps}; expected at least 1", file=sys.stderr)
+        return 2
+
+    import dataclasses
+
+    import torch
+
+    from memvln_edge.checkpoint import load_checkpoint
+    from memvln_edge.errors import MemVLNError
+    from memvln_export.streamref import streamed_hf_model
+    from memvln_export.validate import INSTRUCTION_WORDS, Episode
+
+    torch.set_num_threads(args.threads)
+    try:
+        ckpt = load_checkpoint(args.ckpt)
+        pyramid = ckpt.spec.pyramid
+        if args.validation_frames:
+            counts = tuple(int(x) for x in args.validation_frames.split(","))
+            pyramid = dataclasses.replace(pyramid, counts=counts).validate("--validation-frames")
+    except (MemVLNError, ValueError) as exc:
+        print(f"sim_quant: {exc}", file=sys.stderr)
+        return 2
+
+    model = streamed_hf_model(ckpt)
+    for name, module in model.named_modules():
+        if isinstance(module, torch.nn.Linear):
+            module._sim_side = "vision" if ".visual." in f".{name}" else "text"
+            module._sim_gelu_fed = name.endswith("linear_fc2")
+            module._sim_name = name
+    active: dict[str, tuple | None] = {"text": None, "vision": None}
+    linear_forward = torch.nn.Linear.forward
+    means: dict[str, tuple] = {}  # module -> (sum of inputs over tokens, tokens): calibration
+    recording = {"on": False}
+
+    def fake_forward(self, x):
+        side = active.get(getattr(self, "_sim_side", ""))
+        if recording["on"] and hasattr(self, "_sim_name"):
+            flat = x.detach().reshape(-1, x.shape[-1]).double()
+            total, count = means.get(self._sim_name, (0.0, 0))
+            means[self._sim_name] = (total + flat.sum(0), count + flat.shape[0])
+        if side is None:
+            return linear_forward(self, x)
+        kind, wbits, abits, shift, correct = side
+        w = self.weight
+        if kind == "channel":
+            wq = w
+            if wbits:
+                qw = 2 ** (wbits - 1) - 1
+                sw = w.abs().amax(1, keepdim=True).clamp_min(1e-30) / qw
+                wq = torch.clamp(torch.round(w / sw), -qw, qw) * sw
+            xq = x
+            if abits and shift and getattr(self, "_sim_gelu_fed", False):
+                qa = 2**abits - 1
+                xs = x + GELU_MIN
+                sa = xs.amax(-1, keepdim=True).clamp_min(1e-30) / qa
+                xq = torch.clamp(torch.round(xs / sa), 0, qa) * sa - GELU_MIN
+            elif abits:
+                qa = 2 ** (abits - 1) - 1
+                sa = x.abs().amax(-1, keepdim=True).clamp_min(1e-30) / qa
+                xq = torch.clamp(torch.round(x / sa), -qa, qa) * sa
+        else:  # blocks of 32 along K, weights and activations alike
+            k = w.shape[1]
+            if k % 32:
+                return linear_forward(self, x)
+            qw = 2 ** (wbits - 1) - 1
+            wb = w.reshape(w.shape[0], k // 32, 32)
+            sw = wb.abs().amax(-1, keepdim=True).clamp_min(1e-30) / qw
+            wq = (torch.clamp(torch.round(wb / sw), -qw, qw) * sw).reshape(w.shape)
+            xb = x.reshape(*x.shape[:-1], k // 32, 32)
+            sa = xb.abs().amax(-1, keepdim=True).clamp_min(1e-30) / 127
+            xq = (torch.clamp(torch.round(xb / sa), -127, 127) * sa).reshape(x.shape)
+        y = torch.nn.functional.linear(xq, wq, self.bias)
+        if correct:  # the weights' error on the inputs' mean over tokens, added back
+            if correct == "oracle":
+                mean = x.reshape(-1, x.shape[-1]).mean(0)
+            else:
+                total, count = means[self._sim_name]
+                mean = total / count
+            y = y + (w - wq) @ mean
+        return y
+
+    torch.nn.Linear.forward = fake_forward
+    words = random.Random(args.seed).choices(INSTRUCTION_WORDS, k=8)
+    ep = Episode(ckpt, model, args.seed, None, pyramid)
+    ep.policy.reset(" ".join(words) + ".")
+    action_ids = ep.action_ids
+
+    def run(inputs, config):
+        active["text"], active["vision"] = config
+        with torch.inference_mode():
+            vision = model.model.get_image_features(
+                inputs["pixel_values"], inputs["image_grid_thw"], return_dict=True
+            )
+            active["vision"] = None  # the vision side is done; the decoder's side only now
+            out = model.model(
+                input_ids=inputs["input_ids"],
+                position_ids=inputs["position_ids"],
+                image_grid_thw=inputs["image_grid_thw"],
+                mm_encoder_outputs={"image": vision},
+            )
+            last = out.last_hidden_state[0, -1]
+            active["text"] = None
+            logits = model.lm_head(last)
+        emb = np.concatenate([v.reshape(-1).numpy() for v in vision.pooler_output])
+        return last.numpy().copy(), logits.numpy()[action_ids].copy(), emb
+
+    if any(side and side[4] == "calibrated" for config in configs.values() for side in config):
+        # the calibration episode: other frames and instruction, as memvln_export.smooth's
+        from memvln_export.smooth import CALIBRATION_SEED_OFFSET
+
+        seed = args.seed + CALIBRATION_SEED_OFFSET
+        cal = Episode(ckpt, model, seed, None, pyramid)
+        cal.policy.reset(" ".join(random.Random(seed).choices(INSTRUCTION_WORDS, k=8)) + ".")
+        recording["on"] = True
+        for _ in range(args.calibration_steps):
+            run(cal.policy.build_inputs(cal.frame())[0], (None, None))
+        recording["on"] = False
+        means = {k: (v[0].float(), v[1]) for k, v in means.items()}
+
+    sums = {c: {"logits": [], "hidden": [], "vision": [], "agree": 0} for c in configs}
+    t0 = time.perf_counter()
+    for step in range(args.steps):
+        inputs, _seq = ep.policy.build_inputs(ep.frame())
+        ref_last, ref_act, ref_emb = run(inputs, (None, None))
+        for name, config in configs.items():
+            last, act, emb = run(inputs, config)
+            s = sums[name]
+            s["logits"].append((ref_act, act))
+            s["hidden"].append((ref_last, last))
+            s["vision"].append((ref_emb, emb))
+            s["agree"] += int(np.argmax(act) == np.argmax(ref_act))
+            print(
+                f"step {step} {name}: action logits {sqnr(ref_act, act):.2f} dB, last hidden "
+                f"{sqnr(ref_last, last):.2f} dB, image embeds {sqnr(ref_emb, emb):.2f} dB "
+                f"({time.perf_counter() - t0:.0f} s)",
+                file=sys.stderr,
+                flush=True,
+            )
+    result = {"ckpt": args.ckpt, "steps": args.steps, "counts": list(pyramid.counts), "configs": {}}
+    for name, s in sums.items():
+        row = {}
+        for key in ("logits", "hidden", "vision"):
+            ref = np.concatenate([a.ravel() for a, _ in s[key]])
+            got = np.concatenate([b.ravel() for _, b in s[key]])
+            row[key + "_db"] = round(sqnr(ref, got), 2)
+        row["top1_agree"] = f"{s['agree']}/{args.steps}"
+        result["configs"][name] = row
+        print(
+            f"{name}: action logits {row['logits_db']} dB, last hidden {row['hidden_db']} dB, "
+            f"image embeds {row['vision_db']} dB, top-1 {row['top1_agree']}",
+            file=sys.stderr,
+        )
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
