@@ -165,15 +165,21 @@ def estimate(
     return ExportBudget(largest, export, validate_bytes, available)
 
 
-def bundle_bytes(ckpt: Checkpoint, precision: str, text_head: bool) -> int:
+def bundle_bytes(
+    ckpt: Checkpoint, precision: str, text_head: bool, vision_per_byte: float | None = None
+) -> int:
     """About what the bundle takes on disk: every weight at the precision's stored width (a
-    tied or skipped head not counted twice; int8/int4 embeddings are int8 rows)."""
+    tied or skipped head not counted twice; int8/int4 embeddings are int8 rows).
+    `vision_per_byte`: the vision tower's matrices at this width instead (a per-token int8
+    vision graph: 1, twice that with its mean correction's error matrices)."""
     per = _PER_BYTE[precision]
     total = 0
     for name, info in ckpt.tensors.items():
         if name == "lm_head.weight" and not text_head:
             continue
         width = min(per, 1.0) if name.endswith("embed_tokens.weight") else per
+        if vision_per_byte is not None and name.startswith("model.visual.") and len(info.shape) > 1:
+            width = vision_per_byte
         total += int(width * _numel(info.shape))
     return total
 

@@ -15,6 +15,7 @@ nothing written at --out: a refused bundle is kept at OUT.refused with its parit
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import signal
 import sys
@@ -140,6 +141,15 @@ def build_parser() -> argparse.ArgumentParser:
         "1.3x a decoder step; with VNNI at full speed). The vision graph's are always 8-bit",
     )
     p.add_argument(
+        "--mean-correction",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="per-token int8 vision graphs (--int8-recipe token, --int4-form mixed; default "
+        "on): add the weights' rounding error times each frame's mean input row, so the error "
+        "every image token shares is gone (one 8-bit error matrix per weight: the vision "
+        "weights' size twice)",
+    )
+    p.add_argument(
         "--smooth-alpha", type=float, default=None, help="SmoothQuant migration strength (0.5)"
     )
     p.add_argument(
@@ -220,6 +230,7 @@ class ExportRequest:
     keep_fp: str = ""
     int8_recipe: str | None = None  # None: token
     int8_weight_bits: int | None = None  # None: 7
+    mean_correction: bool | None = None  # None: on where the vision graph is per-token int8
     smooth_alpha: float | None = None  # None: DEFAULT_SMOOTH_ALPHA
     text_head: bool = False
     validate: bool = True
@@ -347,6 +358,16 @@ class ExportRequest:
             int8_weight_bits=self.int8_weight_bits or 7,
             int4_form=int4_form,
             accuracy_level=self.int4_accuracy,
+        )
+        _check(
+            not self.mean_correction or quant.per_token_vision,
+            "{} applies to per-token int8 vision graphs only (--int8 with --int8-recipe token, "
+            "or --int4 with --int4-form mixed, without --keep-fp vision)",
+            Field("mean_correction"),
+        )
+        quant = dataclasses.replace(
+            quant,
+            mean_correction=quant.per_token_vision and self.mean_correction is not False,
         ).validate()
         _check(
             qdq or self.calibration_steps is None,

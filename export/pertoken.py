@@ -29,6 +29,11 @@ import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
+# What `mean_correction` adds, as the manifest records it (docs/export.md, "Mean correction").
+MEAN_CORRECTION = (
+    "+ (W - dequantised W) x the input's mean over its rows (per frame), the error matrix in "
+    "8 bits per channel"
+)
 WEIGHT_BITS = 8  # symmetric weights (see the module docstring)
 ACT_QMAX = 127
 ACT_ZERO_POINT = 128
@@ -44,11 +49,37 @@ def quantize_weight(w: np.ndarray, bits: int = WEIGHT_BITS) -> tuple[np.ndarray,
     return q, scale
 
 
+def _row_quantiser(x: str, tag: str, c: dict[str, str]) -> list[onnx.NodeProto]:
+    """Nodes quantising `x` per row (last axis): uint8 `{tag}/q`, float scale `{tag}/scale_safe`."""
+    names = {k: f"{tag}/{k}" for k in ("abs", "max", "scale", "scale_safe", "div", "q")}
+    return [
+        helper.make_node("Abs", [x], [names["abs"]], name=f"{tag}/Abs"),
+        helper.make_node(
+            "ReduceMax", [names["abs"], c["axes"]], [names["max"]], keepdims=1,
+            name=f"{tag}/ReduceMax",
+        ),
+        helper.make_node("Mul", [names["max"], c["inv_qmax"]], [names["scale"]], name=f"{tag}/Scale"),
+        helper.make_node(
+            "Max", [names["scale"], c["tiny"]], [names["scale_safe"]], name=f"{tag}/ScaleSafe"
+        ),
+        helper.make_node("Div", [x, names["scale_safe"]], [names["div"]], name=f"{tag}/Div"),
+        helper.make_node(
+            "QuantizeLinear", [names["div"], c["one"], c["zp"]], [names["q"]],
+            name=f"{tag}/QuantizeLinear",
+        ),
+    ]  # fmt: skip
+
+
 def rewrite(
-    model: onnx.ModelProto, nodes: list[str], weight_bits: int = WEIGHT_BITS
+    model: onnx.ModelProto,
+    nodes: list[str],
+    weight_bits: int = WEIGHT_BITS,
+    mean_correction: bool = False,
 ) -> onnx.ModelProto:
     """Replace the named weight MatMuls of `model` by the per-token int8 form, in place (the
-    graph's topological order is kept: each replacement sits where its MatMul was)."""
+    graph's topological order is kept: each replacement sits where its MatMul was).
+    `mean_correction`: also add the weights' rounding error times the input's mean over its
+    rows (MEAN_CORRECTION below)."""
     g = model.graph
     inits = {i.name: i for i in g.initializer}
     wanted = set(nodes)
@@ -58,11 +89,13 @@ def rewrite(
         "tiny": np.array(_TINY, np.float32),
         "one": np.array(1.0, np.float32),
         "zp": np.array(ACT_ZERO_POINT, np.uint8),
+        "rows_axis": np.array([-2], np.int64),
     }
     prefix = "/pertoken/"
     new_inits = [numpy_helper.from_array(v, prefix + k) for k, v in consts.items()]
     c = {k: prefix + k for k in consts}
     quantised: dict[str, tuple[str, str]] = {}  # activation -> (uint8 name, row scale name)
+    means: dict[str, tuple[str, str]] = {}  # activation -> its quantised mean row (the same)
     out_nodes: list[onnx.NodeProto] = []
     used_weights: dict[str, int] = {}
     for node in g.node:
@@ -76,36 +109,21 @@ def rewrite(
         base = node.name.rsplit("/", 1)[0] + "/pertoken"
         if x not in quantised:
             tag = f"{base}/{len(quantised)}"
-            names = {k: f"{tag}/{k}" for k in ("abs", "max", "scale", "scale_safe", "div", "q")}
-            out_nodes += [
-                helper.make_node("Abs", [x], [names["abs"]], name=f"{tag}/Abs"),
-                helper.make_node(
-                    "ReduceMax",
-                    [names["abs"], c["axes"]],
-                    [names["max"]],
-                    keepdims=1,
-                    name=f"{tag}/ReduceMax",
-                ),
-                helper.make_node(
-                    "Mul", [names["max"], c["inv_qmax"]], [names["scale"]], name=f"{tag}/Scale"
-                ),
-                helper.make_node(
-                    "Max",
-                    [names["scale"], c["tiny"]],
-                    [names["scale_safe"]],
-                    name=f"{tag}/ScaleSafe",
-                ),
-                helper.make_node(
-                    "Div", [x, names["scale_safe"]], [names["div"]], name=f"{tag}/Div"
-                ),
-                helper.make_node(
-                    "QuantizeLinear",
-                    [names["div"], c["one"], c["zp"]],
-                    [names["q"]],
-                    name=f"{tag}/QuantizeLinear",
-                ),
-            ]
-            quantised[x] = (names["q"], names["scale_safe"])
+            out_nodes += _row_quantiser(x, tag, c)
+            quantised[x] = (f"{tag}/q", f"{tag}/scale_safe")
+            if mean_correction:
+                mean = f"{tag}/mean"
+                out_nodes.append(
+                    helper.make_node(
+                        "ReduceMean",
+                        [x, c["rows_axis"]],
+                        [mean],
+                        keepdims=1,
+                        name=f"{tag}/Mean",
+                    )  # fmt: skip
+                )
+                out_nodes += _row_quantiser(mean, f"{tag}/mean", c)
+                means[x] = (f"{tag}/mean/q", f"{tag}/mean/scale_safe")
         xq, xs = quantised[x]
         w = numpy_helper.to_array(inits[wname]).astype(np.float32)
         wq, ws = quantize_weight(w, weight_bits)
@@ -113,6 +131,29 @@ def rewrite(
         new_inits += [numpy_helper.from_array(wq, wq_name), numpy_helper.from_array(ws, ws_name)]
         used_weights[wname] -= 1
         y = node.output[0]
+        if mean_correction:
+            # E = W - dequantised W, itself in 8 bits per channel: its own rounding leaves
+            # 1/254 of the first error, so the mean's product is as good as a 15-bit weight's.
+            eq, es = quantize_weight(w - wq.astype(np.float32) * ws, WEIGHT_BITS)
+            eq_name, es_name = wname + "_pertoken_err_int8", wname + "_pertoken_err_scale"
+            new_inits += [
+                numpy_helper.from_array(eq, eq_name),
+                numpy_helper.from_array(es, es_name),
+            ]
+            mq, ms = means[x]
+            out_nodes += [
+                helper.make_node(
+                    "MatMulIntegerToFloat", [mq, eq_name, c["one"], es_name, c["zp"]],
+                    [y + "/err_col"], name=node.name + "ErrIntegerToFloat",
+                    domain="com.microsoft",
+                ),
+                helper.make_node(
+                    "Mul", [y + "/err_col", ms], [y + "/err"], name=node.name + "/ErrRowScale"
+                ),
+            ]  # fmt: skip
+            y_main = y + "/main"
+        else:
+            y_main = y
         out_nodes += [
             # com.microsoft.MatMulIntegerToFloat: MatMulInteger, Cast and the column scales in
             # one kernel (onnxruntime's CPU provider; the standard ops computed the same, with
@@ -124,8 +165,12 @@ def rewrite(
                 name=node.name + "IntegerToFloat",
                 domain="com.microsoft",
             ),
-            helper.make_node("Mul", [y + "/col", xs], [y], name=node.name + "/RowScale"),
+            helper.make_node("Mul", [y + "/col", xs], [y_main], name=node.name + "/RowScale"),
         ]
+        if mean_correction:
+            out_nodes.append(
+                helper.make_node("Add", [y_main, y + "/err"], [y], name=node.name + "/MeanCorrect")
+            )
     missing = wanted - {n.name for n in g.node}
     if missing:  # a bug in the caller, not user input
         raise RuntimeError(f"per-token int8: no such MatMul nodes: {sorted(missing)[:3]}")

@@ -102,6 +102,15 @@ class QuantConfig:
     int8_weight_bits: int = 7  # the "token" recipe's decoder weights (vision: always 8)
     int4_form: str = "mixed"
     accuracy_level: int = 4  # int4 only (MatMulNBits accuracy_level)
+    # per-token int8 vision graphs (token's, int4 mixed's): each MatMul also adds its weights'
+    # rounding error times the frame's mean input row (memvln_export.pertoken)
+    mean_correction: bool = False
+
+    @property
+    def per_token_vision(self) -> bool:
+        """The vision graph is per-token int8: the token recipe's, or int4 mixed's."""
+        mixed = self.precision == "int4" and self.int4_form == "mixed"
+        return "vision" not in self.keep_fp and (self.per_token or mixed)
 
     def validate(self) -> QuantConfig:
         """This config, or SettingError naming fields (memvln-export names them as its flags:
@@ -141,6 +150,8 @@ class QuantConfig:
         check(self.accuracy_level in ACCURACY_LEVELS, "{} {}; expected one of {}",
               Field("accuracy_level"), self.accuracy_level,
               ", ".join(map(str, ACCURACY_LEVELS)))  # fmt: skip
+        check(not self.mean_correction or self.per_token_vision,
+              "{} applies to per-token int8 vision graphs only", Field("mean_correction"))  # fmt: skip
         bad = sorted(self.keep_fp - set(KEEP_FP_CHOICES))
         check(not bad, "{} {}; expected a comma list of {}",
               Field("keep_fp"), ",".join(bad), ", ".join(KEEP_FP_CHOICES))  # fmt: skip
@@ -213,7 +224,8 @@ def _quantize_graph(
         kept = ("all",) if prefixes == ("/",) else ()
         return "fp32", Quantisation(kept_fp=kept)
     if config.precision == "int4" and config.int4_form == "mixed" and graph.kind == "vision":
-        return "int8", _int8_per_token(src, dst, graph, prefixes)  # a ViT in 4 bits: ~10 dB
+        # a ViT in 4 bits: ~10 dB
+        return "int8", _int8_per_token(src, dst, graph, prefixes, 8, config.mean_correction)
     if config.precision == "int4" and config.int4_form == "fp16" and graph.kind == "vision":
         return "fp16", _fp16(src, dst, graph, config, prefixes)
     if config.static:
@@ -337,8 +349,9 @@ def _int8(
     if config.blockwise:
         return _nbits(src, dst, graph, config, prefixes, bits=8, accuracy_level=4)
     if config.per_token:
-        bits = 8 if graph.kind == "vision" else config.int8_weight_bits
-        return _int8_per_token(src, dst, graph, prefixes, bits)
+        vision = graph.kind == "vision"
+        bits = 8 if vision else config.int8_weight_bits
+        return _int8_per_token(src, dst, graph, prefixes, bits, vision and config.mean_correction)
     model = onnx.load(str(src), load_external_data=False)
     quantised, kept = split_nodes(model, prefixes)
     # quantize_dynamic also rewrites a Gemm with a constant weight (the action head's) into an
@@ -368,13 +381,19 @@ def _int8(
 
 
 def _int8_per_token(
-    src: Path, dst: Path, graph: TracedGraph, prefixes: tuple[str, ...], bits: int = 8
+    src: Path,
+    dst: Path,
+    graph: TracedGraph,
+    prefixes: tuple[str, ...],
+    bits: int = 8,
+    mean_correction: bool = False,
 ) -> Quantisation:
     from memvln_export import pertoken
 
     model = onnx.load(str(src))
     quantised, kept = split_nodes(model, prefixes)
-    pertoken.rewrite(model, quantised, bits)
+    pertoken.rewrite(model, quantised, bits, mean_correction)
+    correction = {"mean_correction": pertoken.MEAN_CORRECTION} if mean_correction else {}
     _save(model, dst, graph.external_data)
     return Quantisation(
         method="per_token_int8",
@@ -385,6 +404,7 @@ def _int8_per_token(
         options={
             "activations": "uint8 per token (row-wise absmax, zero point 128)",
             "weight_bits": bits,
+            **correction,
         },
     )
 

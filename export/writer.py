@@ -362,7 +362,9 @@ def _export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
         )
     )
     budget.check(plan)  # before any work: one line if it cannot fit
-    disk = budget.bundle_bytes(ckpt, opts.quant.precision, opts.text_head)
+    q = opts.quant
+    vision_width = (2.0 if q.mean_correction else 1.0) if q.per_token_vision else None
+    disk = budget.bundle_bytes(ckpt, q.precision, opts.text_head, vision_width)
     free = shutil.disk_usage(opts.out.parent if opts.out.parent.is_dir() else Path.cwd()).free
     stage(
         f"disk: the bundle takes about {disk / 1e9:.2f} GB beside --out ({free / 1e9:.1f} GB "

@@ -97,3 +97,62 @@ def test_an_unknown_node_name_is_a_bug_not_silence():
     w = (rng.standard_normal((8, 8)) * 0.02).astype(np.float32)
     with pytest.raises(RuntimeError, match="no such MatMul"):
         pertoken.rewrite(_two_matmuls(w, w), ["/layers.0/v_proj/MatMul"])
+
+
+def test_mean_correction_adds_the_weights_error_on_each_frames_mean_row():
+    """x [frames, L, K] whose rows share a large per-frame component (image tokens of one
+    frame): the corrected graph is the plain one plus E @ mean (E = W - dequantised W, itself
+    8-bit per channel), computed exactly so in numpy; and it removes the error every row shares,
+    so the output's error drops well below the uncorrected graph's (the control)."""
+    rng = np.random.default_rng(3)
+    w1 = (rng.standard_normal((64, 48)) * 0.02).astype(np.float32)
+    w2 = (rng.standard_normal((64, 32)) * 0.02).astype(np.float32)
+    common = rng.standard_normal((2, 1, 64)) * 3  # one shared row per frame
+    x = (common + 0.3 * rng.standard_normal((2, 20, 64))).astype(np.float32)
+    nodes = ["/layers.0/q_proj/MatMul", "/layers.0/k_proj/MatMul"]
+
+    def graph(mean_correction: bool) -> onnx.ModelProto:
+        g = _two_matmuls(w1, w2)
+        g.graph.input[0].CopyFrom(
+            helper.make_tensor_value_info("x", TensorProto.FLOAT, [2, "L", 64])
+        )
+        return pertoken.rewrite(g, nodes, mean_correction=mean_correction)
+
+    corrected, plain = graph(True), graph(False)
+    onnx.checker.check_model(corrected)
+    ops = [n.op_type for n in corrected.graph.node]
+    assert ops.count("ReduceMean") == 1  # one mean (and quantiser) for the shared input
+    assert ops.count("QuantizeLinear") == 2 and ops.count("MatMulIntegerToFloat") == 4
+    y_corr, y_plain = _run(corrected, x), _run(plain, x)
+    mean = x.mean(axis=1, keepdims=True)
+    ms = np.maximum(np.abs(mean).max(-1, keepdims=True) / 127, 1e-20)
+    mq = np.rint(mean / ms)
+    for w, yc, yp in zip((w1, w2), y_corr, y_plain, strict=True):
+        wq, ws = pertoken.quantize_weight(w)
+        eq, es = pertoken.quantize_weight(w - wq.astype(np.float32) * ws)
+        np.testing.assert_allclose(
+            yc, yp + (mq @ eq.astype(np.float32)) * es * ms, rtol=1e-4, atol=1e-5
+        )
+        ref = x.astype(np.float64) @ w.astype(np.float64)
+        err_plain = yp - ref
+        err_corr = yc - ref
+        # the error all rows of a frame share (its mean over the rows) is what the correction
+        # removes: at least 10x smaller in power, and the total error smaller too
+        shared = lambda e: float((e.mean(axis=1) ** 2).sum())  # noqa: E731
+        assert shared(err_corr) < shared(err_plain) / 10, (shared(err_corr), shared(err_plain))
+        assert _sqnr(ref, yc) > _sqnr(ref, yp) + 1
+
+
+def test_mean_correction_is_refused_where_no_vision_graph_is_per_token():
+    from memvln_edge.errors import SettingError
+    from memvln_export.quantize import QuantConfig
+
+    QuantConfig("int8", per_token=True, mean_correction=True).validate()
+    QuantConfig("int4", int4_form="mixed", mean_correction=True).validate()
+    for bad in (
+        QuantConfig("int8", smooth_alpha=0.5, mean_correction=True),
+        QuantConfig("int4", int4_form="fp16", mean_correction=True),
+        QuantConfig("int8", per_token=True, keep_fp=frozenset({"vision"}), mean_correction=True),
+    ):
+        with pytest.raises(SettingError, match="mean_correction"):
+            bad.validate()
