@@ -136,9 +136,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--int8-weight-bits",
         type=int,
         default=None,
-        help="--int8-recipe token: the decoder's weight bits, 7 (default) or 8 (more faithful; "
-        "on x86 CPUs without VNNI onnxruntime runs 8-bit weights exactly as u8 x u8, about "
-        "1.3x a decoder step; with VNNI at full speed). The vision graph's are always 8-bit",
+        help="--int8-recipe token: the decoder's weight bits, 8 (default: the full 2B geometry "
+        "needs them to pass its gate) or 7 (faster on x86 CPUs without VNNI, where onnxruntime "
+        "runs 8-bit weights exactly as u8 x u8, about 1.3x a decoder step; VNNI, AMX and ARM "
+        "dot-product CPUs run both at full speed). The vision graph's are always 8-bit",
     )
     p.add_argument(
         "--mean-correction",
@@ -229,7 +230,7 @@ class ExportRequest:
     profile: str | None = None
     keep_fp: str = ""
     int8_recipe: str | None = None  # None: token
-    int8_weight_bits: int | None = None  # None: 7
+    int8_weight_bits: int | None = None  # None: 8 (the token recipe's default)
     mean_correction: bool | None = None  # None: on where the vision graph is per-token int8
     smooth_alpha: float | None = None  # None: DEFAULT_SMOOTH_ALPHA
     text_head: bool = False
@@ -346,6 +347,7 @@ class ExportRequest:
                 "override)"
             )
         keep = frozenset(k.strip() for k in self.keep_fp.split(",") if k.strip())
+        per_token = self.recipe == "token" and self.precision == "int8" and not qdq
         quant = QuantConfig(
             self.precision,
             self.block_size,
@@ -354,8 +356,8 @@ class ExportRequest:
             static=qdq,
             smooth_alpha=self._smooth_alpha(qdq),
             blockwise=self.recipe == "blockwise",
-            per_token=self.recipe == "token" and self.precision == "int8" and not qdq,
-            int8_weight_bits=self.int8_weight_bits or 7,
+            per_token=per_token,
+            int8_weight_bits=self.int8_weight_bits or (8 if per_token else 7),
             int4_form=int4_form,
             accuracy_level=self.int4_accuracy,
         )

@@ -17,6 +17,18 @@ outside -64..63) runs such a MatMul as u8 x u8 without saturation, at some cost 
 with VNNI keep the fast kernel. int8 x int8 activations would avoid the offset, but onnxruntime
 has no fast s8 x s8 kernel on those CPUs (measured 4-60x slower: docs/export.md).
 
+Mean correction (`mean_correction`, the per-token vision graphs' default): every row of a
+frame shares the weights' rounding error on the frame's mean input row, E @ mean(X) with
+E = W - dequantised W. Per-token activation noise differs from row to row and the decoder's
+attention over hundreds of image tokens averages it out; that shared part does not, and at the
+full 2B depth it was what the int8 vision graph cost the decoder (tools/sim_quant.py,
+docs/export.md). So each corrected MatMul also computes, per frame,
+
+    X ─> ReduceMean(rows) ─> row quantiser ─> MatMulIntegerToFloat(E in 8 bits) ─> ×s ─> + Y
+
+one row per frame against an error matrix as large as the int8 weight (the graph's weights
+twice on disk and in memory, a few per cent of its time).
+
 One scale per token instead of one per tensor: a prefill mixes visual tokens and text tokens whose
 magnitudes differ by orders, and the inputs of o_proj and down_proj are not normalised, so one
 large row no longer costs every other row its resolution. The kernel is the same MatMulInteger

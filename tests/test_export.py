@@ -226,9 +226,9 @@ def test_int8_quantises_matmuls_with_sqnr_above_20db(exports):
     assert dec.quantisation.method == "per_token_int8" and dec.quantisation.per_channel
     assert "/layers.0/q_proj/MatMul" in dec.quantisation.quantised_nodes
     assert "MatMulIntegerToFloat" in _op_types(out / dec.file)
-    # 7-bit decoder weights: u8 x s8 pairs keep onnxruntime's fastest kernel on CPUs without
-    # VNNI; the vision graph's are 8-bit (run exactly there through session.x64quantprecision).
-    assert dec.quantisation.options["weight_bits"] == 7
+    # 8-bit weights, decoder and vision (run exactly as u8 x u8 on x86 CPUs without VNNI,
+    # through session.x64quantprecision); --int8-weight-bits 7 is the faster option there.
+    assert dec.quantisation.options["weight_bits"] == 8
     assert m.graphs["vision"].quantisation.options["weight_bits"] == 8
 
     def int8_weights(graph_file):
@@ -241,7 +241,7 @@ def test_int8_quantises_matmuls_with_sqnr_above_20db(exports):
     def widest(weights) -> int:
         return max(int(np.abs(w.astype(np.int32)).max()) for w in weights)
 
-    assert int8_weights(dec.file) and widest(int8_weights(dec.file)) <= 63
+    assert int8_weights(dec.file) and 63 < widest(int8_weights(dec.file)) <= 127
     assert 63 < widest(int8_weights(m.graphs["vision"].file)) <= 127
     # the fp32 head is the decision: never quantised (its node reads its float weight directly)
     heads = {
@@ -264,13 +264,15 @@ def test_bench_runtime_counts_the_int8_bundles_weight_matmuls(exports, ckpt):
     manifest = B.load_manifest(out)
     config = json.loads((ckpt / "config.json").read_text())
 
-    def weight_shapes(file):
+    def weight_shapes(file, error_matrices=False):
+        """The weight MatMuls' shapes (or those of their mean corrections' error matrices)."""
         model = onnx.load(file)
         inits = {i.name: tuple(i.dims) for i in model.graph.initializer}
         return collections.Counter(
             inits[n.input[1]]
             for n in model.graph.node
             if n.op_type in ("MatMulInteger", "MatMulIntegerToFloat")
+            and ("ErrIntegerToFloat" in n.name) == error_matrices
         )
 
     d = manifest.dims
@@ -298,6 +300,10 @@ def test_bench_runtime_counts_the_int8_bundles_weight_matmuls(exports, ckpt):
     res = max(manifest.spec.pyramid.resolutions)
     matmuls, _ = tool.vision_frame_work(d, config["vision_config"], res)
     assert weight_shapes(out / vision.file) == collections.Counter((k, n) for _, k, n in matmuls)
+    # the default mean correction: one error matrix per vision weight, none in the decoder
+    assert vision.quantisation.options["mean_correction"]
+    assert weight_shapes(out / vision.file, True) == weight_shapes(out / vision.file)
+    assert not weight_shapes(out / "decoder.onnx", True)
 
 
 def test_static_int8_qdq_is_calibrated_symmetric_and_within_parity(ckpt, tmp_path, capsys):
