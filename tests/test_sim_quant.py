@@ -33,3 +33,31 @@ def test_coarser_rounding_costs_sqnr_and_float_costs_nothing(tiny_ckpt, capsys):
     assert rows["fp/fp"]["logits_db"] == float("inf")
     assert rows["w8a8/w8a8"]["logits_db"] > rows["w3a3/w3a3"]["logits_db"] + 10
     assert rows["w8a8/w8a8+c"]["vision_db"] > rows["w8a8/w8a8"]["vision_db"]
+
+
+def test_scoped_sides_pick_the_most_specific_spec():
+    text, vision = sim_quant.parse_config("w8a8,mlp=b4z,L0.mlp=w8a8,L3=fp/w8a8")
+    assert vision == ("channel", 8, 8, False, None)
+    assert sim_quant.side_for(text, 5, "attn") == ("channel", 8, 8, False, None)
+    assert sim_quant.side_for(text, 5, "mlp") == ("zblock", 4, 8, False, None)
+    assert sim_quant.side_for(text, 0, "mlp") == ("channel", 8, 8, False, None)
+    assert sim_quant.side_for(text, 3, "mlp") is None  # the layer's fp beats the group's b4z
+    assert sim_quant.side_for(sim_quant.parse_side("mlp=b4"), 1, "attn") is None  # bare: fp
+    for bad in ("w8a8,mlp=b4,mlp=b8/fp", "w8a8,head=b4/fp", "b9/fp"):
+        with pytest.raises(ValueError):
+            sim_quant.parse_config(bad)
+
+
+def test_block_rounding_matches_onnxruntimes_int4_grids():
+    import torch
+
+    w = torch.linspace(-1.0, 0.5, 64).reshape(1, 64)
+    sym = sim_quant.block_weights(w, 4, zero_point=False).reshape(2, 32)
+    for block, src in zip(sym, w.reshape(2, 32), strict=True):
+        peak = src[src.abs().argmax()]
+        levels = torch.round(block / (peak / -8))
+        assert levels.min() >= -8 and levels.max() <= 7
+        assert torch.isclose(block[src.abs().argmax()], peak)  # the peak is exact, on -8
+    asym = sim_quant.block_weights(w, 4, zero_point=True)
+    assert (asym - w).abs().max() <= (w.max() - w.min()) / 15  # within a step of the 16 levels
+    assert (asym - w).abs().max() < (sym.reshape(1, 64) - w).abs().max()

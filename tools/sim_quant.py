@@ -14,8 +14,15 @@ Each config is TEXT/VISION, each side one of:
           of a calibration episode (other frames and instruction) added to the output
     ...+c the same with the mean of the call's own tokens (an oracle: the bound on +C)
     bW    W-bit weights and int8 activations in blocks of 32 along K (MatMulNBits,
-          accuracy_level 4: the `blockwise` recipe)
+          accuracy_level 4: the `blockwise` recipe); symmetric, 4 bits rounded as onnxruntime's
+          MatMulNBits quantiser does (-8..7, the largest magnitude on -8)
+    bWz   the same with a zero point per block (asymmetric: int4's default rtn-asym)
     fp    float32
+
+A side may also be a comma list of SCOPE=SPEC items, the most specific scope winning: `attn`
+(q/k/v/o projections), `mlp` (gate/up/down), `L<i>` (decoder layer i, or vision block i),
+`L<i>.attn`, `L<i>.mlp`, and a bare SPEC for everything else. The int4 `mixed` form's decoder is
+`w8a8,mlp=b4z`; with its first layer's MLP at 8 bits, `w8a8,mlp=b4z,L0.mlp=w8a8`.
 
 Every nn.Linear of the decoder layers (TEXT) and of the vision tower, its mergers included
 (VISION), computes with its weights and inputs rounded that way; the action rows of the head stay
@@ -41,34 +48,100 @@ import time
 
 import numpy as np
 
-SIDE = re.compile(r"^(?:w(\d)a(\d)|b(\d)|fp)(\+[scC]+)?$")
+SIDE = re.compile(r"^(?:w(\d)a(\d)|b(\d)(z?)|fp)(\+[scC]+)?$")
+SCOPE = re.compile(r"^(?:(attn|mlp)|L(\d+)(?:\.(attn|mlp))?)$")
 
 
 GELU_MIN = 0.1701  # min of x * Phi(x) (and of its tanh approximation), at x ~ -0.75
 
 
-def parse_side(text: str) -> tuple[str, int, int] | None:
+def parse_spec(text: str) -> tuple | None:
     m = SIDE.match(text)
     if not m:
-        raise ValueError(f"{text!r}; expected wWaA, bW or fp")
-    flags = m.group(4) or ""
+        raise ValueError(f"{text!r}; expected wWaA, bW, bWz or fp")
+    flags = m.group(5) or ""
     shift = "s" in flags
     correct = "oracle" if "c" in flags else "calibrated" if "C" in flags else None
     if text.startswith("fp"):
         return None
     if m.group(3):
-        return ("block", int(m.group(3)), 8, shift, correct)
+        kind = "zblock" if m.group(4) else "block"
+        if not 2 <= int(m.group(3)) <= 8:
+            raise ValueError(f"{text!r}: bits must be 2..8")
+        return (kind, int(m.group(3)), 8, shift, correct)
     w, a = int(m.group(1)), int(m.group(2))
     if not (w == 0 or 2 <= w <= 8) or not (a == 0 or 2 <= a <= 8):
         raise ValueError(f"{text!r}: bits must be 2..8 (0: that operand stays float32)")
     return ("channel", w, a, shift, correct)
 
 
-def parse_config(text: str) -> tuple[tuple | None, tuple | None]:
+def parse_side(text: str):
+    """One SPEC (a tuple, or None for float32), or {scope: spec} for a scoped list, where the
+    scope is (layer or None, "attn" | "mlp" | None) and (None, None) is the bare default."""
+    if "," not in text and "=" not in text:
+        return parse_spec(text)
+    scoped: dict[tuple, tuple | None] = {}
+    for item in text.split(","):
+        scope_text, _, spec = item.rpartition("=")
+        if not scope_text:
+            key = (None, None)
+        else:
+            m = SCOPE.match(scope_text)
+            if not m:
+                raise ValueError(f"{scope_text!r}; expected attn, mlp, L<i>, L<i>.attn or L<i>.mlp")
+            key = (None, m.group(1)) if m.group(1) else (int(m.group(2)), m.group(3))
+        if key in scoped:
+            raise ValueError(f"{item!r}: that scope is given twice")
+        scoped[key] = parse_spec(spec)
+    scoped.setdefault((None, None), None)
+    return scoped
+
+
+def side_for(side, layer: int | None, group: str | None):
+    """The spec one Linear computes with: the most specific scope of `side` that names it."""
+    if not isinstance(side, dict):
+        return side
+    for key in ((layer, group), (layer, None), (None, group), (None, None)):
+        if key in side:
+            return side[key]
+    return None
+
+
+GROUPS = {"q_proj": "attn", "k_proj": "attn", "v_proj": "attn", "o_proj": "attn", "qkv": "attn",
+          "proj": "attn", "gate_proj": "mlp", "up_proj": "mlp", "down_proj": "mlp",
+          "linear_fc1": "mlp", "linear_fc2": "mlp"}  # fmt: skip
+LAYER = re.compile(r"\.(?:layers|blocks)\.(\d+)\.")
+
+
+def parse_config(text: str):
     parts = text.split("/")
     if len(parts) != 2:
         raise ValueError(f"{text!r}; expected TEXT/VISION, e.g. w7a8/w8a8")
     return parse_side(parts[0]), parse_side(parts[1])
+
+
+def block_weights(w, bits: int, zero_point: bool):
+    """`w` rounded in blocks of 32 along K. Symmetric: +-(2^(b-1)-1), except 4 bits, which
+    onnxruntime's MatMulNBits quantiser rounds on -8..7 with the block's largest magnitude at -8.
+    With a zero point: 0..2^b-1 spanning the block's min..max (the zero point rounded)."""
+    import torch
+
+    wb = w.reshape(w.shape[0], w.shape[1] // 32, 32)
+    if zero_point:
+        top = 2**bits - 1
+        lo, hi = wb.amin(-1, keepdim=True).clamp_max(0), wb.amax(-1, keepdim=True).clamp_min(0)
+        scale = ((hi - lo) / top).clamp_min(1e-30)
+        zp = torch.clamp(torch.round(-lo / scale), 0, top)
+        q = torch.clamp(torch.round(wb / scale) + zp, 0, top)
+        return ((q - zp) * scale).reshape(w.shape)
+    if bits == 4:
+        idx = wb.abs().argmax(-1, keepdim=True)
+        peak = torch.gather(wb, -1, idx)
+        scale = torch.where(peak == 0, torch.ones_like(peak), peak / -8)
+        return (torch.clamp(torch.round(wb / scale), -8, 7) * scale).reshape(w.shape)
+    qw = 2 ** (bits - 1) - 1
+    scale = wb.abs().amax(-1, keepdim=True).clamp_min(1e-30) / qw
+    return (torch.clamp(torch.round(wb / scale), -qw, qw) * scale).reshape(w.shape)
 
 
 def sqnr(ref: np.ndarray, x: np.ndarray) -> float:
@@ -122,13 +195,20 @@ def main(argv: list[str] | None = None) -> int:
             module._sim_side = "vision" if ".visual." in f".{name}" else "text"
             module._sim_gelu_fed = name.endswith("linear_fc2")
             module._sim_name = name
+            m = LAYER.search(f".{name}")
+            module._sim_layer = int(m.group(1)) if m else None
+            module._sim_group = GROUPS.get(name.rsplit(".", 1)[-1]) if m else None
     active: dict[str, tuple | None] = {"text": None, "vision": None}
     linear_forward = torch.nn.Linear.forward
     means: dict[str, tuple] = {}  # module -> (sum of inputs over tokens, tokens): calibration
     recording = {"on": False}
 
     def fake_forward(self, x):
-        side = active.get(getattr(self, "_sim_side", ""))
+        side = side_for(
+            active.get(getattr(self, "_sim_side", "")),
+            getattr(self, "_sim_layer", None),
+            getattr(self, "_sim_group", None),
+        )
         if recording["on"] and hasattr(self, "_sim_name"):
             flat = x.detach().reshape(-1, x.shape[-1]).double()
             total, count = means.get(self._sim_name, (0.0, 0))
@@ -157,10 +237,7 @@ def main(argv: list[str] | None = None) -> int:
             k = w.shape[1]
             if k % 32:
                 return linear_forward(self, x)
-            qw = 2 ** (wbits - 1) - 1
-            wb = w.reshape(w.shape[0], k // 32, 32)
-            sw = wb.abs().amax(-1, keepdim=True).clamp_min(1e-30) / qw
-            wq = (torch.clamp(torch.round(wb / sw), -qw, qw) * sw).reshape(w.shape)
+            wq = block_weights(w, wbits, kind == "zblock")
             xb = x.reshape(*x.shape[:-1], k // 32, 32)
             sa = xb.abs().amax(-1, keepdim=True).clamp_min(1e-30) / 127
             xq = (torch.clamp(torch.round(xb / sa), -127, 127) * sa).reshape(x.shape)
@@ -199,7 +276,15 @@ def main(argv: list[str] | None = None) -> int:
         emb = np.concatenate([v.reshape(-1).numpy() for v in vision.pooler_output])
         return last.numpy().copy(), logits.numpy()[action_ids].copy(), emb
 
-    if any(side and side[4] == "calibrated" for config in configs.values() for side in config):
+    def specs(side):
+        return side.values() if isinstance(side, dict) else [side]
+
+    if any(
+        spec and spec[4] == "calibrated"
+        for config in configs.values()
+        for side in config
+        for spec in specs(side)
+    ):
         # the calibration episode: other frames and instruction, as memvln_export.smooth's
         from memvln_export.smooth import CALIBRATION_SEED_OFFSET
 
