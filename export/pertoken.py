@@ -11,10 +11,10 @@ Every MatMul with a constant weight W [K, N] becomes, for an activation X [..., 
 Xq holds round(X / s) + 128 in 1..255: symmetric per row, with a scalar zero point so the
 MatMulInteger kernels run it (a per-row zero point is in the spec but not in onnxruntime's CPU
 kernel). Weights are symmetric 8-bit per output channel (-127..127). On x86 CPUs without VNNI
-onnxruntime's u8 x s8 kernel sums pairs in saturating int16 (2 x 255 x 127 > 32767); the runtime
-sets onnxruntime's `session.x64quantprecision`, which on exactly those CPUs (and only for weights
-outside -64..63) runs such a MatMul as u8 x u8 without saturation, at some cost in speed; CPUs
-with VNNI keep the fast kernel. int8 x int8 activations would avoid the offset, but onnxruntime
+onnxruntime's u8 x s8 kernel sums pairs in saturating int16 (2 x 255 x 127 > 32767); on exactly
+those CPUs the runtime sets onnxruntime's `session.x64quantprecision`, which (for weights outside
+-64..63) runs such a MatMul as u8 x u8 without saturation, at some cost in speed. With VNNI or AMX
+the u8 x s8 kernel is exact and the entry is not set (it would still pick the slower kernel). int8 x int8 activations would avoid the offset, but onnxruntime
 has no fast s8 x s8 kernel on those CPUs (measured 4-60x slower: docs/export.md).
 
 Mean correction (`mean_correction`, the per-token vision graphs' default): every row of a

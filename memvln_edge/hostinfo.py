@@ -26,6 +26,8 @@ KERNEL_FLAGS = (
     "i8mm",
 )
 INT8_FLAGS = {"avx512_vnni", "avx_vnni", "amx_tile", "asimddp", "i8mm"}
+# x86 int8 dot products that accumulate u8 x s8 straight into int32 (no int16 pair sums)
+X86_EXACT_U8S8 = {"avx512_vnni", "avx_vnni", "amx_tile"}
 
 
 def _cpuinfo(path: Path) -> tuple[str, set[str]]:
@@ -70,6 +72,16 @@ def host_description(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict:
         info["onnxruntime"] = None
         info["providers_available"] = []
     return info
+
+
+def u8s8_pairs_saturate(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
+    """Whether onnxruntime's u8 x s8 GEMM here sums products in pairs of saturating int16 (x86
+    with AVX2 / AVX-512BW but no VNNI or AMX: vpmaddubsw). True where the CPU cannot be read
+    on x86 (the safe side); False on other architectures (their kernels have no such path)."""
+    if platform.machine().lower() not in ("x86_64", "amd64", "i386", "i686"):
+        return False
+    _model, flags = _cpuinfo(cpuinfo)
+    return not flags & X86_EXACT_U8S8
 
 
 def host_line(info: dict | None = None) -> str:

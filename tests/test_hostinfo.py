@@ -44,3 +44,17 @@ def test_unreadable_cpuinfo_still_describes(tmp_path):
     info = host_description(tmp_path / "missing")
     assert info["cpu"]  # falls back to platform's name, never empty
     assert info["cpu_flags"] == [] and info["int8_acceleration"] is False
+
+
+def test_only_x86_without_vnni_needs_exact_u8s8(tmp_path, monkeypatch):
+    from memvln_edge import hostinfo
+
+    path = tmp_path / "cpuinfo"
+    monkeypatch.setattr(hostinfo.platform, "machine", lambda: "x86_64")
+    path.write_text(CPUINFO)  # AVX-512BW, no VNNI: vpmaddubsw's int16 pair sums saturate
+    assert hostinfo.u8s8_pairs_saturate(path) is True
+    path.write_text(CPUINFO.replace("avx512_fp16", "avx512_fp16 avx_vnni"))
+    assert hostinfo.u8s8_pairs_saturate(path) is False
+    assert hostinfo.u8s8_pairs_saturate(tmp_path / "missing") is True  # unreadable: the safe side
+    monkeypatch.setattr(hostinfo.platform, "machine", lambda: "aarch64")
+    assert hostinfo.u8s8_pairs_saturate(tmp_path / "missing") is False

@@ -36,8 +36,11 @@ def _sqnr(ref: np.ndarray, x: np.ndarray) -> float:
 def _run(model: onnx.ModelProto, x: np.ndarray) -> list[np.ndarray]:
     import onnxruntime as ort
 
+    from memvln_edge.runtime.sessions import EXACT_U8S8, exact_u8s8_needed
+
     opts = ort.SessionOptions()
-    opts.add_session_config_entry("session.x64quantprecision", "1")  # as the runtime does
+    if exact_u8s8_needed():  # as the runtime's sessions do
+        opts.add_session_config_entry(*EXACT_U8S8)
     sess = ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
     return sess.run(None, {"x": x})
 

@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     from memvln_edge.bundle import Bundle
     from memvln_edge.errors import MemVLNError
     from memvln_edge.runtime.decoder import DecoderRunner, KVArena, kv_in_place_by_default
-    from memvln_edge.runtime.sessions import EXACT_U8S8
+    from memvln_edge.runtime.sessions import EXACT_U8S8, exact_u8s8_needed
 
     try:
         bundle = Bundle.open(args.bundle)
@@ -67,7 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     opts.enable_profiling = True
     opts.profile_file_prefix = str(Path(prof_dir) / "decoder")
     opts.log_severity_level = 3
-    opts.add_session_config_entry(*EXACT_U8S8)  # as the runtime's sessions (8-bit int8 weights)
+    if exact_u8s8_needed():  # as the runtime's sessions (8-bit int8 weights, no VNNI)
+        opts.add_session_config_entry(*EXACT_U8S8)
     sess = ort.InferenceSession(
         str(bundle.graph_path("decoder")), opts, providers=["CPUExecutionProvider"]
     )

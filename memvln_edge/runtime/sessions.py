@@ -11,6 +11,7 @@ process that imported onnxruntime first is told so once, when its first session 
 
 from __future__ import annotations
 
+import functools
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,6 +64,14 @@ def resolve_providers(requested: tuple[str, ...], strict: bool = False) -> list[
 EXACT_U8S8 = ("session.x64quantprecision", "1")
 
 
+@functools.cache
+def exact_u8s8_needed() -> bool:
+    """Whether sessions here get EXACT_U8S8 (memvln_edge.hostinfo.u8s8_pairs_saturate)."""
+    from memvln_edge.hostinfo import u8s8_pairs_saturate
+
+    return u8s8_pairs_saturate()
+
+
 def make_session(path: Path, config: SessionConfig):
     """An InferenceSession for one graph. Raises MemVLNError if the graph cannot be loaded."""
     import onnxruntime as ort
@@ -85,8 +94,11 @@ def make_session(path: Path, config: SessionConfig):
     opts.enable_cpu_mem_arena = config.cpu_mem_arena
     # 8-bit int8 weights (the per-token recipe) on an x86 CPU without VNNI: onnxruntime runs
     # u8 x s8 MatMuls whose weights leave -64..63 as u8 x u8, so its int16 pair sums cannot
-    # saturate (it changes nothing elsewhere: VNNI CPUs, 7-bit weights, other providers).
-    opts.add_session_config_entry(*EXACT_U8S8)
+    # saturate. Only there: with VNNI or AMX the u8 x s8 kernel is exact already, and the entry
+    # still moves such MatMuls to the u8 x u8 kernel (measured 1.6x the per-token decoder's
+    # prefill on an AVX-512 VNNI EPYC: docs/export.md).
+    if exact_u8s8_needed():
+        opts.add_session_config_entry(*EXACT_U8S8)
     providers = resolve_providers(config.providers, config.strict)
     if any(p in GPU_PROVIDERS for p in providers):
         _preload_gpu_libraries(ort)
