@@ -626,6 +626,7 @@ def validate_bundle(
     frames_label: str = "synthetic",
     counts: tuple[int, int, int] | None = None,
     extra_resolutions: tuple[int, ...] = (),
+    on_stage=None,
 ) -> ParityReport:
     """Run every check on `bundle` (the staged bundle, read through the runtime's own Bundle
     before its manifest records the result); never raises for a failed check (the report says
@@ -638,7 +639,8 @@ def validate_bundle(
     Three phases, so that at most one large thing is resident at a time: the episode through
     transformers (decoder layers streamed), which is then released; the vision graph in its own
     onnxruntime session, run on every tier's frames and closed; the decoder (and the optional
-    lm_head), through OnnxPolicy without a vision session."""
+    lm_head), through OnnxPolicy without a vision session. `on_stage(msg)` hears each phase
+    start (memvln-export's progress lines; tools.rss_trace pairs its samples with them)."""
     import dataclasses
 
     from memvln_export.streamref import streamed_hf_model
@@ -656,7 +658,9 @@ def validate_bundle(
     def stat(name: str) -> ErrorStat:
         return stats.setdefault(name, ErrorStat())
 
+    stage = on_stage or (lambda _msg: None)
     # 1. transformers itself, its decoder layers streamed from disk: any size fits (streamref.py)
+    stage(f"validation 1/3: the transformers reference, {steps} steps")
     own_model = model is None
     model = model if model is not None else streamed_hf_model(ckpt)
     ep = Episode(ckpt, model, seed, frames, pyramid)
@@ -672,6 +676,7 @@ def validate_bundle(
     tables = {
         r: vision_tables(r, d.patch_size, d.merge_size, d.vision_positions) for r in resolutions
     }
+    stage("validation 2/3: the vision graph")
     image: list[list[np.ndarray | None]] = [[None] * len(r.seq.frames) for r in ref_steps]
     deep: list[list[np.ndarray | None]] = [[None] * len(r.seq.frames) for r in ref_steps]
     for g in graphs:
@@ -702,6 +707,7 @@ def validate_bundle(
         release_heap()
 
     # 3. the decoder through the runtime policy itself, fed the ONNX vision outputs
+    stage("validation 3/3: the decoder through the runtime")
     config = SessionConfig(intra_op_threads=threads, inter_op_threads=1, cpu_mem_arena=False)
     try:
         policy = OnnxPolicy(bundle, config, pyramid=pyramid, vision=False)
@@ -723,6 +729,7 @@ def validate_bundle(
     del policy, sessions
     release_heap()
     if ref_steps[0].layer_rows is not None:
+        stage("validation: the per-layer breakdown")
         _layer_breakdown(report, decoder_file, feeds0, ref_steps[0].layer_rows, threads)
 
     if frames:

@@ -403,6 +403,7 @@ def _export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
                 frames_label=val_label,
                 counts=opts.validation_counts,
                 extra_resolutions=opts.extra_resolutions,
+                on_stage=stage,
             )
             parity = report.as_dict()
             parity["forced"] = bool(opts.force and not report.passed)
