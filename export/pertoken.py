@@ -3,7 +3,7 @@ per-token setting), in standard ONNX ops.
 
 Every MatMul with a constant weight W [K, N] becomes, for an activation X [..., K]:
 
-    X ─> Abs ─> ReduceMax(-1) ─> ×1/127 ─> Max(tiny) ─> s [..., 1]        (once per X: the
+    X ─> max(ReduceMax, -ReduceMin)(-1) ─> ×1/127 ─> Max(tiny) ─> s [..., 1] (once per X: the
     X ─> Div(s) ─> QuantizeLinear(1, 128) ─> Xq uint8 [..., K]              q/k/v and gate/up
                                                                              projections share it)
     Xq, Wq ─> MatMulIntegerToFloat(a_zero_point 128, b_scale w_scale [N]) ─> ×s ─> Y [..., N]
@@ -27,7 +27,9 @@ docs/export.md). So each corrected MatMul also computes, per frame,
     X ─> ReduceMean(rows) ─> row quantiser ─> MatMulIntegerToFloat(E in 8 bits) ─> ×s ─> + Y
 
 one row per frame against an error matrix as large as the int8 weight (the graph's weights
-twice on disk and in memory, a few per cent of its time).
+twice on disk and in memory, a few per cent of its time). Where the MatMul's output goes
+straight into a bias Add (nn.Linear), the correction is added to the bias instead (one row per
+frame), so Y is not read and written an extra time.
 
 One scale per token instead of one per tensor: a prefill mixes visual tokens and text tokens whose
 magnitudes differ by orders, and the inputs of o_proj and down_proj are not normalised, so one
@@ -62,13 +64,22 @@ def quantize_weight(w: np.ndarray, bits: int = WEIGHT_BITS) -> tuple[np.ndarray,
 
 
 def _row_quantiser(x: str, tag: str, c: dict[str, str]) -> list[onnx.NodeProto]:
-    """Nodes quantising `x` per row (last axis): uint8 `{tag}/q`, float scale `{tag}/scale_safe`."""
-    names = {k: f"{tag}/{k}" for k in ("abs", "max", "scale", "scale_safe", "div", "q")}
+    """Nodes quantising `x` per row (last axis): uint8 `{tag}/q`, float scale `{tag}/scale_safe`.
+    The row's absmax is max(max x, -min x): two reads of X and no X-sized |X| written (Abs then
+    ReduceMax cost 2.6x as much on onnxruntime's CPU kernels)."""
+    names = {
+        k: f"{tag}/{k}" for k in ("hi", "lo", "neg_lo", "max", "scale", "scale_safe", "div", "q")
+    }
     return [
-        helper.make_node("Abs", [x], [names["abs"]], name=f"{tag}/Abs"),
         helper.make_node(
-            "ReduceMax", [names["abs"], c["axes"]], [names["max"]], keepdims=1,
-            name=f"{tag}/ReduceMax",
+            "ReduceMax", [x, c["axes"]], [names["hi"]], keepdims=1, name=f"{tag}/ReduceMax"
+        ),
+        helper.make_node(
+            "ReduceMin", [x, c["axes"]], [names["lo"]], keepdims=1, name=f"{tag}/ReduceMin"
+        ),
+        helper.make_node("Neg", [names["lo"]], [names["neg_lo"]], name=f"{tag}/NegMin"),
+        helper.make_node(
+            "Max", [names["hi"], names["neg_lo"]], [names["max"]], name=f"{tag}/AbsMax"
         ),
         helper.make_node("Mul", [names["max"], c["inv_qmax"]], [names["scale"]], name=f"{tag}/Scale"),
         helper.make_node(
@@ -80,6 +91,41 @@ def _row_quantiser(x: str, tag: str, c: dict[str, str]) -> list[onnx.NodeProto]:
             name=f"{tag}/QuantizeLinear",
         ),
     ]  # fmt: skip
+
+
+def _fold_into_bias(nodes: list[onnx.NodeProto], consts: set[str]) -> list[onnx.NodeProto]:
+    """Where a corrected MatMul's only consumer adds a constant bias (every nn.Linear with a
+    bias: MatMul then Add), add the correction to the bias instead, one row per frame, so the
+    output is read and written once (Y + (err + b)) instead of twice ((Y + err) + b). The sum
+    is reassociated, nothing else changes."""
+    consumers: dict[str, list[onnx.NodeProto]] = {}
+    for node in nodes:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+    folded: dict[int, list[onnx.NodeProto]] = {}  # id(bias Add) -> its two replacements
+    dropped: set[int] = set()
+    for node in nodes:
+        if not node.name.endswith("/MeanCorrect"):
+            continue
+        y = node.output[0]
+        users = consumers.get(y, [])
+        if len(users) != 1 or users[0].op_type != "Add":
+            continue
+        add = users[0]
+        bias = [i for i in add.input if i != y]
+        if len(bias) != 1 or bias[0] not in consts:
+            continue
+        main, err = node.input
+        folded[id(add)] = [
+            helper.make_node("Add", [err, bias[0]], [y + "/err_bias"], name=node.name + "Bias"),
+            helper.make_node("Add", [main, y + "/err_bias"], [add.output[0]], name=add.name),
+        ]
+        dropped.add(id(node))
+    out: list[onnx.NodeProto] = []
+    for node in nodes:
+        if id(node) not in dropped:
+            out += folded.get(id(node), [node])
+    return out
 
 
 def rewrite(
@@ -186,6 +232,8 @@ def rewrite(
     missing = wanted - {n.name for n in g.node}
     if missing:  # a bug in the caller, not user input
         raise RuntimeError(f"per-token int8: no such MatMul nodes: {sorted(missing)[:3]}")
+    if mean_correction:
+        out_nodes = _fold_into_bias(out_nodes, {i.name for i in [*g.initializer, *new_inits]})
     keep = [i for i in g.initializer if used_weights.get(i.name, 1) > 0]
     del g.node[:]
     g.node.extend(out_nodes)

@@ -146,6 +146,41 @@ def test_mean_correction_adds_the_weights_error_on_each_frames_mean_row():
         assert _sqnr(ref, yc) > _sqnr(ref, yp) + 1
 
 
+def test_mean_correction_goes_into_a_following_bias_add():
+    """MatMul then Add(bias) (an nn.Linear): the correction joins the bias, one row per frame,
+    instead of a second pass over the output; the result is the unfolded sum's, reassociated.
+    A MatMul whose output is not a bias Add keeps its own correction Add."""
+    rng = np.random.default_rng(4)
+    k, n = 64, 48
+    w = (rng.standard_normal((k, n)) * 0.02).astype(np.float32)
+    b = (rng.standard_normal(n) * 0.1).astype(np.float32)
+    x = (rng.standard_normal((2, 1, k)) * 3 + rng.standard_normal((2, 20, k))).astype(np.float32)
+
+    def graph(biased: bool) -> onnx.ModelProto:
+        nodes = [
+            helper.make_node("MatMul", ["x", "w"], ["mm" if biased else "y"], name="/fc1/MatMul")
+        ]
+        if biased:
+            nodes.append(helper.make_node("Add", ["mm", "b"], ["y"], name=""))
+        g = helper.make_graph(
+            nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [2, "L", k])],
+            [helper.make_tensor_value_info("y", TensorProto.FLOAT, [2, "L", n])],
+            [numpy_helper.from_array(w, "w"), numpy_helper.from_array(b, "b")],
+        )  # fmt: skip
+        model = helper.make_model(g, opset_imports=[helper.make_opsetid("", 18)])
+        return pertoken.rewrite(model, ["/fc1/MatMul"], mean_correction=True)
+
+    folded, unfolded = graph(True), graph(False)
+    onnx.checker.check_model(folded)
+    names = [nd.name for nd in folded.graph.node]
+    assert not any(nm.endswith("/MeanCorrect") for nm in names)
+    assert "/fc1/MatMul/MeanCorrectBias" in names
+    assert [nd.op_type for nd in folded.graph.node].count("Add") == 2  # err + b, then Y + that
+    assert any(nm.endswith("/MeanCorrect") for nm in (nd.name for nd in unfolded.graph.node))
+    (y_folded,), (y_unfolded,) = _run(folded, x), _run(unfolded, x)
+    np.testing.assert_allclose(y_folded, y_unfolded + b, rtol=1e-5, atol=1e-5)
+
+
 def test_mean_correction_is_refused_where_no_vision_graph_is_per_token():
     from memvln_edge.errors import SettingError
     from memvln_export.quantize import QuantConfig
