@@ -36,6 +36,31 @@ TEXT_LAYERS = "model.language_model.layers."
 _PER_BYTE = {"fp32": 4.0, "fp16": 2.0, "int8": 1.0, "int4": 0.625}  # stored bytes per parameter
 
 
+# glibc's malloc serves a request of at least this many bytes with its own mapping, returned to
+# the OS on free (keep_large_allocations_mapped below).
+MMAP_THRESHOLD_BYTES = 1 << 20
+_M_MMAP_THRESHOLD = -3  # mallopt's parameter number (malloc.h)
+
+
+def keep_large_allocations_mapped(threshold: int = MMAP_THRESHOLD_BYTES) -> bool:
+    """Pin glibc's mmap threshold for this process (True where it took effect).
+
+    glibc raises its threshold each time a mapped block is freed, up to 32 MiB, so after the
+    first few large tensors are freed every later one below 32 MiB comes from the heap, where
+    freed space stays in the RSS and fragments. An export allocates and frees thousands of them
+    (each streamed layer's float32 weights, transformers' activations); with the threshold pinned
+    at 1 MiB each goes back to the OS when freed. Measured on the 2B 4/6 cut's int8 export
+    (docs/results.md): the validation reference phase 2,212 -> 1,140 MiB, the whole export's
+    peak 2,212 -> 1,546 MiB. Not glibc (musl, macOS): nothing changes. The setting stays for
+    the rest of the process."""
+    import ctypes
+
+    try:
+        return bool(ctypes.CDLL("libc.so.6").mallopt(_M_MMAP_THRESHOLD, threshold))
+    except (OSError, AttributeError):
+        return False
+
+
 @dataclass(frozen=True)
 class ExportBudget:
     largest_part_bytes: int  # float32

@@ -341,6 +341,7 @@ class Episode:
                 position_ids=position_ids,
                 image_grid_thw=inputs["image_grid_thw"],
                 mm_encoder_outputs={"image": vision},
+                use_cache=False,  # one forward: a cache of every layer's KV would be dead weight
             )
             last = out.last_hidden_state[0, -1]
             logits = self.model.lm_head(last)
@@ -483,6 +484,22 @@ def _reference_phase(ep: Episode, steps: int, resolutions: list[int], instructio
             ref_ds,
         )
     return out, extra
+
+
+# Patches per vision call in validation (one 512 px frame at patch 16): a batch of four 512 px
+# frames held about 860 MiB of activations at once on the 2B geometry's vision tower, one
+# frame a quarter of that; every frame's outputs are its own, so the split changes nothing.
+VISION_PATCHES_PER_CALL = 1024
+
+
+def _run_vision(session, batch: np.ndarray, tables: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The vision graph on `batch` [frames, patches, D], a few frames per call."""
+    per_call = max(1, VISION_PATCHES_PER_CALL // batch.shape[1])
+    outs = [
+        session.run(None, {"pixel_values": batch[i : i + per_call], **tables})
+        for i in range(0, batch.shape[0], per_call)
+    ]
+    return np.concatenate([o[0] for o in outs]), np.concatenate([o[1] for o in outs])
 
 
 def _slices(seq) -> list[tuple[int, int]]:
@@ -659,6 +676,7 @@ def validate_bundle(
         return stats.setdefault(name, ErrorStat())
 
     stage = on_stage or (lambda _msg: None)
+    release_heap()  # the export's freed graphs and tensors, before the first phase grows
     # 1. transformers itself, its decoder layers streamed from disk: any size fits (streamref.py)
     stage(f"validation 1/3: the transformers reference, {steps} steps")
     own_model = model is None
@@ -694,13 +712,13 @@ def validate_bundle(
                 batch = np.stack(
                     [r.pixel_values[spans[i][0] : spans[i][0] + spans[i][1]] for i in idx]
                 )
-                emb, ds = session.run(None, {"pixel_values": batch, **tables[res]})
+                emb, ds = _run_vision(session, batch, tables[res])
                 for j, i in enumerate(idx):
                     image[k][i], deep[k][i] = emb[j], ds[j]
                 stat(f"vision_{res}.image_embeds").add(r.vision[res][0], emb)
                 stat(f"vision_{res}.deepstack_embeds").add(r.vision[res][1], ds)
             batch, ref_emb, ref_ds = extra[res]
-            emb, ds = session.run(None, {"pixel_values": batch, **tables[res]})
+            emb, ds = _run_vision(session, batch, tables[res])
             stat(f"vision_{res}.image_embeds").add(ref_emb, emb)
             stat(f"vision_{res}.deepstack_embeds").add(ref_ds, ds)
         del session

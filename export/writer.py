@@ -352,6 +352,7 @@ def _export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
             f"--out {opts.out}: already exists; expected a new path (or pass --overwrite)"
         )
     stage = on_stage or (lambda _msg: None)
+    budget.keep_large_allocations_mapped()  # before the first large tensor (budget.py)
     plan = plan_memory(ckpt, opts)
     stage(
         f"memory plan: about {plan.needed_bytes / 2**30:.1f} GiB at peak, "
