@@ -24,7 +24,7 @@ attention over hundreds of image tokens averages it out; that shared part does n
 full 2B depth it was what the int8 vision graph cost the decoder (tools/sim_quant.py,
 docs/export.md). So each corrected MatMul also computes, per frame,
 
-    X ─> ReduceMean(rows) ─> row quantiser ─> MatMulIntegerToFloat(E in 8 bits) ─> ×s ─> + Y
+    X ─> mean(rows) ─> row quantiser ─> MatMulIntegerToFloat(E in 8 bits) ─> ×s ─> + Y
 
 one row per frame against an error matrix as large as the int8 weight (the graph's weights
 twice on disk and in memory, a few per cent of its time). Where the MatMul's output goes
@@ -93,6 +93,26 @@ def _row_quantiser(x: str, tag: str, c: dict[str, str]) -> list[onnx.NodeProto]:
     ]  # fmt: skip
 
 
+def _row_mean(x: str, mean: str, tag: str, c: dict[str, str]) -> list[onnx.NodeProto]:
+    """`mean` = the mean of `x` [..., R, K] over its rows, keepdims, as ones[1, R] @ X / R: one
+    GEMV per frame. ReduceMean over axis -2 computes the same (to float rounding), but
+    onnxruntime's CPU kernel takes a slow path when the leading dimension is 1 (one frame:
+    10.2 ms against 0.25 ms for [1, 1024, 4096]; four frames: 1.7 ms either way)."""
+    n = {k: f"{tag}/mean_{k}" for k in ("rows", "shape", "ones", "sum", "rows_f")}
+    one = helper.make_tensor("one", onnx.TensorProto.FLOAT, [1], [1.0])
+    return [
+        helper.make_node("Shape", [x], [n["rows"]], start=-2, end=-1, name=f"{tag}/MeanRows"),
+        helper.make_node("Concat", [c["one_dim"], n["rows"]], [n["shape"]], axis=0,
+                         name=f"{tag}/MeanShape"),
+        helper.make_node("ConstantOfShape", [n["shape"]], [n["ones"]], value=one,
+                         name=f"{tag}/MeanOnes"),
+        helper.make_node("MatMul", [n["ones"], x], [n["sum"]], name=f"{tag}/MeanSum"),
+        helper.make_node("Cast", [n["rows"]], [n["rows_f"]], to=onnx.TensorProto.FLOAT,
+                         name=f"{tag}/MeanCount"),
+        helper.make_node("Div", [n["sum"], n["rows_f"]], [mean], name=f"{tag}/Mean"),
+    ]  # fmt: skip
+
+
 def _fold_into_bias(nodes: list[onnx.NodeProto], consts: set[str]) -> list[onnx.NodeProto]:
     """Where a corrected MatMul's only consumer adds a constant bias (every nn.Linear with a
     bias: MatMul then Add), add the correction to the bias instead, one row per frame, so the
@@ -147,7 +167,7 @@ def rewrite(
         "tiny": np.array(_TINY, np.float32),
         "one": np.array(1.0, np.float32),
         "zp": np.array(ACT_ZERO_POINT, np.uint8),
-        "rows_axis": np.array([-2], np.int64),
+        "one_dim": np.array([1], np.int64),
     }
     prefix = "/pertoken/"
     new_inits = [numpy_helper.from_array(v, prefix + k) for k, v in consts.items()]
@@ -171,15 +191,7 @@ def rewrite(
             quantised[x] = (f"{tag}/q", f"{tag}/scale_safe")
             if mean_correction:
                 mean = f"{tag}/mean"
-                out_nodes.append(
-                    helper.make_node(
-                        "ReduceMean",
-                        [x, c["rows_axis"]],
-                        [mean],
-                        keepdims=1,
-                        name=f"{tag}/Mean",
-                    )  # fmt: skip
-                )
+                out_nodes += _row_mean(x, mean, tag, c)
                 out_nodes += _row_quantiser(mean, f"{tag}/mean", c)
                 means[x] = (f"{tag}/mean/q", f"{tag}/mean/scale_safe")
         xq, xs = quantised[x]

@@ -124,7 +124,8 @@ def test_mean_correction_adds_the_weights_error_on_each_frames_mean_row():
     corrected, plain = graph(True), graph(False)
     onnx.checker.check_model(corrected)
     ops = [n.op_type for n in corrected.graph.node]
-    assert ops.count("ReduceMean") == 1  # one mean (and quantiser) for the shared input
+    names = [n.name for n in corrected.graph.node]
+    assert sum(nm.endswith("/Mean") for nm in names) == 1  # one mean (and quantiser) for x
     assert ops.count("QuantizeLinear") == 2 and ops.count("MatMulIntegerToFloat") == 4
     y_corr, y_plain = _run(corrected, x), _run(plain, x)
     mean = x.mean(axis=1, keepdims=True)
