@@ -56,6 +56,13 @@ INT4_ALGORITHMS = ("rtn", "rtn-asym", "hqq")
 # onnxruntime-genai's CUDA int4 models, with 8-bit attention (4-bit attention cost 5 dB).
 INT4_FORMS = ("mixed", "pure", "fp16")
 ATTENTION_PROJECTIONS = ("/q_proj/", "/k_proj/", "/v_proj/", "/o_proj/")
+MLP_PROJECTIONS = ("/gate_proj/", "/up_proj/", "/down_proj/")
+# `mixed` also keeps these decoder layers' MLPs in per-token int8: at the full 2B depth the first
+# layer's 4-bit MLP cost the most of any (29.6 -> 22.1 dB on the residual stream). Simulated
+# there (tools.sim_quant, docs/export.md), the last hidden state rose 8.5 -> 10.3 dB with layer
+# 0's MLP at 8 bits and to 11.5 dB with layers 0 and 1 (the last layer's added nothing), for
+# 3 x H x I / 2 more bytes a layer (19 MB at 2B).
+MIXED_INT8_MLP_LAYERS = (0, 1)
 # MatMulNBits accuracy_level: 0 computes in float32 from the dequantised blocks, 4 quantises the
 # activations to int8 per block (what onnxruntime-genai's CPU int4 and llama.cpp's Q4_0 do).
 ACCURACY_LEVELS = (0, 4)
@@ -509,7 +516,13 @@ def _nbits(
     quantised, kept = split_nodes(model, prefixes)
     as_int8: list[str] = []
     if bits == 4 and config.int4_form == "mixed":
-        as_int8 = [n for n in quantised if any(p in n for p in ATTENTION_PROJECTIONS)]
+        first_mlps = tuple(f"/layers.{i}/" for i in MIXED_INT8_MLP_LAYERS)
+        as_int8 = [
+            n
+            for n in quantised
+            if any(p in n for p in ATTENTION_PROJECTIONS)
+            or (any(p in n for p in MLP_PROJECTIONS) and any(n.startswith(f) for f in first_mlps))
+        ]
         pertoken.rewrite(model, as_int8, pertoken.WEIGHT_BITS)
     level = accuracy_level or None  # 0 is the op's default: not written
     algorithm = config.algorithm if bits == 4 else "rtn"
@@ -556,6 +569,12 @@ def _nbits(
     if as_int8:
         options["int4_form"] = "mixed"
         options["per_token_int8_nodes"] = len(as_int8)
+        mlp_layers = sorted(
+            {i for i in MIXED_INT8_MLP_LAYERS for n in as_int8 if n.startswith(f"/layers.{i}/")
+             and any(p in n for p in MLP_PROJECTIONS)}
+        )  # fmt: skip
+        if mlp_layers:
+            options["per_token_int8_mlp_layers"] = mlp_layers
     if block:
         options["int4_form"] = "fp16"
         options["compute"] = "float16"

@@ -606,6 +606,8 @@ def _merged_record(records: list[tuple[str, Quantisation]]) -> tuple[str, Quanti
         for key, value in q.options.items():
             if key in ("per_token_int8_nodes", "int8_block_nodes"):
                 options[key] = options.get(key, 0) + value
+            elif key == "per_token_int8_mlp_layers":  # each layer's part names its own
+                options[key] = sorted({*options.get(key, []), *value})
             else:
                 options.setdefault(key, value)
     return precision, dataclasses.replace(

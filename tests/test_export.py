@@ -394,6 +394,23 @@ def test_int4_with_kept_first_layer(exports):
     assert dec.precision == "int4" and m.graphs["vision"].precision == "int8"
 
 
+def test_int4_mixed_keeps_the_first_layers_mlp_in_per_token_int8(exports):
+    """The default int4 form: every MLP 4-bit except layers 0 and 1's (per-token int8, as the
+    attention projections are); the manifest names the layers. Structure only (no validation:
+    the kept-first test above runs the gate on this form)."""
+    out = exports("int4", "--no-validate")
+    dec = B.load_manifest(out).graphs["decoder"]
+    assert dec.quantisation.options["per_token_int8_mlp_layers"] == [0, 1]
+    kinds = {n.name: n.op_type for n in onnx.load(str(out / dec.file)).graph.node}
+    for layer in (0, 1):
+        for proj in ("gate_proj", "up_proj", "down_proj"):
+            name = f"/layers.{layer}/{proj}/MatMul"
+            assert kinds[name + "IntegerToFloat"] == "MatMulIntegerToFloat" and name not in kinds
+    nbits = {n for n, op in kinds.items() if op == "MatMulNBits"}
+    assert nbits and all(n.startswith("/layers.") for n in nbits)
+    assert not any(n.startswith(("/layers.0/", "/layers.1/")) for n in nbits)
+
+
 def test_fp16_runs_on_cpu_within_its_tolerance(exports):
     m = B.load_manifest(exports("fp16"))
     assert m.parity["passed"] is True
