@@ -724,6 +724,13 @@ def validate_bundle(
         del session
         release_heap()
 
+    # The reference's patches and vision outputs are done with: the decoder phase feeds the
+    # ONNX vision outputs (about 0.3 GB on the 2B cut's six steps, freed before its session).
+    for r in ref_steps:
+        r.pixel_values = r.vision = None  # type: ignore[assignment]
+    del extra
+    release_heap()
+
     # 3. the decoder through the runtime policy itself, fed the ONNX vision outputs
     stage("validation 3/3: the decoder through the runtime")
     config = SessionConfig(intra_op_threads=threads, inter_op_threads=1, cpu_mem_arena=False)
