@@ -49,10 +49,10 @@ def keep_large_allocations_mapped(threshold: int = MMAP_THRESHOLD_BYTES) -> bool
     first few large tensors are freed every later one below 32 MiB comes from the heap, where
     freed space stays in the RSS and fragments. An export allocates and frees thousands of them
     (each streamed layer's float32 weights, transformers' activations); with the threshold pinned
-    at 1 MiB each goes back to the OS when freed. Measured on the 2B 4/6 cut's int8 export
-    (docs/results.md): the validation reference phase 2,212 -> 1,140 MiB, the whole export's
-    peak 2,212 -> 1,546 MiB. Not glibc (musl, macOS): nothing changes. The setting stays for
-    the rest of the process."""
+    at 1 MiB each goes back to the OS when freed. Measured on the 2B 4/6 cut's int8 export,
+    one run each way (docs/results.md): the validation reference phase 1,999 -> 1,119 MiB, the
+    whole export's peak 2,023 -> 1,516 MiB, 153 -> 186 s. Not glibc (musl, macOS): nothing
+    changes. The setting stays for the rest of the process."""
     import ctypes
 
     try:

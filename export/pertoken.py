@@ -13,9 +13,10 @@ MatMulInteger kernels run it (a per-row zero point is in the spec but not in onn
 kernel). Weights are symmetric 8-bit per output channel (-127..127). On x86 CPUs without VNNI
 onnxruntime's u8 x s8 kernel sums pairs in saturating int16 (2 x 255 x 127 > 32767); on exactly
 those CPUs the runtime sets onnxruntime's `session.x64quantprecision`, which (for weights outside
--64..63) runs such a MatMul as u8 x u8 without saturation, at some cost in speed. With VNNI or AMX
-the u8 x s8 kernel is exact and the entry is not set (it would still pick the slower kernel). int8 x int8 activations would avoid the offset, but onnxruntime
-has no fast s8 x s8 kernel on those CPUs (measured 4-60x slower: docs/export.md).
+-64..63) runs such a MatMul as u8 x u8 without saturation, at some cost in speed. With VNNI or
+AMX the u8 x s8 kernel is exact and the entry is not set (it would still pick the slower
+kernel). int8 x int8 activations would avoid the offset, but onnxruntime has no fast s8 x s8
+kernel on those CPUs (measured 4-60x slower: docs/export.md).
 
 Mean correction (`mean_correction`, the per-token vision graphs' default): every row of a
 frame shares the weights' rounding error on the frame's mean input row, E @ mean(X) with

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import re
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -491,6 +492,12 @@ def _int8_static(
     )
 
 
+def _layer_of(node: str) -> int | None:
+    """The decoder layer a node name belongs to (`/layers.3/up_proj/MatMul` -> 3), else None."""
+    m = re.match(r"/layers\.(\d+)/", node)
+    return int(m.group(1)) if m else None
+
+
 def _int4(
     src: Path, dst: Path, graph: TracedGraph, config: QuantConfig, prefixes: tuple[str, ...]
 ) -> Quantisation:
@@ -515,14 +522,14 @@ def _nbits(
     model = onnx.load(str(src))
     quantised, kept = split_nodes(model, prefixes)
     as_int8: list[str] = []
+    int8_mlps: list[str] = []
     if bits == 4 and config.int4_form == "mixed":
-        first_mlps = tuple(f"/layers.{i}/" for i in MIXED_INT8_MLP_LAYERS)
-        as_int8 = [
+        int8_mlps = [
             n
             for n in quantised
-            if any(p in n for p in ATTENTION_PROJECTIONS)
-            or (any(p in n for p in MLP_PROJECTIONS) and any(n.startswith(f) for f in first_mlps))
+            if any(p in n for p in MLP_PROJECTIONS) and _layer_of(n) in MIXED_INT8_MLP_LAYERS
         ]
+        as_int8 = [n for n in quantised if any(p in n for p in ATTENTION_PROJECTIONS)] + int8_mlps
         pertoken.rewrite(model, as_int8, pertoken.WEIGHT_BITS)
     level = accuracy_level or None  # 0 is the op's default: not written
     algorithm = config.algorithm if bits == 4 else "rtn"
@@ -569,12 +576,8 @@ def _nbits(
     if as_int8:
         options["int4_form"] = "mixed"
         options["per_token_int8_nodes"] = len(as_int8)
-        mlp_layers = sorted(
-            {i for i in MIXED_INT8_MLP_LAYERS for n in as_int8 if n.startswith(f"/layers.{i}/")
-             and any(p in n for p in MLP_PROJECTIONS)}
-        )  # fmt: skip
-        if mlp_layers:
-            options["per_token_int8_mlp_layers"] = mlp_layers
+        if int8_mlps:
+            options["per_token_int8_mlp_layers"] = sorted({_layer_of(n) for n in int8_mlps})
     if block:
         options["int4_form"] = "fp16"
         options["compute"] = "float16"

@@ -1168,3 +1168,14 @@ def test_fp16_stores_large_kept_fp32_tables_in_half(tmp_path):
     (out,) = ort.InferenceSession(str(tmp_path / "a.onnx")).run(None, {"idx": idx})
     want = (table.astype(np.float16).astype(np.float32)[idx] + 1.0) @ kept
     np.testing.assert_allclose(out, want, rtol=2e-3, atol=2e-2)
+
+
+def test_the_export_pins_glibcs_mmap_threshold():
+    """budget.keep_large_allocations_mapped reaches glibc's mallopt (the export's peak depends
+    on it: docs/results.md); elsewhere it is a no-op that says so."""
+    import platform
+
+    from memvln_export import budget
+
+    pinned = budget.keep_large_allocations_mapped()
+    assert pinned is (platform.system() == "Linux" and platform.libc_ver()[0] == "glibc")
