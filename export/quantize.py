@@ -316,9 +316,15 @@ def _half_block_list(model: onnx.ModelProto, prefixes: tuple[str, ...], kept: li
     return sorted(set(block))
 
 
-def _to_half(model: onnx.ModelProto, block: list[str]) -> onnx.ModelProto:
-    """float16 compute with float32 graph inputs/outputs, FP16_KEEP_OPS and `block` in float32."""
+def _to_half(model: onnx.ModelProto | Path, block: list[str]) -> onnx.ModelProto:
+    """float16 compute with float32 graph inputs/outputs, FP16_KEEP_OPS and `block` in float32.
+    Given a path, the converter infers types on the file (onnx's infer_shapes_path, which
+    reads no external data) and loads the result once; given a model, it infers on the loaded
+    model, which serialises it and parses the result: three copies of its weights at once."""
     from onnxruntime.transformers.float16 import DEFAULT_OP_BLOCK_LIST, convert_float_to_float16
+
+    if isinstance(model, Path):
+        model = str(model)
 
     return convert_float_to_float16(
         model,
@@ -331,9 +337,11 @@ def _to_half(model: onnx.ModelProto, block: list[str]) -> onnx.ModelProto:
 def _fp16(
     src: Path, dst: Path, graph: TracedGraph, config: QuantConfig, prefixes: tuple[str, ...]
 ) -> Quantisation:
-    model = onnx.load(str(src))
-    quantised, kept = split_nodes(model, prefixes)
-    model = _to_half(model, _half_block_list(model, prefixes, kept))
+    nodes = onnx.load(str(src), load_external_data=False)  # names only: no weights read
+    quantised, kept = split_nodes(nodes, prefixes)
+    block = _half_block_list(nodes, prefixes, kept)
+    del nodes
+    model = _to_half(src, block)
     stored = _store_half(model)
     _save(model, dst, graph.external_data)
     return Quantisation(

@@ -264,11 +264,36 @@ def release_heap() -> None:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
 
 
-def open_session(path: Path, threads: int = 2):
+def computes_in_half(entry: B.GraphEntry) -> bool:
+    """Whether a graph computes in float16 (--fp16, or the fp16 form of --int4)."""
+    q = entry.quantisation
+    return q.method == "fp16" or q.options.get("compute") == "float16"
+
+
+def session_config(threads: int = 2, half: bool = False) -> SessionConfig:
+    """CPU session options as the runtime's, without onnxruntime's CPU arena (validation runs
+    many shapes, and memory is its bound). `half`: a float16 graph, which this CPU provider has
+    few kernels for. onnxruntime then casts each float16 weight to float32 before its op, and
+    with graph optimisation on, constant folding stores those casts: a float32 copy of every
+    weight beside the float16 one, resident for the session's life (873 MiB for the 2B cut's
+    403 MB decoder; about 5.6 GB at full 2B). With optimisation off and priority order the casts
+    run when their op does and are freed after it. The graph file, its ops and their float32
+    arithmetic on this CPU are the same either way; only the CPU-specific fusions are not
+    applied, and a GPU provider (fp16 kernels, its own fusions) runs neither form
+    (docs/export.md, "Validating fp16 graphs")."""
+    return SessionConfig(
+        intra_op_threads=threads,
+        inter_op_threads=1,
+        cpu_mem_arena=False,
+        graph_optimization="disable" if half else "all",
+        execution_order="priority" if half else "default",
+    )
+
+
+def open_session(path: Path, threads: int = 2, half: bool = False):
     """A CPU session opened as the runtime opens one (a graph that fails to load: MemVLNError),
-    without onnxruntime's CPU arena: validation runs many shapes, and memory is its bound."""
-    config = SessionConfig(intra_op_threads=threads, inter_op_threads=1, cpu_mem_arena=False)
-    return make_session(path, config)
+    with session_config's options."""
+    return make_session(path, session_config(threads, half))
 
 
 # ---------------------------------------------------------------------------- values
@@ -588,7 +613,9 @@ def _decoder_phase(report: ParityReport, stat, policy, lm_head, ref_steps, image
     return agree, feeds0
 
 
-def _layer_breakdown(report: ParityReport, decoder: Path, feeds: dict, ref_rows, threads: int):
+def _layer_breakdown(
+    report: ParityReport, decoder: Path, feeds: dict, ref_rows, threads: int, half: bool
+):
     """Each decoder layer's output (the residual stream, `/layers.{i}/h` in the stitched graph)
     on step 0's full prefill against transformers' at the same positions: a copy of the graph
     proto with those values as extra outputs, beside the original so that it reads the same
@@ -605,7 +632,7 @@ def _layer_breakdown(report: ParityReport, decoder: Path, feeds: dict, ref_rows,
     try:
         onnx.save(model, str(probe))
         del model
-        session = open_session(probe, threads)
+        session = open_session(probe, threads, half)
         outs = session.run(names, feeds)
         del session
     finally:
@@ -700,7 +727,8 @@ def validate_bundle(
     for g in graphs:
         if g.kind != "vision":
             continue
-        session = open_session(bundle_dir / g.file, threads)
+        half = computes_in_half(bundle.manifest.graphs[g.name])
+        session = open_session(bundle_dir / g.file, threads, half)
         if not _structure_check(report, session, g):
             return report
         for res in resolutions:
@@ -733,9 +761,9 @@ def validate_bundle(
 
     # 3. the decoder through the runtime policy itself, fed the ONNX vision outputs
     stage("validation 3/3: the decoder through the runtime")
-    config = SessionConfig(intra_op_threads=threads, inter_op_threads=1, cpu_mem_arena=False)
+    half = computes_in_half(bundle.manifest.graphs["decoder"])
     try:
-        policy = OnnxPolicy(bundle, config, pyramid=pyramid, vision=False)
+        policy = OnnxPolicy(bundle, session_config(threads, half), pyramid=pyramid, vision=False)
     except B.SessionIOError as exc:  # any other BundleError here is an export bug: raised
         _contract_check(report, "io.decoder", str(exc), IO_WHY)
         return report
@@ -743,7 +771,8 @@ def validate_bundle(
     sessions = {}
     for g in graphs:
         if g.kind == "lm_head":
-            sessions[g.name] = open_session(bundle_dir / g.file, threads)
+            half_head = computes_in_half(bundle.manifest.graphs[g.name])
+            sessions[g.name] = open_session(bundle_dir / g.file, threads, half_head)
             if not _structure_check(report, sessions[g.name], g):
                 return report
     done = _decoder_phase(report, stat, policy, sessions.get("lm_head"), ref_steps, image, deep)
@@ -755,7 +784,7 @@ def validate_bundle(
     release_heap()
     if ref_steps[0].layer_rows is not None:
         stage("validation: the per-layer breakdown")
-        _layer_breakdown(report, decoder_file, feeds0, ref_steps[0].layer_rows, threads)
+        _layer_breakdown(report, decoder_file, feeds0, ref_steps[0].layer_rows, threads, half)
 
     if frames:
         report.frames = f"{frames_label}; {ep.frames_drawn} frames drawn"

@@ -423,6 +423,40 @@ def test_fp16_runs_on_cpu_within_its_tolerance(exports):
     }
 
 
+def test_fp16_validation_runs_the_weight_casts_unfolded(exports):
+    """Validation opens float16 graphs with graph optimisation off, in priority order: the CPU
+    provider's casts of float16 weights then run beside their ops instead of being folded into
+    float32 copies that live as long as the session (the fp16 export's memory bound). Same
+    graph, same float32 arithmetic: the decoder's outputs agree with a default session's."""
+    from memvln_export import validate as V
+
+    out = exports("fp16")
+    m = B.load_manifest(out)
+    assert V.computes_in_half(m.graphs["decoder"]) and V.computes_in_half(m.graphs["vision"])
+    assert not V.computes_in_half(B.load_manifest(exports("fp32")).graphs["decoder"])
+    half, plain = V.session_config(1, half=True), V.session_config(1)
+    assert (half.graph_optimization, half.execution_order) == ("disable", "priority")
+    assert (plain.graph_optimization, plain.execution_order) == ("all", "default")
+    rng = np.random.default_rng(0)
+    n, d = 6, m.dims
+    feeds = {
+        "inputs_embeds": rng.standard_normal((1, n, d.hidden_size), dtype=np.float32),
+        "position_ids": np.tile(np.arange(n, dtype=np.int64), (3, 1, 1)),
+        "attention_mask": np.ones((1, n), np.int64),
+        "visual_mask": np.zeros((1, n), bool),
+        "deepstack_embeds": np.zeros((d.num_deepstack, 0, d.hidden_size), np.float32),
+    }
+    for i in range(d.num_layers):
+        for name in B.past_names(i):
+            feeds[name] = np.zeros((1, d.num_kv_heads, 0, d.head_dim), np.float32)
+    a, b = (
+        V.open_session(out / B.DECODER_FILE, 1, h).run(["action_logits"], feeds)[0]
+        for h in (True, False)
+    )
+    assert np.all(np.isfinite(a))
+    assert 10 * np.log10(np.sum(b**2) / max(np.sum((a - b) ** 2), 1e-30)) > 50.0
+
+
 def test_int4_fp16_form_computes_in_half_and_passes_its_gate(exports):
     from memvln_edge.runtime.info import bundle_info
 

@@ -20,6 +20,7 @@ import memvln_edge
 from memvln_edge.errors import MemVLNError, one_line
 
 GRAPH_OPTIMIZATION = ("disable", "basic", "extended", "all")
+EXECUTION_ORDER = ("default", "priority")
 _warned: set[str] = set()
 
 
@@ -33,6 +34,10 @@ class SessionConfig:
     # onnxruntime's CPU arena keeps every buffer size a run asked for; off, buffers go back to
     # the allocator after each run (export validation: many shapes, memory before speed)
     cpu_mem_arena: bool = True
+    # onnxruntime's node order: "priority" runs a node when its consumers are near, which keeps
+    # fewer unfolded weight Casts alive at once (a float16 graph on the CPU with graph
+    # optimisation off: export validation of fp16 bundles)
+    execution_order: str = "default"
 
 
 def available_providers() -> list[str]:
@@ -81,7 +86,15 @@ def make_session(path: Path, config: SessionConfig):
         raise MemVLNError(
             f"graph_optimization {config.graph_optimization!r} is unknown; expected one of {', '.join(GRAPH_OPTIMIZATION)}"
         )
+    if config.execution_order not in EXECUTION_ORDER:
+        raise MemVLNError(
+            f"execution_order {config.execution_order!r} is unknown; expected one of {', '.join(EXECUTION_ORDER)}"
+        )
     opts = ort.SessionOptions()
+    opts.execution_order = {
+        "default": ort.ExecutionOrder.DEFAULT,
+        "priority": ort.ExecutionOrder.PRIORITY_BASED,
+    }[config.execution_order]
     opts.intra_op_num_threads = config.intra_op_threads
     opts.inter_op_num_threads = config.inter_op_threads
     opts.graph_optimization_level = {
