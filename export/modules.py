@@ -367,11 +367,10 @@ class EagerAttention:
 class FusedAttention:
     """One ``gqa`` call (com.microsoft.GroupQueryAttention in ONNX) in [B, L, heads, D] layout,
     the one GQA takes; ``mask`` is the [B, P+L] attention mask. GQA takes as many queries as new
-    keys, so it has no last-position-only form."""
+    keys: a last-position-only layer (DecoderLayer) gives it every position's query and keeps
+    the last output."""
 
     def __init__(self, dims: TextDims, last_only: bool = False) -> None:
-        if last_only:
-            raise ValueError("fused attention has no last-position-only form; expected eager")
         self.heads, self.kv_heads = dims.num_heads, dims.num_kv_heads
         self.scale = dims.head_dim**-0.5
 
@@ -394,9 +393,11 @@ class DecoderLayer(nn.Module):
     """One text decoder layer: h, cos, sin, mask, past K/V -> h, present K/V.
 
     Chosen here, once: ``attention`` (ATTENTION: "eager" or "fused"), ``last_only`` (the last
-    layer: K/V, the present, for every new token, but attention, o_proj and the MLP for the last
-    position only, the one the action head reads; eager attention) and ``fused_norms`` (each
-    RMSNorm one SimplifiedLayerNormalization node).
+    layer: K/V, the present, for every new token, but o_proj and the MLP for the last position
+    only, the one the action head reads; eager attention also computes only that position's
+    query and attention row, fused attention computes every position's and keeps the last, so
+    that the layer's KV stays in GroupQueryAttention's shared buffer like the others') and
+    ``fused_norms`` (each RMSNorm one SimplifiedLayerNormalization node).
     """
 
     def __init__(
@@ -428,16 +429,19 @@ class DecoderLayer(nn.Module):
         self.up_proj = _linear(state, m + "up_proj", False)
         self.down_proj = _linear(state, m + "down_proj", False)
         self.heads, self.kv_heads, self.head_dim = dims.num_heads, dims.num_kv_heads, dims.head_dim
-        self.attention = ATTENTION[attention](dims, last_only)
+        self.one_query = last_only and attention == "eager"
+        self.attention = ATTENTION[attention](dims, self.one_query)
         self.last_only = last_only
 
     def forward(self, h, cos, sin, mask, past_k, past_v):
         b, n, _ = h.shape
         x = self.input_norm(h)
-        xq = x[:, -1:] if self.last_only else x
+        xq = x[:, -1:] if self.one_query else x
         q = self.q_norm(self.q_proj(xq).reshape(b, xq.shape[1], self.heads, self.head_dim))
         k = self.k_norm(self.k_proj(x).reshape(b, n, self.kv_heads, self.head_dim))
         out, k, v = self.attention(q, k, self.v_proj(x), cos, sin, mask, past_k, past_v)
+        if self.last_only and not self.one_query:
+            out = out[:, -1:]
         residual = h[:, -1:] if self.last_only else h
         return self.mlp(residual + self.o_proj(out)), k, v
 

@@ -251,6 +251,11 @@ class PartsPlan:
     attention: str
     tied: bool
     dims: B.ModelDims  # the bundle's view of the same shapes: its graph I/O contract
+    # The last layer's attention (it computes o_proj and the MLP for the last position only):
+    # "eager" (one query) or "fused" (GroupQueryAttention over every new position, its KV in
+    # the runtime's shared buffer like every other fused layer's; not for float16 compute,
+    # whose last layer stays float32 at the graph root: quantize._half_block_list)
+    last_attention: str = "eager"
 
     @property
     def num_deepstack(self) -> int:
@@ -322,7 +327,7 @@ def decoder_parts(
             tensors = SmoothedLayer(tensors, prefix, stats, i, alpha, t.num_heads,
                                     t.num_kv_heads, t.head_dim)  # fmt: skip
         is_last = i == last and i >= n_ds
-        attention = "eager" if is_last else plan.attention
+        attention = plan.last_attention if is_last else plan.attention
         layer = M.DecoderLayer(tensors, prefix, t, attention, last_only=is_last, fused_norms=fused)
         part = DecoderLayerPart(layer, i)
         ins = _layer_inputs(plan, i, is_last)
@@ -459,7 +464,7 @@ def vision_positions(vd: M.VisionDims) -> VisionPositions:
     return VisionPositions(vd.head_dim, vd.rope_theta, math.isqrt(vd.num_position_embeddings))
 
 
-def plan_of(ckpt: Checkpoint, attention: str) -> PartsPlan:
+def plan_of(ckpt: Checkpoint, attention: str, last_attention: str = "eager") -> PartsPlan:
     text, vision = M.checkpoint_dims(ckpt)
     geo = ckpt.vision
     dims = B.ModelDims(
@@ -481,5 +486,6 @@ def plan_of(ckpt: Checkpoint, attention: str) -> PartsPlan:
         vision_positions=vision_positions(vision),
     )
     return PartsPlan(
-        text, vision, tuple(ckpt.action_token_ids), attention, ckpt.tied_embeddings, dims
-    )
+        text, vision, tuple(ckpt.action_token_ids), attention, ckpt.tied_embeddings, dims,
+        last_attention,
+    )  # fmt: skip

@@ -120,6 +120,11 @@ class QuantConfig:
         mixed = self.precision == "int4" and self.int4_form == "mixed"
         return "vision" not in self.keep_fp and (self.per_token or mixed)
 
+    @property
+    def computes_in_half(self) -> bool:
+        """The decoder computes in float16: --fp16, or --int4's fp16 form."""
+        return self.precision == "fp16" or (self.precision == "int4" and self.int4_form == "fp16")
+
     def validate(self) -> QuantConfig:
         """This config, or SettingError naming fields (memvln-export names them as its flags:
         export/cli.py FLAGS)."""

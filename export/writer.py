@@ -446,6 +446,13 @@ def plan_memory(ckpt: Checkpoint, opts: ExportOptions) -> budget.ExportBudget:
     )
 
 
+def last_layer_attention(attention: str, quant: QuantConfig) -> str:
+    """The decoder's last layer: fused like the others where they are fused, except under
+    float16 compute (its last layer stays float32 at the graph root, and CUDA's
+    GroupQueryAttention is float16 only); eager otherwise."""
+    return "fused" if attention == "fused" and not quant.computes_in_half else "eager"
+
+
 def build_graphs(
     ckpt: Checkpoint,
     tmp: Path,
@@ -466,7 +473,7 @@ def build_graphs(
     from memvln_export import parts as P
     from memvln_export.stitch import DataFile, inline
 
-    plan = P.plan_of(ckpt, attention)
+    plan = P.plan_of(ckpt, attention, last_layer_attention(attention, quant))
     state = P.LazyState(ckpt.tensors)
     static = calibration is not None
     work = tmp / ".parts"
@@ -776,5 +783,6 @@ def make_manifest(
             "onnxruntime.transformers.optimizer": "not run",
             "session": "onnxruntime ORT_ENABLE_ALL graph optimisations at load time",
             "attention": opts.attention,
+            "last_layer_attention": last_layer_attention(opts.attention, opts.quant),
         },
     )

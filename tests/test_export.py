@@ -201,9 +201,11 @@ def test_fused_attention_keeps_the_decoder_contract_and_parity(exports):
     for a, b in ((gf.input, ge.input), (gf.output, ge.output)):
         assert [(v.name, str(v.type)) for v in a] == [(v.name, str(v.type)) for v in b]
     ops = [n.op_type for n in gf.node]
-    # Every layer but the last is one GQA node; the last attends from its last position only
-    # (DecoderLayer with last_only), one small Softmax over [B, heads, 1, P+L].
-    assert ops.count("GroupQueryAttention") == mf.dims.num_layers - 1 and ops.count("Softmax") == 1
+    # Every layer is one GQA node, the last too: it computes o_proj and the MLP for the last
+    # position only (DecoderLayer with last_only), and its KV stays in GQA's shared buffer.
+    assert ops.count("GroupQueryAttention") == mf.dims.num_layers and ops.count("Softmax") == 0
+    assert mf.optimizer["last_layer_attention"] == "fused"
+    assert me.optimizer["last_layer_attention"] == "eager"
     assert "Softmax" in _op_types(eager / B.DECODER_FILE)
     # RMSNorm: one onnxruntime SimplifiedLayerNormalization node per norm when fused (input,
     # post-attention, q and k norms per layer, plus the final norm), the elementwise ops otherwise.

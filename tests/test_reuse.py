@@ -332,6 +332,9 @@ def test_kv_in_place_is_bit_identical_to_copied_kv(fp32_bundle, kwargs):
     copied = OnnxPolicy(fp32_bundle, kv_in_place=False, **kwargs)
     assert OnnxPolicy(fp32_bundle).kv_in_place  # the default for a fused CPU bundle
     assert in_place.kv_in_place and not copied.kv_in_place
+    # every layer's KV in place, the last layer's too (its attention is GroupQueryAttention)
+    layers = in_place.bundle.dims.num_layers
+    assert in_place.runner.shared_layers == frozenset(range(layers))
     for a, b in zip(run(in_place, frames), run(copied, frames), strict=True):
         np.testing.assert_array_equal(a.logits, b.logits)
         assert (a.tokens_recomputed, a.tokens_reused, a.tokens_rerotated) == (

@@ -52,7 +52,12 @@ def main(argv: list[str] | None = None) -> int:
 
     from memvln_edge.bundle import Bundle
     from memvln_edge.errors import MemVLNError
-    from memvln_edge.runtime.decoder import DecoderRunner, KVArena, kv_in_place_by_default
+    from memvln_edge.runtime.decoder import (
+        DecoderRunner,
+        KVArena,
+        kv_in_place_by_default,
+        last_layer_fused,
+    )
     from memvln_edge.runtime.sessions import EXACT_U8S8, exact_u8s8_needed
 
     try:
@@ -94,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         if bundle.manifest.optimizer.get("attention") != "fused":
             print("error: --kv in-place needs a fused-attention bundle", file=sys.stderr)
             return 2
-        runner.share_kv()
+        runner.share_kv(last_layer_fused(bundle.manifest.optimizer))
         arena = KVArena(runner, args.past + args.new)
         for i, (k, v) in enumerate(past):
             arena.put(i, 0, k, v)

@@ -87,6 +87,12 @@ def kv_in_place_by_default(optimizer: dict[str, Any], io_binding: bool) -> bool:
     return optimizer.get("attention") == "fused" and not io_binding
 
 
+def last_layer_fused(optimizer: dict[str, Any]) -> bool:
+    """Whether a bundle's last decoder layer is GroupQueryAttention too (exports since the
+    manifest records it; earlier fused bundles have an eager last layer)."""
+    return optimizer.get("last_layer_attention") == "fused"
+
+
 class DecoderOutput(NamedTuple):
     action_logits: np.ndarray  # [1, 10], the last position's
     last_hidden: np.ndarray  # [1, H], final-norm hidden of the last position
@@ -120,12 +126,13 @@ class DecoderRunner:
         # run on a KVArena through a contiguous copy of their past.
         self.shared_layers: frozenset[int] = frozenset()
 
-    def share_kv(self) -> None:
+    def share_kv(self, last_layer: bool = False) -> None:
         """Bind a KVArena in place for the exporter's fused (GroupQueryAttention) layers: every
-        layer but the last, which is eager and computes the last position only. (Where the last
-        layer is fused too, as when every layer takes DeepStack, it runs through the copy, which
-        is correct for any layer.)"""
-        self.shared_layers = frozenset(range(self.num_layers - 1))
+        layer but the last, and the last too with ``last_layer`` (a bundle whose manifest
+        records ``optimizer.last_layer_attention: fused``; last_layer_fused()). Bundles whose
+        last layer is eager (one query) run it through the copy, which is correct for any layer
+        (as where the last layer is fused because every layer takes DeepStack)."""
+        self.shared_layers = frozenset(range(self.num_layers - (0 if last_layer else 1)))
 
     # -- feeds -------------------------------------------------------------------------------
     def empty_kv(self) -> KV:

@@ -41,6 +41,7 @@ from memvln_edge.runtime.decoder import (
     DecoderRunner,
     KVArena,
     kv_in_place_by_default,
+    last_layer_fused,
 )
 from memvln_edge.runtime.reuse_plan import ReusePlan, plan_step
 from memvln_edge.runtime.sessions import SessionConfig, make_session
@@ -147,7 +148,7 @@ class OnnxPolicy:
             kv_in_place = kv_in_place_by_default(b.manifest.optimizer, self.runner.io_binding)
         self.kv_in_place = bool(kv_in_place)
         if self.kv_in_place:
-            self.runner.share_kv()
+            self.runner.share_kv(last_layer_fused(b.manifest.optimizer))
         self._arena: KVArena | None = None  # allocated at the first decision, one per fork
         self._lm_head = None
         self.embed_table = b.embeddings()
