@@ -44,3 +44,40 @@ def test_ratios_are_per_round_and_matched(bench):
     # vision: images/s ratio, so ours' ms over the peer's ms
     assert out["openvino vision int8/ours int8 vision_128"]["rounds"] == [0.5, 3.0]
     assert not any("llama.cpp" in k for k in out)
+
+
+def test_step_ratios_compare_each_peer_with_both_reuse_modes(bench):
+    res = {
+        "ours int4 exact": {"step_decoder_ms": [100.0, 120.0], "step_ms": [200.0, 240.0]},
+        "ours int4 approximate": {"step_decoder_ms": [20.0, 30.0]},
+        "llama.cpp Q4_0": {"step_decoder_ms": [50.0, 60.0], "step_ms": [400.0, 480.0]},
+    }
+    out = bench.ratio_table(res, {"int4": "int4"}, [])
+    # a rate ratio: ours' ms over the peer's (above 1, the peer is faster)
+    assert out["llama.cpp Q4_0/ours int4 exact step_decoder_ms"]["rounds"] == [2.0, 2.0]
+    assert out["llama.cpp Q4_0/ours int4 approximate step_decoder_ms"]["rounds"] == [0.4, 0.5]
+    assert out["llama.cpp Q4_0/ours int4 exact step_ms"]["rounds"] == [0.5, 0.5]
+    assert "llama.cpp Q4_0/ours int4 approximate step_ms" not in out  # ours' not measured
+
+
+def test_episode_steps_count_prefix_tokens_and_vision_frames(bench, fp32_bundle):
+    """Ours on a panning stream: the steady exact step's (P, N) and the frames each step
+    encodes at each side (the work a peer with a prefix cache is timed on)."""
+    from memvln_edge.bundle import Bundle
+    from tools.common import panning_frames
+
+    pyramid = Bundle.open(fp32_bundle).spec.pyramid
+    fill = sum(pyramid.counts)
+    frames = panning_frames(fill + 3)
+    exact = bench.OursEpisode(fp32_bundle, "exact", frames, fill)
+    approx = bench.OursEpisode(fp32_bundle, "approximate", frames, fill)
+    rows, arows = exact.steps(3), approx.steps(3)
+    past, new, encodes = bench.steady_step(rows)
+    assert past > 0 and new > 0 and all(r["reused"] > 0 for r in rows)
+    # the newest frame at the finest side every step; every side a pyramid tier's
+    assert encodes[max(pyramid.resolutions)] == 1.0
+    assert set(encodes) <= set(pyramid.resolutions)
+    # approximate reuse keeps moved frames too (its refresh steps are exact), same vision work
+    assert sum(a["recomputed"] for a in arows) < sum(e["recomputed"] for e in rows)
+    assert [a["encodes"] for a in arows] == [e["encodes"] for e in rows]
+    assert all(r["decoder_ms"] > 0 and r["total_ms"] >= r["decoder_ms"] for r in rows)

@@ -26,6 +26,17 @@ never enter our requirements). Progress on stderr; the last stdout line is one J
 ratio is the peer's rate (tokens/s or images/s) over ours at the matched precision, per round
 and as median [min, max]: above 1 means the peer is faster.
 
+--episode-steps T (default 8; 0 skips it) times a MemVLN step end to end (item 2): ours steps
+through OnnxPolicy on a panning stream, with exact and with approximate reuse (--episode-fill
+untimed frames first, then T timed frames a round, every policy kept across rounds). Exact
+reuse keeps the longest unchanged prefix, which is what a general runtime's prefix cache keeps,
+so each peer is timed on the same step's work in its own way of keeping a prefix: llama.cpp's
+`llama-bench -p N -d P` (N new tokens over a P-token cache, what llama-server's prompt cache
+does), onnxruntime-genai's continuous decoding (`rewind_to(P)`, then N tokens), OpenVINO's
+stateful model with its KV states cut back to P (`query_state`, slice, set). (P, N) is ours'
+steady-state exact step. A peer's step with vision adds its per-frame vision times from (c) for
+the frames the step encodes (our vision cache's count at each side), composed, not measured.
+
 --fidelity-steps N (default 8; 0 skips it) then replays an N-step episode: the transformers
 reference's text-model inputs at each step go into OpenVINO's language model and into an
 exclude_embeds genai build (no DeepStack input), ours steps through OnnxPolicy, and each gets
@@ -154,6 +165,14 @@ def llama_bench(llama: Path, model: Path, decode: bool) -> tuple[float, dict]:
     return float(rows[0]["avg_ts"]), rows[0]
 
 
+def llama_step_ms(llama: Path, model: Path, past: int, new: int) -> float:
+    """N tokens over a P-token cache (llama-bench -p N -d P), as its prompt cache runs a step."""
+    args = ["-p", new, "-n", 0, "-d", past, "-t", THREADS, "-r", 1, "-o", "json"]
+    out = run([llama / "build/bin/llama-bench", "-m", model, *args])
+    rows = json.loads(out[out.index("[") : out.rindex("]") + 1])
+    return new / float(rows[0]["avg_ts"]) * 1000.0
+
+
 def llama_vision_ms(llama: Path, text: Path, mmproj: Path, image: Path) -> float:
     cli = [llama / "build/bin/llama-mtmd-cli", "-m", text, "--mmproj", mmproj, "-t", THREADS]
     # a random checkpoint carries no chat template; chatml is Qwen's
@@ -209,9 +228,12 @@ def convert_openvino(py: str, ckpt: Path, dest: Path) -> dict:
     return out
 
 
-def worker(py: str, peer: str, model: Path, metric: str, runs: int, side: int = 0) -> list[float]:
+def worker(
+    py: str, peer: str, model: Path, metric: str, runs: int, side: int = 0, step=(0, 0)
+) -> list[float]:
     """Milliseconds per timed run, from this file's --worker mode in the peers' venv."""
     cmd = [py, Path(__file__).resolve(), "--worker", peer, "--model", model, "--metric", metric]
+    cmd += ["--past", step[0], "--new", step[1]]
     out = run([*cmd, "--runs", runs, "--threads", THREADS, "--side", side])
     return last_json(out)["ms"]
 
@@ -284,7 +306,9 @@ def _ov_last_token_logits(model) -> None:
     model.validate_nodes_and_infer_types()
 
 
-def _ov_text(model_dir: Path, metric: str, runs: int, threads: int) -> list[float]:
+def _ov_text(
+    model_dir: Path, metric: str, runs: int, threads: int, past: int = 0, new: int = 0
+) -> list[float]:
     import openvino as ov
 
     core = ov.Core()
@@ -319,6 +343,18 @@ def _ov_text(model_dir: Path, metric: str, runs: int, threads: int) -> list[floa
             req.reset_state()
             times.append(timed(feed(PREFILL, 0, True)))
         return times[1:]
+    if metric == "step":  # N new (visual) tokens over a P-token prefix kept from the last step
+        req.reset_state()
+        req.infer(feed(past, 0, True))
+        for _ in range(runs + 1):
+            inputs = feed(new, past, True)
+            t0 = time.perf_counter()
+            for state in req.query_state():  # the stateful model's KV, cut back to the prefix
+                kept = np.ascontiguousarray(state.state.data[:, :, :past])
+                state.state = ov.Tensor(kept)
+            req.infer(inputs)
+            times.append((time.perf_counter() - t0) * 1000.0)
+        return times[1:]
     req.reset_state()
     req.infer(feed(DEPTH, 0, True))
     # successive tokens at DEPTH, DEPTH+1, ... as llama-bench -d does: restoring the state would
@@ -352,7 +388,9 @@ def _ov_vision(model_dir: Path, side: int, runs: int, threads: int) -> list[floa
     return times[1:]
 
 
-def _genai_text(model_dir: Path, metric: str, runs: int, threads: int) -> list[float]:
+def _genai_text(
+    model_dir: Path, metric: str, runs: int, threads: int, past: int = 0, new: int = 0
+) -> list[float]:
     import onnxruntime_genai as og
 
     cfg = og.Config(str(model_dir))
@@ -360,14 +398,25 @@ def _genai_text(model_dir: Path, metric: str, runs: int, threads: int) -> list[f
     cfg.overlay(json.dumps({"model": {"decoder": {"session_options": so}}}))
     model = og.Model(cfg)
     vocab = json.loads((model_dir / "genai_config.json").read_text())["model"]["vocab_size"]
-    ids = np.random.default_rng(0).integers(0, vocab, PREFILL + 1).astype(np.int32)
+    longest = max(PREFILL + 1, past + new)
+    ids = np.random.default_rng(0).integers(0, vocab, longest).astype(np.int32)
 
     def generator() -> og.Generator:
         params = og.GeneratorParams(model)
-        params.set_search_options(max_length=PREFILL + 8)
+        params.set_search_options(max_length=longest + 8)
         return og.Generator(model, params)
 
     times = []
+    if metric == "step":  # continuous decoding: keep P tokens, append the step's N
+        gen = generator()
+        gen.append_tokens(ids[:past])
+        for _ in range(runs + 1):
+            t0 = time.perf_counter()
+            gen.rewind_to(past)
+            gen.append_tokens(ids[past : past + new])
+            gen.get_logits()
+            times.append((time.perf_counter() - t0) * 1000.0)
+        return times[1:]
     if metric == "prefill":
         for _ in range(runs + 1):
             gen = generator()
@@ -464,10 +513,10 @@ def worker_main(a: argparse.Namespace) -> int:
     if a.model is None or not a.model.is_dir():
         print(f"error: --model {a.model}: not a directory", file=sys.stderr)
         return 2
-    if a.worker == "ort-genai" and a.metric in ("prefill", "decode"):
-        ms = _genai_text(a.model, a.metric, a.runs, a.threads)
-    elif a.worker == "openvino" and a.metric in ("prefill", "decode"):
-        ms = _ov_text(a.model, a.metric, a.runs, a.threads)
+    if a.worker == "ort-genai" and a.metric in ("prefill", "decode", "step"):
+        ms = _genai_text(a.model, a.metric, a.runs, a.threads, a.past, a.new)
+    elif a.worker == "openvino" and a.metric in ("prefill", "decode", "step"):
+        ms = _ov_text(a.model, a.metric, a.runs, a.threads, a.past, a.new)
     elif a.worker == "openvino" and a.metric == "vision":
         ms = _ov_vision(a.model, a.side, a.runs, a.threads)
     elif a.metric == "fidelity":
@@ -480,6 +529,74 @@ def worker_main(a: argparse.Namespace) -> int:
         return 2
     print(json.dumps({"peer": a.worker, "metric": a.metric, "ms": ms}))
     return 0
+
+
+# ------------------------------------------------------------- a MemVLN step (item 2)
+
+
+class CountingVision:
+    """A vision session that counts the frames it encodes at each side (its patch count)."""
+
+    def __init__(self, session, patch_size: int) -> None:
+        self.session, self.patch = session, patch_size
+        self.frames: dict[int, int] = {}
+
+    def run(self, names, feeds):
+        pv = feeds["pixel_values"]  # [frames, patches, patch_dim]
+        side = round(float(np.sqrt(pv.shape[1]))) * self.patch
+        self.frames[side] = self.frames.get(side, 0) + pv.shape[0]
+        return self.session.run(names, feeds)
+
+    def __getattr__(self, name):
+        return getattr(self.session, name)
+
+
+class OursEpisode:
+    """One OnnxPolicy on a panning stream, filled once, then stepped a few frames a round
+    (approximate reuse at its default refresh interval)."""
+
+    def __init__(self, bundle: Path, mode: str, frames: list[np.ndarray], fill: int) -> None:
+        from memvln_edge.runtime.onnx_policy import OnnxPolicy
+        from memvln_edge.runtime.sessions import SessionConfig
+
+        self.policy = OnnxPolicy(bundle, SessionConfig(intra_op_threads=THREADS), reuse_mode=mode)
+        self.vision = CountingVision(self.policy.vision, self.policy.bundle.dims.patch_size)
+        self.policy.vision = self.vision
+        self.policy.reset(INSTRUCTION)
+        self.frames, self.next = frames, 0
+        for _ in range(fill):
+            self._step()
+
+    def _step(self):
+        out = self.policy.step(self.frames[self.next])
+        self.next += 1
+        return out
+
+    def steps(self, n: int) -> list[dict]:
+        rows = []
+        for _ in range(n):
+            before = dict(self.vision.frames)
+            out = self._step()
+            t = out.latency_ms
+            rows.append(
+                {
+                    "total_ms": t["total"],
+                    "decoder_ms": t["decoder"] + t.get("rerotate", 0.0),
+                    "recomputed": out.tokens_recomputed,
+                    "reused": out.tokens_reused,
+                    "encodes": {s: c - before.get(s, 0) for s, c in self.vision.frames.items()},
+                }
+            )
+        return rows
+
+
+def steady_step(rows: list[dict]) -> tuple[int, int, dict[int, float]]:
+    """(P, N, frames encoded per step at each side): medians of exact reuse's timed steps."""
+    past = int(np.median([r["reused"] for r in rows]))
+    new = int(np.median([r["recomputed"] for r in rows]))
+    sides = {s for r in rows for s in r["encodes"]}
+    encodes = {s: float(np.mean([r["encodes"].get(s, 0) for r in rows])) for s in sorted(sides)}
+    return past, new, encodes
 
 
 # ---------------------------------------------------------------- fidelity (item 4)
@@ -572,6 +689,15 @@ def ratio_table(res: dict, roles: dict, sides: list[int]) -> dict:
                 out[f"{peer}/{ours} {m}"] = summary(
                     [t / o for t, o in zip(theirs, mine, strict=True)]
                 )
+    for peer, role in MATCH.items():
+        for mode in ("exact", "approximate"):
+            for m in ("step_decoder_ms", "step_ms"):
+                theirs = res.get(peer, {}).get(m)
+                mine = res.get(f"ours {role} {mode}", {}).get(m)
+                if theirs and mine:
+                    out[f"{peer}/ours {role} {mode} {m}"] = summary(
+                        [o / t for t, o in zip(theirs, mine, strict=True)]
+                    )
     for vis in ("llama.cpp mmproj F16", "openvino vision int8"):
         for name in roles.values():
             for side in sides:
@@ -601,12 +727,29 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     ap.add_argument("--model", type=Path, help=argparse.SUPPRESS)
     ap.add_argument(
-        "--metric", choices=("prefill", "decode", "vision", "fidelity"), help=argparse.SUPPRESS
+        "--metric",
+        choices=("prefill", "decode", "step", "vision", "fidelity"),
+        help=argparse.SUPPRESS,
     )
     ap.add_argument("--runs", type=int, default=1, help=argparse.SUPPRESS)
     ap.add_argument("--threads", type=int, default=THREADS, help=argparse.SUPPRESS)
     ap.add_argument("--side", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--steps-dir", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--past", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--new", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--episode-steps",
+        type=int,
+        default=8,
+        help="timed MemVLN steps a round, ours (exact, approximate) and the peers' (0: skip; "
+        "8, approximate reuse's refresh interval, puts one exact refresh in every round)",
+    )
+    ap.add_argument(
+        "--episode-fill",
+        type=int,
+        default=None,
+        help="untimed frames before them (default: the bundle pyramid's frame count)",
+    )
     ap.add_argument(
         "--fidelity-steps",
         type=int,
@@ -658,6 +801,9 @@ def check_args(a: argparse.Namespace) -> list[str]:
     if a.rounds < 0 or (a.rounds == 0 and a.fidelity_steps < 1):
         problems.append("--rounds must be >= 1 (0 only with --fidelity-steps >= 1)")
     problems += [] if a.fidelity_steps >= 0 else ["--fidelity-steps must be >= 0"]
+    problems += [] if a.episode_steps >= 0 else ["--episode-steps must be >= 0"]
+    if a.episode_fill is not None and a.episode_fill < 1:
+        problems.append("--episode-fill must be >= 1")
     return problems
 
 
@@ -749,6 +895,71 @@ def main(argv: list[str] | None = None) -> int:
             )
         return out
 
+    episodes: dict[str, OursEpisode] = {}
+    episode_info: dict = {}
+    if a.episode_steps and a.rounds:
+        from memvln_edge.bundle import Bundle
+        from tools.common import panning_frames
+
+        pyramid = Bundle.open(next(iter(roles.values()))).spec.pyramid
+        fill = a.episode_fill or sum(pyramid.counts)
+        frames = panning_frames(fill + a.rounds * a.episode_steps)
+        for role, b in roles.items():
+            for mode in ("exact", "approximate"):
+                log(f"episode: ours {role} {mode}, {fill} untimed frames")
+                episodes[f"ours {role} {mode}"] = OursEpisode(b, mode, frames, fill)
+        shape = {"counts": list(pyramid.counts), "resolutions": list(pyramid.resolutions)}
+        episode_info = {"fill": fill, "timed_steps_per_round": a.episode_steps, "pyramid": shape}
+
+    def peer_steps(past: int, new: int) -> list:
+        """(key, a function timing one step's decoder part in ms, the key of its vision times)."""
+
+        def llama(q: str):
+            return lambda: llama_step_ms(a.llama_dir, gguf[q], past, new)
+
+        def venv(peer: str, d: Path):
+            runs = worker(a.peers_python, peer, d, "step", VISION_RUNS, step=(past, new))
+            return float(np.median(runs))
+
+        out = []
+        for role in roles:
+            q = {"int8": "Q8_0", "int4": "Q4_0"}[role]
+            if q in gguf:
+                out.append((f"llama.cpp {q}", llama(q), "llama.cpp mmproj F16"))
+            for peer in ("ort-genai", "openvino"):
+                if (d := models.get(f"{peer} {role}")) is not None:
+                    vis = "openvino vision int8" if peer == "openvino" else None
+                    out.append((f"{peer} {role}", lambda p=peer, d=d: venv(p, d), vis))
+        return out
+
+    def episode_round(r: int) -> None:
+        order = list(episodes.items())
+        rows = {}
+        for key, ep in order[::-1] if r % 2 else order:
+            rows[key] = ep.steps(a.episode_steps)
+            # means: a stream's cost per decision, approximate reuse's refresh steps included
+            for m, x in (("step_ms", "total_ms"), ("step_decoder_ms", "decoder_ms")):
+                add(key, m, float(np.mean([row[x] for row in rows[key]])))
+            for x in ("recomputed", "reused"):
+                add(key, f"tokens_{x}", float(np.mean([row[x] for row in rows[key]])))
+        if "steady_step" not in episode_info:
+            first = next(k for k in episodes if k.endswith(" exact"))
+            past, new, encodes = steady_step(rows[first])
+            episode_info["steady_step"] = {"past": past, "new": new, "encodes_per_step": encodes}
+            log(f"  steady exact step: {new} tokens over {past}; frames encoded {encodes}")
+        st = episode_info["steady_step"]
+        runners = peer_steps(st["past"], st["new"])
+        for key, fn, vis in runners[::-1] if r % 2 else runners:
+            ms = fn()
+            add(key, "step_decoder_ms", ms)
+            per_side = [
+                res.get(vis or "", {}).get(f"vision_{s}_ms") for s in st["encodes_per_step"]
+            ]
+            if vis and all(per_side):
+                counts = st["encodes_per_step"].values()
+                vision = sum(n * v[-1] for n, v in zip(counts, per_side, strict=True))
+                add(key, "step_ms", ms + vision)
+
     for r in range(a.rounds):
         log(f"round {r + 1}/{a.rounds}")
         for decode, metric in ((False, "prefill_tps"), (True, "decode_tps")):
@@ -759,6 +970,8 @@ def main(argv: list[str] | None = None) -> int:
             runners = vision_runners(side)
             for key, fn in runners[::-1] if r % 2 else runners:
                 add(key, f"vision_{side}_ms", fn())
+        if episodes:
+            episode_round(r)
 
     fidelity = {}
     if a.fidelity_steps:
@@ -803,6 +1016,13 @@ def main(argv: list[str] | None = None) -> int:
         "rounds": a.rounds,
         "results": table,
         "ratios_peer_over_ours": ratio_table(res, {r: r for r in roles}, sides),
+        "episode": episode_info,
+        "episode_note": (
+            "step_decoder_ms: ours measured through OnnxPolicy (decoder and re-rotation), each "
+            "peer measured on ours' steady exact step (N new tokens over a P-token prefix) in "
+            "its own prefix-keeping way; step_ms adds vision: ours measured, a peer's composed "
+            "from its vision_<side>_ms this round times the frames the step encodes"
+        ),
         "fidelity": fidelity,
         "fidelity_note": "top-1 of the ten action logits vs transformers fp32, same episode",
         "host": host_description(),
