@@ -38,7 +38,9 @@ def test_ratios_are_per_round_and_matched(bench):
         "ort-genai int4": {"prefill_tps": [100.0, 25.0]},
         "openvino vision int8": {"vision_128_ms": [20.0, 10.0]},
     }
-    out = bench.ratio_table(res, {"int8": "int8", "int4": "int4"}, [128])
+    res["ours int4.pure"] = {"prefill_tps": [100.0, 100.0]}  # a variant: int4's peers too
+    out = bench.ratio_table(res, {"int8": "int8", "int4": "int4", "int4.pure": "int4.pure"}, [128])
+    assert out["ort-genai int4/ours int4.pure prefill_tps"]["rounds"] == [1.0, 0.25]
     assert out["ort-genai int8/ours int8 prefill_tps"]["rounds"] == [0.5, 1.5]
     assert out["ort-genai int4/ours int4 prefill_tps"]["median"] == pytest.approx(1.25)
     # vision: images/s ratio, so ours' ms over the peer's ms

@@ -1,7 +1,7 @@
 """llama.cpp, onnxruntime-genai and OpenVINO beside our runtime on one checkpoint (issue 28).
 
     python -m tools.bench_peers --ckpt runs/ck2b_tf \
-        --bundle tok=runs/b2b_tf_tok_w7 --bundle int4=runs/b2b_tf_i4m_rtn-asym \
+        --bundle int8=B8 --bundle int4=B4 [--bundle int4.pure=B4P] \
         [--llama-dir LLAMA_CPP] [--peers-python /work/peers-venv/bin/python \
          --builder-path /work/peers-venv/tf-builder] [--rounds 3] [--sides 512,256,128]
 
@@ -25,6 +25,10 @@ OpenVINO through this file's --worker mode under --peers-python (a separate venv
 never enter our requirements). Progress on stderr; the last stdout line is one JSON object. A
 ratio is the peer's rate (tokens/s or images/s) over ours at the matched precision, per round
 and as median [min, max]: above 1 means the peer is faster.
+
+A variant role (`--bundle int4.pure=B`, `int8.NAME=B`) is timed on (a) and (b) beside the same
+peers as its precision's main bundle (to show where a gap comes from: the same runtime with
+every MatMul in 4 bits, say); it gets no vision, episode or peer runs of its own.
 
 --episode-steps T (default 8; 0 skips it) times a MemVLN step end to end (item 2): ours steps
 through OnnxPolicy on a panning stream, with exact and with approximate reuse (--episode-fill
@@ -676,19 +680,24 @@ def summary(values: list[float]) -> dict:
     return {"median": med, "min": lo, "max": hi, "rounds": values}
 
 
+def base_role(role: str) -> str:
+    """int8 / int4 for a role or its variant (int4.pure -> int4)."""
+    return role.split(".", 1)[0]
+
+
 def ratio_table(res: dict, roles: dict, sides: list[int]) -> dict:
-    """Per-round peer/ours rate ratios at matched precision, as median [min, max]."""
+    """Per-round peer/ours rate ratios at matched precision, as median [min, max]; a variant
+    role (int4.pure) is matched with its precision's peers too."""
     out = {}
     for peer, role in MATCH.items():
-        if role not in roles:
-            continue
-        ours = f"ours {roles[role]}"
-        for m in ("prefill_tps", "decode_tps"):
-            theirs, mine = res.get(peer, {}).get(m), res.get(ours, {}).get(m)
-            if theirs and mine:
-                out[f"{peer}/{ours} {m}"] = summary(
-                    [t / o for t, o in zip(theirs, mine, strict=True)]
-                )
+        for name in [n for r, n in roles.items() if base_role(r) == role]:
+            ours = f"ours {name}"
+            for m in ("prefill_tps", "decode_tps"):
+                theirs, mine = res.get(peer, {}).get(m), res.get(ours, {}).get(m)
+                if theirs and mine:
+                    out[f"{peer}/{ours} {m}"] = summary(
+                        [t / o for t, o in zip(theirs, mine, strict=True)]
+                    )
     for peer, role in MATCH.items():
         for mode in ("exact", "approximate"):
             for m in ("step_decoder_ms", "step_ms"):
@@ -771,7 +780,9 @@ def check_args(a: argparse.Namespace) -> list[str]:
     roles = dict(s.split("=", 1) for s in a.bundle if "=" in s)
     problems += [f"--bundle {s!r}: expected ROLE=PATH" for s in a.bundle if "=" not in s]
     problems += [
-        f"--bundle role {r!r}: expected int8 or int4" for r in roles if r not in ("int8", "int4")
+        f"--bundle role {r!r}: expected int8, int4 or a variant such as int4.pure"
+        for r in roles
+        if base_role(r) not in ("int8", "int4") or r.endswith(".")
     ]
     problems += [] if roles else ["--bundle int8=PATH and/or int4=PATH is required"]
     for n, p in roles.items():
@@ -849,6 +860,8 @@ def main(argv: list[str] | None = None) -> int:
         out = []
         for role, b in roles.items():
             out.append((f"ours {role}", lambda b=b: ours_decoder(b, decode)))
+            if role != base_role(role):  # a variant: timed beside the same peers, once
+                continue
             q = {"int8": "Q8_0", "int4": "Q4_0"}[role]
             if q in gguf:
                 out.append((f"llama.cpp {q}", lambda q=q: llama_tps(gguf[q], decode)))
@@ -874,7 +887,8 @@ def main(argv: list[str] | None = None) -> int:
 
     def vision_runners(side: int) -> list:
         path, img = images[side]
-        out = [(f"ours {r}", lambda b=b: ours_vision_ms(b, img)) for r, b in roles.items()]
+        mains = {r: b for r, b in roles.items() if r == base_role(r)}
+        out = [(f"ours {r}", lambda b=b: ours_vision_ms(b, img)) for r, b in mains.items()]
         if gguf:
             out.append(
                 (
@@ -904,7 +918,7 @@ def main(argv: list[str] | None = None) -> int:
         pyramid = Bundle.open(next(iter(roles.values()))).spec.pyramid
         fill = a.episode_fill or sum(pyramid.counts)
         frames = panning_frames(fill + a.rounds * a.episode_steps)
-        for role, b in roles.items():
+        for role, b in [(r, b) for r, b in roles.items() if r == base_role(r)]:
             for mode in ("exact", "approximate"):
                 log(f"episode: ours {role} {mode}, {fill} untimed frames")
                 episodes[f"ours {role} {mode}"] = OursEpisode(b, mode, frames, fill)
@@ -922,7 +936,7 @@ def main(argv: list[str] | None = None) -> int:
             return float(np.median(runs))
 
         out = []
-        for role in roles:
+        for role in [r for r in roles if r == base_role(r)]:
             q = {"int8": "Q8_0", "int4": "Q4_0"}[role]
             if q in gguf:
                 out.append((f"llama.cpp {q}", llama(q), "llama.cpp mmproj F16"))
