@@ -65,7 +65,9 @@ def decoder_flops(dims, new_tokens: int, total_tokens: int, intermediate: int) -
     """Dense FLOPs of one decoder call: projections + MLP per new token, attention over total.
 
     The last layer (export/modules.py, DecoderLayer with last_only) computes K/V for every new
-    token but its q/o projections, attention and MLP for the last position only.
+    token but its q/o projections, attention and MLP for the last position only: the eager
+    last layer's work. A fused last layer (optimizer.last_layer_attention) also computes every
+    position's query and attention row, which this count leaves out (a lower bound still).
     """
     kv = 2 * dims.hidden_size * 2 * dims.num_kv_heads * dims.head_dim
     rest = sum(2 * k * sum(ns) for k, ns in decoder_groups(dims, intermediate).values()) - kv
