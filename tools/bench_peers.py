@@ -37,7 +37,9 @@ reuse keeps the longest unchanged prefix, which is what a general runtime's pref
 so each peer is timed on the same step's work in its own way of keeping a prefix: llama.cpp's
 `llama-bench -p N -d P` (N new tokens over a P-token cache, what llama-server's prompt cache
 does), onnxruntime-genai's continuous decoding (`rewind_to(P)`, then N tokens), OpenVINO's
-stateful model with its KV states cut back to P (`query_state`, slice, set). (P, N) is ours'
+stateful model with its KV states cut back to P (`query_state`, slice, set), and also with
+no cache at all (`openvino ... recompute`: the whole P + N sequence from an empty state; the
+faster of the two is its best way). (P, N) is ours''
 steady-state exact step. A peer's step with vision adds its per-frame vision times from (c) for
 the frames the step encodes (our vision cache's count at each side), composed, not measured.
 
@@ -79,6 +81,8 @@ MATCH = {
     "ort-genai int4": "int4",
     "openvino int8": "int8",
     "openvino int4": "int4",
+    "openvino int8 recompute": "int8",
+    "openvino int4 recompute": "int4",
 }
 
 
@@ -347,6 +351,11 @@ def _ov_text(
             req.reset_state()
             times.append(timed(feed(PREFILL, 0, True)))
         return times[1:]
+    if metric == "step_recompute":  # the step's whole sequence from an empty state
+        for _ in range(runs + 1):
+            req.reset_state()
+            times.append(timed(feed(past + new, 0, True)))
+        return times[1:]
     if metric == "step":  # N new (visual) tokens over a P-token prefix kept from the last step
         req.reset_state()
         req.infer(feed(past, 0, True))
@@ -519,7 +528,7 @@ def worker_main(a: argparse.Namespace) -> int:
         return 2
     if a.worker == "ort-genai" and a.metric in ("prefill", "decode", "step"):
         ms = _genai_text(a.model, a.metric, a.runs, a.threads, a.past, a.new)
-    elif a.worker == "openvino" and a.metric in ("prefill", "decode", "step"):
+    elif a.worker == "openvino" and a.metric in ("prefill", "decode", "step", "step_recompute"):
         ms = _ov_text(a.model, a.metric, a.runs, a.threads, a.past, a.new)
     elif a.worker == "openvino" and a.metric == "vision":
         ms = _ov_vision(a.model, a.side, a.runs, a.threads)
@@ -737,7 +746,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--model", type=Path, help=argparse.SUPPRESS)
     ap.add_argument(
         "--metric",
-        choices=("prefill", "decode", "step", "vision", "fidelity"),
+        choices=("prefill", "decode", "step", "step_recompute", "vision", "fidelity"),
         help=argparse.SUPPRESS,
     )
     ap.add_argument("--runs", type=int, default=1, help=argparse.SUPPRESS)
@@ -931,8 +940,8 @@ def main(argv: list[str] | None = None) -> int:
         def llama(q: str):
             return lambda: llama_step_ms(a.llama_dir, gguf[q], past, new)
 
-        def venv(peer: str, d: Path):
-            runs = worker(a.peers_python, peer, d, "step", VISION_RUNS, step=(past, new))
+        def venv(peer: str, d: Path, metric: str = "step"):
+            runs = worker(a.peers_python, peer, d, metric, VISION_RUNS, step=(past, new))
             return float(np.median(runs))
 
         out = []
@@ -944,6 +953,9 @@ def main(argv: list[str] | None = None) -> int:
                 if (d := models.get(f"{peer} {role}")) is not None:
                     vis = "openvino vision int8" if peer == "openvino" else None
                     out.append((f"{peer} {role}", lambda p=peer, d=d: venv(p, d), vis))
+                if (d := models.get(f"openvino {role}")) is not None:  # no cache at all
+                    fn = lambda d=d: venv("openvino", d, "step_recompute")  # noqa: E731
+                    out.append((f"openvino {role} recompute", fn, "openvino vision int8"))
         return out
 
     def episode_round(r: int) -> None:
