@@ -3,6 +3,7 @@
     memvln-export --accept OUT.refused [--out DIR] [--overwrite]
     memvln-export --ckpt DIR --out DIR (--fp32|--fp16|--int8|--int4) [--block-size 32]
                   [--int4-algorithm rtn|hqq] [--keep-fp first,last,vision] [--attention eager|fused]
+                  [--last-layer-attention eager|fused]
                   [--resolutions 384,192,96] [--profile NAME] [--qdq [--calibration-steps 8]]
                   [--frames DIR] [--force] [--overwrite]
 
@@ -109,6 +110,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="decoder attention: one com.microsoft.GroupQueryAttention per layer (fused, the "
         "default) or the eager MatMul/Softmax ops (the default for a --profile on CUDA with a "
         "precision other than fp16: CUDA has GroupQueryAttention for float16 only)",
+    )
+    p.add_argument(
+        "--last-layer-attention",
+        choices=ATTENTION_KINDS,
+        default="eager",
+        help="the last decoder layer's attention: eager (one query, the last position's: the "
+        "default, cheapest for a MemVLN step's prefill) or fused (GroupQueryAttention over "
+        "every new position, its KV in the runtime's shared buffer: a faster one-token step, "
+        "a slower long prefill; needs --attention fused and float32 compute, not --fp16)",
     )
     p.add_argument(
         "--resolutions",
@@ -226,6 +236,7 @@ class ExportRequest:
     int4_form: str | None = None  # None: the profile's default
     int4_accuracy: int = 4
     attention: str | None = None  # None: the profile's default
+    last_layer_attention: str = "eager"
     resolutions: str = ""
     profile: str | None = None
     keep_fp: str = ""
@@ -418,6 +429,15 @@ class ExportRequest:
                 f"float16-only: exporting this {self.precision} bundle with --attention eager "
                 "(pass --attention fused to override)"
             )
+        _check(
+            self.last_layer_attention == "eager"
+            or (attention == "fused" and not quant.computes_in_half),
+            "{} fused needs {} fused and float32 compute; got --attention {}{}",
+            Field("last_layer_attention"),
+            Field("attention"),
+            attention,
+            " and float16 compute" if quant.computes_in_half else "",
+        )
         return ExportOptions(
             self.ckpt,
             self.out,
@@ -428,6 +448,7 @@ class ExportRequest:
             seed=self.seed,
             threads=self.threads,
             attention=attention,
+            last_layer_attention=self.last_layer_attention,
             extra_resolutions=tuple(sorted(extra)),
             calibration_steps=calibration_steps,
             frames=images,

@@ -288,6 +288,9 @@ class ExportOptions:
     threads: int = 2
     validate: bool = True
     attention: str = "fused"  # decoder attention: "fused" GroupQueryAttention or "eager" ops
+    # the last layer's (export/parts.py, PartsPlan.last_attention): "eager" (one query) or
+    # "fused" (every position's query; its KV in the runtime's shared buffer)
+    last_layer_attention: str = "eager"
     # Resolutions beyond the checkpoint's tiers (a profile's pyramid) that calibration and
     # validation also run the vision graph at.
     extra_resolutions: tuple[int, ...] = ()
@@ -381,6 +384,7 @@ def _export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
             opts.quant,
             stage,
             attention=opts.attention,
+            last_attention=opts.last_layer_attention,
             calibration=opts if opts.quant.static else None,
             text_head=opts.text_head,
             calibration_counts=opts.validation_counts,
@@ -446,19 +450,13 @@ def plan_memory(ckpt: Checkpoint, opts: ExportOptions) -> budget.ExportBudget:
     )
 
 
-def last_layer_attention(attention: str, quant: QuantConfig) -> str:
-    """The decoder's last layer: fused like the others where they are fused, except under
-    float16 compute (its last layer stays float32 at the graph root, and CUDA's
-    GroupQueryAttention is float16 only); eager otherwise."""
-    return "fused" if attention == "fused" and not quant.computes_in_half else "eager"
-
-
 def build_graphs(
     ckpt: Checkpoint,
     tmp: Path,
     quant: QuantConfig,
     stage,
     attention: str = "fused",
+    last_attention: str = "eager",
     calibration: ExportOptions | None = None,
     inline_max_bytes: int = INLINE_MAX_BYTES,
     text_head: bool = False,
@@ -473,7 +471,7 @@ def build_graphs(
     from memvln_export import parts as P
     from memvln_export.stitch import DataFile, inline
 
-    plan = P.plan_of(ckpt, attention, last_layer_attention(attention, quant))
+    plan = P.plan_of(ckpt, attention, last_attention)
     state = P.LazyState(ckpt.tensors)
     static = calibration is not None
     work = tmp / ".parts"
@@ -783,6 +781,6 @@ def make_manifest(
             "onnxruntime.transformers.optimizer": "not run",
             "session": "onnxruntime ORT_ENABLE_ALL graph optimisations at load time",
             "attention": opts.attention,
-            "last_layer_attention": last_layer_attention(opts.attention, opts.quant),
+            "last_layer_attention": opts.last_layer_attention,
         },
     )

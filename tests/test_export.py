@@ -201,11 +201,10 @@ def test_fused_attention_keeps_the_decoder_contract_and_parity(exports):
     for a, b in ((gf.input, ge.input), (gf.output, ge.output)):
         assert [(v.name, str(v.type)) for v in a] == [(v.name, str(v.type)) for v in b]
     ops = [n.op_type for n in gf.node]
-    # Every layer is one GQA node, the last too: it computes o_proj and the MLP for the last
-    # position only (DecoderLayer with last_only), and its KV stays in GQA's shared buffer.
-    assert ops.count("GroupQueryAttention") == mf.dims.num_layers and ops.count("Softmax") == 0
-    assert mf.optimizer["last_layer_attention"] == "fused"
-    assert me.optimizer["last_layer_attention"] == "eager"
+    # Every layer but the last is one GQA node; the last attends from its last position only
+    # (DecoderLayer with last_only), one small Softmax over [B, heads, 1, P+L].
+    assert ops.count("GroupQueryAttention") == mf.dims.num_layers - 1 and ops.count("Softmax") == 1
+    assert mf.optimizer["last_layer_attention"] == me.optimizer["last_layer_attention"] == "eager"
     assert "Softmax" in _op_types(eager / B.DECODER_FILE)
     # RMSNorm: one onnxruntime SimplifiedLayerNormalization node per norm when fused (input,
     # post-attention, q and k norms per layer, plus the final norm), the elementwise ops otherwise.
@@ -214,6 +213,36 @@ def test_fused_attention_keeps_the_decoder_contract_and_parity(exports):
     assert mf.parity["passed"] is True and mf.parity["agreement"]["rate"] == 1.0
     for case in ("prefill", "suffix", "one_token"):
         assert _metric(mf, f"{case}.action_logits", "max_rel") <= 1e-4
+
+
+def test_fused_last_layer_is_groupqueryattention_and_keeps_parity(exports):
+    """--last-layer-attention fused: the last layer is a GQA node too (every position's query,
+    the last output kept), the same I/O, the fp32 gate, and the manifest says so."""
+    out = exports("fp32", "--last-layer-attention", "fused")
+    m = B.load_manifest(out)
+    assert m.optimizer["last_layer_attention"] == "fused"
+    ops = [n.op_type for n in onnx.load(str(out / B.DECODER_FILE)).graph.node]
+    assert ops.count("GroupQueryAttention") == m.dims.num_layers and "Softmax" not in ops
+    assert m.graphs["decoder"].inputs == B.load_manifest(exports("fp32")).graphs["decoder"].inputs
+    assert m.parity["passed"] is True and m.parity["agreement"]["rate"] == 1.0
+    for case in ("prefill", "suffix", "one_token"):
+        assert _metric(m, f"{case}.action_logits", "max_rel") <= 1e-4
+
+
+@pytest.mark.parametrize(
+    "extra, expected",
+    [
+        (["--fp16"], "float16 compute"),
+        (["--fp32", "--attention", "eager"], "--attention eager"),
+    ],
+)
+def test_fused_last_layer_needs_fused_float32_attention(ckpt, tmp_path, capsys, extra, expected):
+    out = tmp_path / "b"
+    argv = ["--ckpt", str(ckpt), "--out", str(out), *extra, "--last-layer-attention", "fused"]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--last-layer-attention fused needs" in err and expected in err
+    assert not out.exists()
 
 
 def test_int8_quantises_matmuls_with_sqnr_above_20db(exports):

@@ -332,9 +332,9 @@ def test_kv_in_place_is_bit_identical_to_copied_kv(fp32_bundle, kwargs):
     copied = OnnxPolicy(fp32_bundle, kv_in_place=False, **kwargs)
     assert OnnxPolicy(fp32_bundle).kv_in_place  # the default for a fused CPU bundle
     assert in_place.kv_in_place and not copied.kv_in_place
-    # every layer's KV in place, the last layer's too (its attention is GroupQueryAttention)
+    # every GroupQueryAttention layer's KV in place; the eager last layer's through its copy
     layers = in_place.bundle.dims.num_layers
-    assert in_place.runner.shared_layers == frozenset(range(layers))
+    assert in_place.runner.shared_layers == frozenset(range(layers - 1))
     for a, b in zip(run(in_place, frames), run(copied, frames), strict=True):
         np.testing.assert_array_equal(a.logits, b.logits)
         assert (a.tokens_recomputed, a.tokens_reused, a.tokens_rerotated) == (
@@ -346,6 +346,32 @@ def test_kv_in_place_is_bit_identical_to_copied_kv(fp32_bundle, kwargs):
     for a, b in zip(run(fork, frames[:3]), run(copied, frames[:3]), strict=True):
         np.testing.assert_array_equal(a.logits, b.logits)
     assert fork._arena is not in_place._arena
+
+
+@pytest.fixture(scope="module")
+def fused_last_bundle(tiny_ckpt, tmp_path_factory):
+    """The tiny checkpoint in fp32 with --last-layer-attention fused."""
+    from memvln_export.cli import main
+
+    out = tmp_path_factory.mktemp("bundles") / "tiny-fp32-fused-last"
+    argv = ["--ckpt", str(tiny_ckpt), "--out", str(out), "--fp32"]
+    assert main([*argv, "--last-layer-attention", "fused", "--quiet"]) == 0
+    return out
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{}, {"reuse_mode": "approximate", "refresh": 4}], ids=["exact", "approximate-r4"]
+)
+def test_fused_last_layer_kv_in_place_is_bit_identical(fused_last_bundle, kwargs):
+    """A bundle whose last layer is GroupQueryAttention too: every layer's KV in place, the
+    last layer's included, and the same logits bit for bit as a past fed as arrays."""
+    frames = episode_frames(10)
+    in_place = OnnxPolicy(fused_last_bundle, kv_in_place=True, **kwargs)
+    copied = OnnxPolicy(fused_last_bundle, kv_in_place=False, **kwargs)
+    layers = in_place.bundle.dims.num_layers
+    assert in_place.runner.shared_layers == frozenset(range(layers))
+    for a, b in zip(run(in_place, frames), run(copied, frames), strict=True):
+        np.testing.assert_array_equal(a.logits, b.logits)
 
 
 # ---------------------------------------------------------------------------- input checks
