@@ -953,9 +953,9 @@ def main(argv: list[str] | None = None) -> int:
                 if (d := models.get(f"{peer} {role}")) is not None:
                     vis = "openvino vision int8" if peer == "openvino" else None
                     out.append((f"{peer} {role}", lambda p=peer, d=d: venv(p, d), vis))
-                if (d := models.get(f"openvino {role}")) is not None:  # no cache at all
-                    fn = lambda d=d: venv("openvino", d, "step_recompute")  # noqa: E731
-                    out.append((f"openvino {role} recompute", fn, "openvino vision int8"))
+            if (d := models.get(f"openvino {role}")) is not None:  # no cache at all
+                fn = lambda d=d: venv("openvino", d, "step_recompute")  # noqa: E731
+                out.append((f"openvino {role} recompute", fn, "openvino vision int8"))
         return out
 
     def episode_round(r: int) -> None:
