@@ -83,3 +83,11 @@ def test_episode_steps_count_prefix_tokens_and_vision_frames(bench, fp32_bundle)
     assert sum(a["recomputed"] for a in arows) < sum(e["recomputed"] for e in rows)
     assert [a["encodes"] for a in arows] == [e["encodes"] for e in rows]
     assert all(r["decoder_ms"] > 0 and r["total_ms"] >= r["decoder_ms"] for r in rows)
+
+
+def test_size_makes_its_own_checkpoint_so_ckpt_and_bundle_are_refused(bench):
+    both = bench.check_args(bench.parse_args(["--size", "4b", "--ckpt", "x", "--peers", ""]))
+    assert both == ["--size makes its own checkpoint and bundles; leave out --ckpt and --bundle"]
+    bad = bench.check_args(bench.parse_args(["--size", "4b", "--layers", "4", "--peers", ""]))
+    assert bad == ["--layers '4': expected TEXT,VISION positive integers"]
+    assert bench.check_args(bench.parse_args(["--size", "2b", "--peers", ""])) == []

@@ -1,7 +1,7 @@
 """llama.cpp, onnxruntime-genai and OpenVINO beside our runtime on one checkpoint (issue 28).
 
-    python -m tools.bench_peers --ckpt runs/ck2b_tf \
-        --bundle int8=B8 --bundle int4=B4 [--bundle int4.pure=B4P] \
+    python -m tools.bench_peers (--ckpt runs/ck2b_tf --bundle int8=B8 --bundle int4=B4
+                                 [--bundle int4.pure=B4P] | --size 2b|4b [--layers 4,6])
         [--llama-dir LLAMA_CPP] [--peers-python /work/peers-venv/bin/python \
          --builder-path /work/peers-venv/tf-builder] [--rounds 3] [--sides 512,256,128]
 
@@ -196,14 +196,16 @@ def llama_vision_ms(llama: Path, text: Path, mmproj: Path, image: Path) -> float
 # ------------------------------------------------ onnxruntime-genai and OpenVINO (converters)
 
 
-def convert_genai(py: str, builder_path: str | None, ckpt: Path, dest: Path) -> dict:
+def convert_genai(
+    py: str, builder_path: str | None, ckpt: Path, dest: Path, embeds: bool = True
+) -> dict:
     """onnxruntime-genai's model builder, int4 and int8 MatMulNBits (block 32, int8 activations)."""
     env = dict(os.environ)
     if builder_path:  # the builder imports Qwen3.5 classes: a newer transformers than optimum's
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [builder_path, env.get("PYTHONPATH")]))
     out = {}
     # "-embeds": the same build taking inputs_embeds (exclude_embeds), for the fidelity replay
-    for prec in ("int4", "int8", "int4-embeds", "int8-embeds"):
+    for prec in ("int4", "int8") + (("int4-embeds", "int8-embeds") if embeds else ()):
         out[prec] = dest / prec
         if (out[prec] / "genai_config.json").exists():
             continue
@@ -731,6 +733,14 @@ def ratio_table(res: dict, roles: dict, sides: list[int]) -> dict:
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ckpt", type=Path)
+    ap.add_argument(
+        "--size",
+        choices=("2b", "4b"),
+        help="instead of --ckpt/--bundle: a random checkpoint of that released geometry "
+        "(transformers' init, cut to --layers) and our default int8 and int4 bundles of it, "
+        "made once into --work",
+    )
+    ap.add_argument("--layers", default="4,6", help="with --size: TEXT,VISION layers (4,6)")
     ap.add_argument("--bundle", action="append", default=[], metavar="ROLE=PATH")
     ap.add_argument("--llama-dir", type=Path, help="llama.cpp sources with build/bin")
     ap.add_argument("--peers", default=",".join(PEERS), help=f"subset of {','.join(PEERS)}")
@@ -779,13 +789,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def check_args(a: argparse.Namespace) -> list[str]:
     """Every problem with the command line, each as a phrase; empty when it is usable."""
-    problems = [] if a.ckpt else ["--ckpt is required"]
+    if a.size and (a.ckpt or a.bundle):
+        return ["--size makes its own checkpoint and bundles; leave out --ckpt and --bundle"]
+    if a.size:
+        layers = a.layers.split(",")
+        if len(layers) != 2 or not all(x.isdigit() and int(x) > 0 for x in layers):
+            return [f"--layers {a.layers!r}: expected TEXT,VISION positive integers"]
+        return check_peers(a)
+    problems = [] if a.ckpt else ["--ckpt (or --size) is required"]
     if a.ckpt and not (a.ckpt / "config.json").exists():
         problems.append(f"checkpoint {a.ckpt}: config.json missing")
-    peers = [p for p in a.peers.split(",") if p]
-    problems += [
-        f"--peers {p!r}: expected some of {', '.join(PEERS)}" for p in peers if p not in PEERS
-    ]
     roles = dict(s.split("=", 1) for s in a.bundle if "=" in s)
     problems += [f"--bundle {s!r}: expected ROLE=PATH" for s in a.bundle if "=" not in s]
     problems += [
@@ -797,6 +810,16 @@ def check_args(a: argparse.Namespace) -> list[str]:
     for n, p in roles.items():
         if not (Path(p) / "manifest.json").exists():
             problems.append(f"bundle {n}: {p} not a bundle (no manifest.json)")
+    return problems + check_peers(a)
+
+
+def check_peers(a: argparse.Namespace) -> list[str]:
+    """The problems with --peers, --llama-dir, --peers-python, --sides, --rounds and the step
+    and fidelity counts."""
+    peers = [p for p in a.peers.split(",") if p]
+    problems = [
+        f"--peers {p!r}: expected some of {', '.join(PEERS)}" for p in peers if p not in PEERS
+    ]
     if "llama.cpp" in peers:
         if a.llama_dir is None:
             problems.append("--llama-dir is required for llama.cpp (or leave it out of --peers)")
@@ -835,6 +858,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {'; '.join(problems)}", file=sys.stderr)
         return 2
     peers = [p for p in a.peers.split(",") if p]
+    if a.size:  # our checkpoint and default bundles of it, made once into --work
+        from tools.common import bundle_once, checkpoint_once
+
+        text, vision = a.layers.split(",")
+        a.ckpt = a.work / "ckpt" / f"{a.size}-{text}x{vision}-transformers"
+        log(f"checkpoint {a.ckpt} (made once)")
+        flags = ["--text-layers", text, "--vision-layers", vision, "--init", "transformers"]
+        try:
+            checkpoint_once(a.ckpt, a.size, *flags)
+            a.bundle = [
+                f"{p}={bundle_once(a.ckpt, a.work / 'ours' / f'{a.ckpt.name}-{p}', p)}"
+                for p in ("int8", "int4")
+            ]
+        except subprocess.CalledProcessError as exc:  # its own line is on stderr above
+            print(f"error: {' '.join(map(str, exc.cmd))} exited {exc.returncode}", file=sys.stderr)
+            return 2
     roles = {r: Path(p) for r, p in (s.split("=", 1) for s in a.bundle)}
     sides = [] if a.no_vision else [int(s) for s in a.sides.split(",")]
     from memvln_edge.hostinfo import host_description
@@ -846,7 +885,7 @@ def main(argv: list[str] | None = None) -> int:
         gguf = convert_llama(a.llama_dir, a.ckpt, a.work / "gguf" / tag)
     if "ort-genai" in peers:
         for p, d in convert_genai(
-            a.peers_python, a.builder_path, a.ckpt, a.work / "ort-genai" / tag
+            a.peers_python, a.builder_path, a.ckpt, a.work / "ort-genai" / tag, a.fidelity_steps > 0
         ).items():
             models[f"ort-genai {p}"] = d
     if "openvino" in peers:
