@@ -29,6 +29,17 @@ def fp32_bundle(tiny_ckpt, tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="session")
+def fused_last_bundle(tiny_ckpt, tmp_path_factory):
+    """The tiny checkpoint in fp32 with --last-layer-attention fused, once per session."""
+    from memvln_export.cli import main
+
+    out = tmp_path_factory.mktemp("bundles") / "tiny-fp32-fused-last"
+    argv = ["--ckpt", str(tiny_ckpt), "--out", str(out), "--fp32"]
+    assert main([*argv, "--last-layer-attention", "fused", "--quiet"]) == 0
+    return out
+
+
 @pytest.fixture
 def frames():
     """A deterministic list of 12 random RGB frames of a non-square camera size."""

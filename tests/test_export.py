@@ -215,10 +215,10 @@ def test_fused_attention_keeps_the_decoder_contract_and_parity(exports):
         assert _metric(mf, f"{case}.action_logits", "max_rel") <= 1e-4
 
 
-def test_fused_last_layer_is_groupqueryattention_and_keeps_parity(exports):
+def test_fused_last_layer_is_groupqueryattention_and_keeps_parity(exports, fused_last_bundle):
     """--last-layer-attention fused: the last layer is a GQA node too (every position's query,
     the last output kept), the same I/O, the fp32 gate, and the manifest says so."""
-    out = exports("fp32", "--last-layer-attention", "fused")
+    out = fused_last_bundle
     m = B.load_manifest(out)
     assert m.optimizer["last_layer_attention"] == "fused"
     ops = [n.op_type for n in onnx.load(str(out / B.DECODER_FILE)).graph.node]

@@ -348,17 +348,6 @@ def test_kv_in_place_is_bit_identical_to_copied_kv(fp32_bundle, kwargs):
     assert fork._arena is not in_place._arena
 
 
-@pytest.fixture(scope="module")
-def fused_last_bundle(tiny_ckpt, tmp_path_factory):
-    """The tiny checkpoint in fp32 with --last-layer-attention fused."""
-    from memvln_export.cli import main
-
-    out = tmp_path_factory.mktemp("bundles") / "tiny-fp32-fused-last"
-    argv = ["--ckpt", str(tiny_ckpt), "--out", str(out), "--fp32"]
-    assert main([*argv, "--last-layer-attention", "fused", "--quiet"]) == 0
-    return out
-
-
 @pytest.mark.parametrize(
     "kwargs", [{}, {"reuse_mode": "approximate", "refresh": 4}], ids=["exact", "approximate-r4"]
 )
