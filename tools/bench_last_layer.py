@@ -59,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     a = parse(argv)
     import memvln_edge  # noqa: F401 - before onnxruntime (telemetry off)
     from memvln_edge.bundle import Bundle
+    from memvln_edge.errors import MemVLNError
     from memvln_edge.hostinfo import host_description
     from memvln_edge.runtime.decoder import DecoderRunner, KVArena, last_layer_fused
     from memvln_edge.runtime.sessions import SessionConfig, make_session
@@ -67,7 +68,11 @@ def main(argv: list[str] | None = None) -> int:
     runners = {}
     for name, paths in a.pairs.items():
         for tag, path in zip(("eager", "fused"), paths, strict=True):
-            b = Bundle.open(path)
+            try:
+                b = Bundle.open(path)
+            except MemVLNError as exc:  # a corrupt or incompatible bundle: one line
+                print(f"error: --pair {name}: {exc}", file=sys.stderr)
+                return 2
             config = SessionConfig(intra_op_threads=a.threads, inter_op_threads=1)
             r = DecoderRunner(make_session(b.graph_path("decoder"), config))
             r.share_kv(last_layer_fused(b.manifest.optimizer))

@@ -164,21 +164,23 @@ def convert_llama(llama: Path, ckpt: Path, dest: Path) -> dict:
     return want
 
 
+def _llama_bench_row(llama: Path, model: Path, args: list) -> dict:
+    """llama-bench's one JSON row for `args` (-p/-n/-d), 2 threads, one repetition."""
+    cmd = [llama / "build/bin/llama-bench", "-m", model, *args, "-t", THREADS, "-r", 1]
+    out = run([*cmd, "-o", "json"])
+    return json.loads(out[out.index("[") : out.rindex("]") + 1])[0]
+
+
 def llama_bench(llama: Path, model: Path, decode: bool) -> tuple[float, dict]:
     args = ["-p", 0, "-n", 16, "-d", DEPTH] if decode else ["-p", PREFILL, "-n", 0]
-    out = run(
-        [llama / "build/bin/llama-bench", "-m", model, *args, "-t", THREADS, "-r", 1, "-o", "json"]
-    )
-    rows = json.loads(out[out.index("[") : out.rindex("]") + 1])
-    return float(rows[0]["avg_ts"]), rows[0]
+    row = _llama_bench_row(llama, model, args)
+    return float(row["avg_ts"]), row
 
 
 def llama_step_ms(llama: Path, model: Path, past: int, new: int) -> float:
     """N tokens over a P-token cache (llama-bench -p N -d P), as its prompt cache runs a step."""
-    args = ["-p", new, "-n", 0, "-d", past, "-t", THREADS, "-r", 1, "-o", "json"]
-    out = run([llama / "build/bin/llama-bench", "-m", model, *args])
-    rows = json.loads(out[out.index("[") : out.rindex("]") + 1])
-    return new / float(rows[0]["avg_ts"]) * 1000.0
+    row = _llama_bench_row(llama, model, ["-p", new, "-n", 0, "-d", past])
+    return new / float(row["avg_ts"]) * 1000.0
 
 
 def llama_vision_ms(llama: Path, text: Path, mmproj: Path, image: Path) -> float:
