@@ -275,8 +275,8 @@ def session_config(threads: int = 2, half: bool = False) -> SessionConfig:
     many shapes, and memory is its bound). `half`: a float16 graph, which this CPU provider has
     few kernels for. onnxruntime then casts each float16 weight to float32 before its op, and
     with graph optimisation on, constant folding stores those casts: a float32 copy of every
-    weight beside the float16 one, resident for the session's life (873 MiB for the 2B cut's
-    403 MB decoder; the full 2B's decoder phase peaked at 6,774 MiB). With optimisation off and priority order the casts
+    weight beside the float16 one, resident for the session's life (798 MiB for the 2B cut's
+    403 MB decoder, tools/bench_fp16_sessions.py; the full 2B's decoder phase peaked at 6,774 MiB). With optimisation off and priority order the casts
     run when their op does and are freed after it. The graph file, its ops and their float32
     arithmetic on this CPU are the same either way; only the CPU-specific fusions are not
     applied, and a GPU provider (fp16 kernels, its own fusions) runs neither form
