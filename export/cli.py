@@ -3,7 +3,7 @@
     memvln-export --accept OUT.refused [--out DIR] [--overwrite]
     memvln-export --ckpt DIR --out DIR (--fp32|--fp16|--int8|--int4) [--block-size 32]
                   [--int4-algorithm rtn|hqq] [--keep-fp first,last,vision] [--attention eager|fused]
-                  [--last-layer-attention eager|fused]
+                  [--last-layer-attention eager|in-place|fused]
                   [--resolutions 384,192,96] [--profile NAME] [--qdq [--calibration-steps 8]]
                   [--frames DIR] [--force] [--overwrite]
 
@@ -29,7 +29,7 @@ from memvln_edge.errors import Field, MemVLNError, SettingError, flagged
 from memvln_edge.profiles import load_profile
 from memvln_edge.runtime.info import GPU_PROVIDERS
 from memvln_export.calibrate import load_frames
-from memvln_export.modules import ATTENTION_KINDS
+from memvln_export.modules import ATTENTION_KINDS, LAST_ATTENTION_KINDS
 from memvln_export.quantize import (
     BLOCK_SIZES,
     DEFAULT_SMOOTH_ALPHA,
@@ -113,12 +113,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--last-layer-attention",
-        choices=ATTENTION_KINDS,
+        choices=LAST_ATTENTION_KINDS,
         default="eager",
         help="the last decoder layer's attention: eager (one query, the last position's: the "
-        "default, cheapest for a MemVLN step's prefill) or fused (GroupQueryAttention over "
-        "every new position, its KV in the runtime's shared buffer: a faster one-token step, "
-        "a slower long prefill; needs --attention fused and float32 compute, not --fp16)",
+        "default, cheapest for a MemVLN step's prefill), in-place (the same one query over the "
+        "runtime's KV buffer as it is, returning only the new tokens' KV: no copy of the past) "
+        "or fused (GroupQueryAttention over every new position, its KV in the runtime's shared "
+        "buffer: a slower long prefill; needs --attention fused and float32 compute, not --fp16)",
     )
     p.add_argument(
         "--resolutions",
@@ -430,7 +431,7 @@ class ExportRequest:
                 "(pass --attention fused to override)"
             )
         _check(
-            self.last_layer_attention == "eager"
+            self.last_layer_attention != "fused"
             or (attention == "fused" and not quant.computes_in_half),
             "{} fused needs {} fused and float32 compute; got --attention {}{}",
             Field("last_layer_attention"),

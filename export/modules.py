@@ -385,8 +385,46 @@ class FusedAttention:
         )  # fmt: skip
 
 
-ATTENTION = {"eager": EagerAttention, "fused": FusedAttention}
-ATTENTION_KINDS = tuple(ATTENTION)
+class InPlaceAttention:
+    """The last layer's one query (``last_only``) over a past read where the runtime keeps it,
+    returning only the new tokens' KV: the past may be a longer buffer [B, kv_heads, C, D] whose
+    first P = attention_mask width - L positions are valid (the runtime's KVArena buffer, bound
+    as it is: no contiguous copy of it, no Concat of it into a present). The one query's scores
+    over the past and over the new keys are computed apart and softmaxed together, so the
+    arithmetic is EagerAttention's: the same dot products, positions >= P masked out. The
+    buffer's unused positions must hold finite values (the arena's zeros or earlier KV).
+    ``present`` is [B, kv_heads, L, D], the L new tokens' KV; the caller appends it."""
+
+    def __init__(self, dims: TextDims, last_only: bool = True) -> None:
+        if not last_only:
+            raise ValueError("in-place attention is for the last layer's one query only")
+        self.kv_heads, self.head_dim = dims.num_kv_heads, dims.head_dim
+        self.scale = dims.head_dim**-0.5
+
+    def __call__(self, q, k, v, cos, sin, mask, past_k, past_v):
+        b, n = k.shape[0], k.shape[1]
+        q, k = q.transpose(1, 2), k.transpose(1, 2)
+        v = v.reshape(b, n, self.kv_heads, self.head_dim).transpose(1, 2)
+        q = q * cos[:, :, -1:] + rotate_half(q) * sin[:, :, -1:]
+        k = k * cos + rotate_half(k) * sin
+        heads, d = q.shape[1], q.shape[3]
+        rep, c = heads // self.kv_heads, past_k.shape[2]
+        p = mask.shape[1] - n  # valid past positions (the rest of the buffer is masked out)
+        keep = mask > 0
+        keep = torch.cat([nn.functional.pad(keep[:, :p], (0, c - p), value=False), keep[:, p:]], 1)
+        qg = q.reshape(b, self.kv_heads, rep, d)
+        scores = torch.cat(
+            [torch.matmul(qg, past_k.transpose(-1, -2)), torch.matmul(qg, k.transpose(-1, -2))], -1
+        )
+        scores = torch.where(keep[:, None, None, :], scores * self.scale, torch.finfo(q.dtype).min)
+        probs = torch.softmax(scores, dim=-1)
+        out = torch.matmul(probs[..., :c], past_v) + torch.matmul(probs[..., c:], v)
+        return out.reshape(b, 1, heads * d), k, v
+
+
+ATTENTION = {"eager": EagerAttention, "fused": FusedAttention, "in-place": InPlaceAttention}
+ATTENTION_KINDS = ("eager", "fused")  # every layer's (--attention)
+LAST_ATTENTION_KINDS = tuple(ATTENTION)  # the last layer's (--last-layer-attention)
 
 
 class DecoderLayer(nn.Module):
@@ -429,7 +467,9 @@ class DecoderLayer(nn.Module):
         self.up_proj = _linear(state, m + "up_proj", False)
         self.down_proj = _linear(state, m + "down_proj", False)
         self.heads, self.kv_heads, self.head_dim = dims.num_heads, dims.num_kv_heads, dims.head_dim
-        self.one_query = last_only and attention == "eager"
+        if attention == "in-place" and not last_only:
+            raise ValueError("in-place attention is for the last layer only")
+        self.one_query = last_only and attention in ("eager", "in-place")
         self.attention = ATTENTION[attention](dims, self.one_query)
         self.last_only = last_only
 

@@ -255,11 +255,20 @@ class PartsPlan:
     # "eager" (one query) or "fused" (GroupQueryAttention over every new position, its KV in
     # the runtime's shared buffer like every other fused layer's; not for float16 compute,
     # whose last layer stays float32 at the graph root: quantize._half_block_list)
+    # or "in-place" (eager's one query over the runtime's KV buffer as it is, returning only
+    # the new tokens' KV: M.InPlaceAttention).
     last_attention: str = "eager"
 
     @property
     def num_deepstack(self) -> int:
         return min(len(self.vision.deepstack_indexes), self.text.num_layers)
+
+    @property
+    def last_in_place(self) -> bool:
+        """Whether the graph's last layer is in-place (a last layer that takes DeepStack is an
+        ordinary layer: none is)."""
+        last = self.text.num_layers - 1
+        return self.last_attention == "in-place" and last >= self.num_deepstack
 
 
 def _layer_inputs(plan: PartsPlan, i: int, last: bool) -> dict[str, tuple[torch.Tensor, dict]]:
@@ -276,8 +285,11 @@ def _layer_inputs(plan: PartsPlan, i: int, last: bool) -> dict[str, tuple[torch.
         x["mask"] = (torch.ones(b, p + n, dtype=torch.int64), {0: _DYN, 1: _DYN})
     else:
         x["mask"] = (torch.zeros(b, 1, n, p + n), {0: _DYN, 2: _DYN, 3: _DYN})
-    x["past_key"] = (torch.randn(b, t.num_kv_heads, p, t.head_dim), {0: _DYN, 2: _DYN})
-    x["past_value"] = (torch.randn(b, t.num_kv_heads, p, t.head_dim), {0: _DYN, 2: _DYN})
+    # An in-place last layer reads a past buffer longer than the mask's P valid positions (the
+    # runtime's KVArena): traced so, its length is a dim of its own.
+    c = p + 2 if last and plan.last_attention == "in-place" else p
+    x["past_key"] = (torch.randn(b, t.num_kv_heads, c, t.head_dim), {0: _DYN, 2: _DYN})
+    x["past_value"] = (torch.randn(b, t.num_kv_heads, c, t.head_dim), {0: _DYN, 2: _DYN})
     if i < plan.num_deepstack:
         x["deepstack"] = (torch.randn(b, n, t.hidden_size), {0: _DYN, 1: _DYN})
     return x
@@ -440,7 +452,7 @@ def stitch_vision(
 def stitch_decoder(
     parts: list[Part], plan: PartsPlan, dst: Path, data: DataFile
 ) -> tuple[tuple[B.TensorSpec, ...], tuple[B.TensorSpec, ...]]:
-    ins, outs = B.graph_io("decoder", plan.dims)
+    ins, outs = B.graph_io("decoder", plan.dims, last_kv_in_place=plan.last_in_place)
     stitch(parts, ins, outs, dst, data)
     return ins, outs
 

@@ -22,9 +22,16 @@ def present_names(layer: int) -> tuple[str, str]:
 _KV_NAME = re.compile(r"(past_key_values|present)\.(\d+)\.(key|value)")
 
 
-def graph_io(kind: str, d: ModelDims) -> tuple[tuple[TensorSpec, ...], tuple[TensorSpec, ...]]:
+def graph_io(
+    kind: str, d: ModelDims, last_kv_in_place: bool = False
+) -> tuple[tuple[TensorSpec, ...], tuple[TensorSpec, ...]]:
     """The I/O contract of a graph kind: (inputs, outputs) with names, shapes (a string is a
-    symbolic dim) and dtypes. memvln-export declares exactly these; the loader checks them."""
+    symbolic dim) and dtypes. memvln-export declares exactly these; the loader checks them.
+
+    ``last_kv_in_place``: a decoder whose last layer is in-place (optimizer.last_layer_attention
+    "in-place"): that layer's past may be a longer buffer ("capacity", of which the first
+    attention_mask width - seq positions are valid) and its present is the new tokens' KV only
+    ("seq"); the names, ranks and static sizes are the same."""
     h, f32 = d.hidden_size, "float32"
     if kind == "vision":
         vhd = d.vision_positions.head_dim
@@ -55,8 +62,11 @@ def graph_io(kind: str, d: ModelDims) -> tuple[tuple[TensorSpec, ...], tuple[Ten
         TensorSpec("last_hidden_state", ("batch", h), f32),
     ]
     for i in range(d.num_layers):
-        ins += [TensorSpec(n, kv, f32) for n in past_names(i)]
-        outs += [TensorSpec(n, (*kv[:2], "total", kv[3]), f32) for n in present_names(i)]
+        past, total = ("capacity", "seq") if last_kv_in_place and i == d.num_layers - 1 else (
+            "past", "total"
+        )
+        ins += [TensorSpec(n, (*kv[:2], past, kv[3]), f32) for n in past_names(i)]
+        outs += [TensorSpec(n, (*kv[:2], total, kv[3]), f32) for n in present_names(i)]
     return tuple(ins), tuple(outs)
 
 

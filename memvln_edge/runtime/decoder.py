@@ -93,6 +93,11 @@ def last_layer_fused(optimizer: dict[str, Any]) -> bool:
     return optimizer.get("last_layer_attention") == "fused"
 
 
+def _host(value: Any) -> np.ndarray:
+    """A feed as a host array (an OrtValue's copy)."""
+    return value if isinstance(value, np.ndarray) else value.numpy()
+
+
 class DecoderOutput(NamedTuple):
     action_logits: np.ndarray  # [1, 10], the last position's
     last_hidden: np.ndarray  # [1, H], final-norm hidden of the last position
@@ -123,8 +128,13 @@ class DecoderRunner:
         self.outputs = ["action_logits", "last_hidden_state"]
         self.outputs += [n for i in range(self.num_layers) for n in present_names(i)]
         # The layers whose past and present share a KVArena's buffers (share_kv()); the others
-        # run on a KVArena through a contiguous copy of their past.
+        # run on a KVArena through a contiguous copy of their past, except an in-place last
+        # layer, which reads the arena's buffer as it is.
         self.shared_layers: frozenset[int] = frozenset()
+        # An in-place last layer (memvln-export --last-layer-attention in-place): its present is
+        # the new tokens' KV only (the contract's "seq" dim), appended here.
+        last = {o.name: o for o in session.get_outputs()}.get(present_names(self.num_layers - 1)[0])
+        self.last_in_place = last is not None and last.shape[2] == "seq"
 
     def share_kv(self, last_layer: bool = False) -> None:
         """Bind a KVArena in place for the exporter's fused (GroupQueryAttention) layers: every
@@ -176,6 +186,12 @@ class DecoderRunner:
         run = self._run_bound if self.io_binding else self._run
         out = run(feeds)
         presents = [(out[2 + 2 * i], out[3 + 2 * i]) for i in range(self.num_layers)]
+        if self.last_in_place:  # its present is the new tokens': the KV of every token follows
+            last = self.num_layers - 1
+            past = [_host(feeds[name]) for name in past_names(last)]
+            presents[last] = tuple(  # type: ignore[call-overload]
+                np.concatenate([p, new], axis=2) for p, new in zip(past, presents[last], strict=True)
+            )
         return DecoderOutput(out[0], out[1], presents, 1)
 
     def prefill(
@@ -255,12 +271,19 @@ class DecoderRunner:
             if not name.startswith(PAST_PREFIX):  # the empty pasts feeds() adds
                 binding.bind_ortvalue_input(name, ort.OrtValue.ortvalue_from_numpy(value))
         copied, bound = [], 2  # (layer, index of its present key in get_outputs())
+        last = self.num_layers - 1
         for i, (k, v) in enumerate(arena._ort):
             if i in self.shared_layers:
                 for name, value in zip(past_names(i), (k, v), strict=True):
                     binding.bind_ortvalue_input(name, value)
                 for name, value in zip(present_names(i), (k, v), strict=True):
                     binding.bind_ortvalue_output(name, value)
+            elif i == last and self.last_in_place:  # the whole buffer, read as it is
+                for name, value in zip(past_names(i), (k, v), strict=True):
+                    binding.bind_ortvalue_input(name, value)
+                for name in present_names(i):
+                    binding.bind_output(name, "cpu")
+                copied.append((i, bound))
             else:
                 for name, buf in zip(past_names(i), arena.buffers[i], strict=True):
                     past = np.ascontiguousarray(buf[:, :, : arena.length])
@@ -274,7 +297,8 @@ class DecoderRunner:
         n = arena.length
         for i, j in copied:
             key, value = out[j].numpy(), out[j + 1].numpy()
-            arena.put(i, n, key[:, :, n:], value[:, :, n:])
+            skip = 0 if i == last and self.last_in_place else n  # that one's are the new only
+            arena.put(i, n, key[:, :, skip:], value[:, :, skip:])
         return out[0].numpy(), out[1].numpy()
 
     def _run(self, feeds: dict[str, Any]) -> list[Any]:
