@@ -40,6 +40,17 @@ def fused_last_bundle(tiny_ckpt, tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="session")
+def in_place_last_bundle(tiny_ckpt, tmp_path_factory):
+    """The tiny checkpoint in fp32 with --last-layer-attention in-place, once per session."""
+    from memvln_export.cli import main
+
+    out = tmp_path_factory.mktemp("bundles") / "tiny-fp32-in-place-last"
+    argv = ["--ckpt", str(tiny_ckpt), "--out", str(out), "--fp32"]
+    assert main([*argv, "--last-layer-attention", "in-place", "--quiet"]) == 0
+    return out
+
+
 @pytest.fixture
 def frames():
     """A deterministic list of 12 random RGB frames of a non-square camera size."""

@@ -229,6 +229,33 @@ def test_fused_last_layer_is_groupqueryattention_and_keeps_parity(exports, fused
         assert _metric(m, f"{case}.action_logits", "max_rel") <= 1e-4
 
 
+def test_in_place_last_layer_reads_its_buffer_and_returns_new_kv(exports, in_place_last_bundle):
+    """--last-layer-attention in-place: the last layer's past is a buffer of its own length
+    ("capacity") and its present the new tokens' KV ("seq"), no Concat builds it from the past,
+    the other layers' I/O is the eager bundle's, and the fp32 gate holds."""
+    m, me = B.load_manifest(in_place_last_bundle), B.load_manifest(exports("fp32"))
+    assert m.optimizer["last_layer_attention"] == "in-place"
+    last = m.dims.num_layers - 1
+    ins, outs = m.graphs["decoder"].inputs, m.graphs["decoder"].outputs
+    shape = {t.name: t.shape for t in ins + outs}
+    for name in B.past_names(last):
+        assert shape[name][2] == "capacity"
+    for name in B.present_names(last):
+        assert shape[name][2] == "seq"
+    keep = [t for t in ins + outs if f".{last}." not in t.name]
+    assert keep == [t for t in me.graphs["decoder"].inputs + me.graphs["decoder"].outputs
+                    if f".{last}." not in t.name]  # fmt: skip
+    g = onnx.load(str(in_place_last_bundle / B.DECODER_FILE)).graph
+    made_by = {o: n for n in g.node for o in n.output}
+    present = B.present_names(last)[0]
+    assert present in made_by and made_by[present].op_type != "Concat"
+    ops = [n.op_type for n in g.node]
+    assert ops.count("GroupQueryAttention") == last and ops.count("Softmax") == 1
+    assert m.parity["passed"] is True and m.parity["agreement"]["rate"] == 1.0
+    for case in ("prefill", "suffix", "one_token"):
+        assert _metric(m, f"{case}.action_logits", "max_rel") <= 1e-4
+
+
 @pytest.mark.parametrize(
     "extra, expected",
     [

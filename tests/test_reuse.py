@@ -363,6 +363,35 @@ def test_fused_last_layer_kv_in_place_is_bit_identical(fused_last_bundle, kwargs
         np.testing.assert_array_equal(a.logits, b.logits)
 
 
+@pytest.mark.parametrize(
+    "kwargs", [{}, {"reuse_mode": "approximate", "refresh": 4}], ids=["exact", "approximate-r4"]
+)
+def test_in_place_last_layer_matches_its_copies_and_the_eager_form(
+    in_place_last_bundle, fp32_bundle, kwargs
+):
+    """An in-place last layer reads the arena's whole buffer (its unused positions masked) and
+    returns its new KV, which the runner appends: the arena, the same graph fed exact arrays,
+    and the eager last layer's bundle agree to float32 rounding (the masked positions join
+    the softmax's sums as zeros, so not bit for bit), with the same reuse counters; the KV
+    the policy keeps is every token's."""
+    frames = episode_frames(10)
+    in_place = OnnxPolicy(in_place_last_bundle, kv_in_place=True, **kwargs)
+    copied = OnnxPolicy(in_place_last_bundle, kv_in_place=False, **kwargs)
+    eager = OnnxPolicy(fp32_bundle, **kwargs)
+    layers = in_place.bundle.dims.num_layers
+    assert in_place.runner.last_in_place and not eager.runner.last_in_place
+    assert in_place.runner.shared_layers == frozenset(range(layers - 1))
+    for a, b, c in zip(run(in_place, frames), run(copied, frames), run(eager, frames), strict=True):
+        scale = np.abs(c.logits).max()
+        np.testing.assert_allclose(a.logits, b.logits, rtol=0, atol=1e-6 * scale)
+        np.testing.assert_allclose(a.logits, c.logits, rtol=0, atol=1e-6 * scale)
+        assert (a.tokens_recomputed, a.tokens_reused) == (c.tokens_recomputed, c.tokens_reused)
+    assert in_place._arena.capacity > in_place._arena.length  # a buffer longer than its past
+    for (k, v), (k2, v2) in zip(in_place._kv, copied._kv, strict=True):
+        assert k.shape == k2.shape and v.shape == v2.shape
+        np.testing.assert_allclose(k, k2, rtol=0, atol=1e-5 * np.abs(k2).max())
+
+
 # ---------------------------------------------------------------------------- input checks
 
 

@@ -62,8 +62,8 @@ def graph_io(
         TensorSpec("last_hidden_state", ("batch", h), f32),
     ]
     for i in range(d.num_layers):
-        past, total = ("capacity", "seq") if last_kv_in_place and i == d.num_layers - 1 else (
-            "past", "total"
+        past, total = (
+            ("capacity", "seq") if last_kv_in_place and i == d.num_layers - 1 else ("past", "total")
         )
         ins += [TensorSpec(n, (*kv[:2], past, kv[3]), f32) for n in past_names(i)]
         outs += [TensorSpec(n, (*kv[:2], total, kv[3]), f32) for n in present_names(i)]

@@ -190,7 +190,8 @@ class DecoderRunner:
             last = self.num_layers - 1
             past = [_host(feeds[name]) for name in past_names(last)]
             presents[last] = tuple(  # type: ignore[call-overload]
-                np.concatenate([p, new], axis=2) for p, new in zip(past, presents[last], strict=True)
+                np.concatenate([p, new], axis=2)
+                for p, new in zip(past, presents[last], strict=True)
             )
         return DecoderOutput(out[0], out[1], presents, 1)
 
