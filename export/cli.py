@@ -114,12 +114,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--last-layer-attention",
         choices=LAST_ATTENTION_KINDS,
-        default="eager",
-        help="the last decoder layer's attention: eager (one query, the last position's: the "
-        "default, cheapest for a MemVLN step's prefill), in-place (the same one query over the "
-        "runtime's KV buffer as it is, returning only the new tokens' KV: no copy of the past) "
-        "or fused (GroupQueryAttention over every new position, its KV in the runtime's shared "
-        "buffer: a slower long prefill; needs --attention fused and float32 compute, not --fp16)",
+        default="in-place",
+        help="the last decoder layer's attention: in-place (the default: one query, the last "
+        "position's, over the runtime's KV buffer as it is, returning only the new tokens' KV), "
+        "eager (the same query over a copy of its past, its present a Concat of it: bundles "
+        "before 2026-12-25's fourth session) or fused (GroupQueryAttention over every new "
+        "position, its KV in the runtime's shared buffer: a slower long prefill; needs "
+        "--attention fused and float32 compute, not --fp16)",
     )
     p.add_argument(
         "--resolutions",
@@ -237,7 +238,7 @@ class ExportRequest:
     int4_form: str | None = None  # None: the profile's default
     int4_accuracy: int = 4
     attention: str | None = None  # None: the profile's default
-    last_layer_attention: str = "eager"
+    last_layer_attention: str = "in-place"
     resolutions: str = ""
     profile: str | None = None
     keep_fp: str = ""

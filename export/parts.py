@@ -256,8 +256,8 @@ class PartsPlan:
     # the runtime's shared buffer like every other fused layer's; not for float16 compute,
     # whose last layer stays float32 at the graph root: quantize._half_block_list)
     # or "in-place" (eager's one query over the runtime's KV buffer as it is, returning only
-    # the new tokens' KV: M.InPlaceAttention).
-    last_attention: str = "eager"
+    # the new tokens' KV: M.InPlaceAttention; the default).
+    last_attention: str = "in-place"
 
     @property
     def num_deepstack(self) -> int:
@@ -476,7 +476,7 @@ def vision_positions(vd: M.VisionDims) -> VisionPositions:
     return VisionPositions(vd.head_dim, vd.rope_theta, math.isqrt(vd.num_position_embeddings))
 
 
-def plan_of(ckpt: Checkpoint, attention: str, last_attention: str = "eager") -> PartsPlan:
+def plan_of(ckpt: Checkpoint, attention: str, last_attention: str = "in-place") -> PartsPlan:
     text, vision = M.checkpoint_dims(ckpt)
     geo = ckpt.vision
     dims = B.ModelDims(

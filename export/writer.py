@@ -288,9 +288,10 @@ class ExportOptions:
     threads: int = 2
     validate: bool = True
     attention: str = "fused"  # decoder attention: "fused" GroupQueryAttention or "eager" ops
-    # the last layer's (export/parts.py, PartsPlan.last_attention): "eager" (one query) or
-    # "fused" (every position's query; its KV in the runtime's shared buffer)
-    last_layer_attention: str = "eager"
+    # the last layer's (export/parts.py, PartsPlan.last_attention): "in-place" (one query over
+    # the runtime's KV buffer, its new KV returned), "eager" (one query over a copy of its past)
+    # or "fused" (every position's query; its KV in the runtime's shared buffer)
+    last_layer_attention: str = "in-place"
     # Resolutions beyond the checkpoint's tiers (a profile's pyramid) that calibration and
     # validation also run the vision graph at.
     extra_resolutions: tuple[int, ...] = ()
@@ -456,7 +457,7 @@ def build_graphs(
     quant: QuantConfig,
     stage,
     attention: str = "fused",
-    last_attention: str = "eager",
+    last_attention: str = "in-place",
     calibration: ExportOptions | None = None,
     inline_max_bytes: int = INLINE_MAX_BYTES,
     text_head: bool = False,

@@ -41,13 +41,14 @@ def fused_last_bundle(tiny_ckpt, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def in_place_last_bundle(tiny_ckpt, tmp_path_factory):
-    """The tiny checkpoint in fp32 with --last-layer-attention in-place, once per session."""
+def eager_last_bundle(tiny_ckpt, tmp_path_factory):
+    """The tiny checkpoint in fp32 with --last-layer-attention eager (the form of bundles made
+    before in-place became the default), once per session."""
     from memvln_export.cli import main
 
-    out = tmp_path_factory.mktemp("bundles") / "tiny-fp32-in-place-last"
+    out = tmp_path_factory.mktemp("bundles") / "tiny-fp32-eager-last"
     argv = ["--ckpt", str(tiny_ckpt), "--out", str(out), "--fp32"]
-    assert main([*argv, "--last-layer-attention", "in-place", "--quiet"]) == 0
+    assert main([*argv, "--last-layer-attention", "eager", "--quiet"]) == 0
     return out
 
 

@@ -204,7 +204,9 @@ def test_fused_attention_keeps_the_decoder_contract_and_parity(exports):
     # Every layer but the last is one GQA node; the last attends from its last position only
     # (DecoderLayer with last_only), one small Softmax over [B, heads, 1, P+L].
     assert ops.count("GroupQueryAttention") == mf.dims.num_layers - 1 and ops.count("Softmax") == 1
-    assert mf.optimizer["last_layer_attention"] == me.optimizer["last_layer_attention"] == "eager"
+    assert (
+        mf.optimizer["last_layer_attention"] == me.optimizer["last_layer_attention"] == "in-place"
+    )
     assert "Softmax" in _op_types(eager / B.DECODER_FILE)
     # RMSNorm: one onnxruntime SimplifiedLayerNormalization node per norm when fused (input,
     # post-attention, q and k norms per layer, plus the final norm), the elementwise ops otherwise.
@@ -215,25 +217,34 @@ def test_fused_attention_keeps_the_decoder_contract_and_parity(exports):
         assert _metric(mf, f"{case}.action_logits", "max_rel") <= 1e-4
 
 
-def test_fused_last_layer_is_groupqueryattention_and_keeps_parity(exports, fused_last_bundle):
+def test_fused_last_layer_is_groupqueryattention_and_keeps_parity(
+    eager_last_bundle, fused_last_bundle
+):
     """--last-layer-attention fused: the last layer is a GQA node too (every position's query,
-    the last output kept), the same I/O, the fp32 gate, and the manifest says so."""
+    the last output kept), the eager form's I/O, the fp32 gate, and the manifest says so."""
     out = fused_last_bundle
     m = B.load_manifest(out)
     assert m.optimizer["last_layer_attention"] == "fused"
     ops = [n.op_type for n in onnx.load(str(out / B.DECODER_FILE)).graph.node]
     assert ops.count("GroupQueryAttention") == m.dims.num_layers and "Softmax" not in ops
-    assert m.graphs["decoder"].inputs == B.load_manifest(exports("fp32")).graphs["decoder"].inputs
+    me = B.load_manifest(eager_last_bundle).graphs["decoder"]
+    assert (m.graphs["decoder"].inputs, m.graphs["decoder"].outputs) == (me.inputs, me.outputs)
     assert m.parity["passed"] is True and m.parity["agreement"]["rate"] == 1.0
     for case in ("prefill", "suffix", "one_token"):
         assert _metric(m, f"{case}.action_logits", "max_rel") <= 1e-4
 
 
-def test_in_place_last_layer_reads_its_buffer_and_returns_new_kv(exports, in_place_last_bundle):
-    """--last-layer-attention in-place: the last layer's past is a buffer of its own length
-    ("capacity") and its present the new tokens' KV ("seq"), no Concat builds it from the past,
-    the other layers' I/O is the eager bundle's, and the fp32 gate holds."""
-    m, me = B.load_manifest(in_place_last_bundle), B.load_manifest(exports("fp32"))
+def test_in_place_last_layer_reads_its_buffer_and_returns_new_kv(exports, eager_last_bundle):
+    """--last-layer-attention in-place (the default): the last layer's past is a buffer of its
+    own length ("capacity") and its present the new tokens' KV ("seq"), no Concat builds it from
+    the past, the other layers' I/O is the eager form's, and the fp32 gate holds for both."""
+    in_place_last_bundle = exports("fp32")
+    m, me = B.load_manifest(in_place_last_bundle), B.load_manifest(eager_last_bundle)
+    assert me.optimizer["last_layer_attention"] == "eager" and me.parity["passed"] is True
+    for name in B.past_names(me.dims.num_layers - 1) + B.present_names(me.dims.num_layers - 1):
+        assert {
+            t.name: t.shape for t in me.graphs["decoder"].inputs + me.graphs["decoder"].outputs
+        }[name][2] in ("past", "total")
     assert m.optimizer["last_layer_attention"] == "in-place"
     last = m.dims.num_layers - 1
     ins, outs = m.graphs["decoder"].inputs, m.graphs["decoder"].outputs

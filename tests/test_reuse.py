@@ -323,28 +323,43 @@ def test_forks_keep_their_own_reuse_state(fp32_bundle, frames):
     [{}, {"reuse_mode": "approximate", "refresh": 4}, {"decoder_chunk": 7}, {"reuse": False}],
     ids=["exact", "approximate-r4", "chunk7", "no-reuse"],
 )
-def test_kv_in_place_is_bit_identical_to_copied_kv(fp32_bundle, kwargs):
+def test_kv_in_place_keeps_the_copied_kv_bit_for_bit(fp32_bundle, kwargs):
     """The KV arena (GroupQueryAttention reading and writing one buffer per layer in place)
-    computes the same logits, bit for bit, and the same plans as a past fed as arrays; the
-    episode's KV stays in the arena between steps (nothing copied for an unmoved prefix)."""
+    computes the same KV, bit for bit, and the same plans as a past fed as arrays, and the same
+    logits to float32 rounding (the in-place last layer's one query also sees the arena's unused
+    positions, masked: its sums run in another order; an eager last layer's are bit for bit,
+    test_in_place_last_layer_matches_the_eager_form); the episode's KV stays in the arena
+    between steps (nothing copied for an unmoved prefix)."""
     frames = episode_frames(10)
     in_place = OnnxPolicy(fp32_bundle, kv_in_place=True, **kwargs)
     copied = OnnxPolicy(fp32_bundle, kv_in_place=False, **kwargs)
     assert OnnxPolicy(fp32_bundle).kv_in_place  # the default for a fused CPU bundle
     assert in_place.kv_in_place and not copied.kv_in_place
-    # every GroupQueryAttention layer's KV in place; the eager last layer's through its copy
+    # every GroupQueryAttention layer's KV in place; the last layer's read there as it is
     layers = in_place.bundle.dims.num_layers
     assert in_place.runner.shared_layers == frozenset(range(layers - 1))
-    for a, b in zip(run(in_place, frames), run(copied, frames), strict=True):
-        np.testing.assert_array_equal(a.logits, b.logits)
+    assert in_place.runner.last_in_place
+
+    def same(a, b, pa, pb):
+        np.testing.assert_allclose(a.logits, b.logits, rtol=0, atol=1e-6 * np.abs(b.logits).max())
         assert (a.tokens_recomputed, a.tokens_reused, a.tokens_rerotated) == (
             b.tokens_recomputed, b.tokens_reused, b.tokens_rerotated,
         )  # fmt: skip
+        for (k, v), (k2, v2) in zip(pa._kv, pb._kv, strict=True):
+            np.testing.assert_array_equal(k, k2)
+            np.testing.assert_array_equal(v, v2)
+
+    in_place.reset(INSTRUCTION)
+    copied.reset(INSTRUCTION)
+    for f in frames:
+        same(in_place.step(f), copied.step(f), in_place, copied)
     assert in_place._arena.holds(in_place._kv) and not copied._arena
     fork = in_place.fork()
     assert fork._arena is None  # a fork's KV is its own
-    for a, b in zip(run(fork, frames[:3]), run(copied, frames[:3]), strict=True):
-        np.testing.assert_array_equal(a.logits, b.logits)
+    fork.reset(INSTRUCTION)
+    copied.reset(INSTRUCTION)
+    for f in frames[:3]:
+        same(fork.step(f), copied.step(f), fork, copied)
     assert fork._arena is not in_place._arena
 
 
@@ -366,18 +381,16 @@ def test_fused_last_layer_kv_in_place_is_bit_identical(fused_last_bundle, kwargs
 @pytest.mark.parametrize(
     "kwargs", [{}, {"reuse_mode": "approximate", "refresh": 4}], ids=["exact", "approximate-r4"]
 )
-def test_in_place_last_layer_matches_its_copies_and_the_eager_form(
-    in_place_last_bundle, fp32_bundle, kwargs
-):
+def test_in_place_last_layer_matches_the_eager_form(fp32_bundle, eager_last_bundle, kwargs):
     """An in-place last layer reads the arena's whole buffer (its unused positions masked) and
     returns its new KV, which the runner appends: the arena, the same graph fed exact arrays,
-    and the eager last layer's bundle agree to float32 rounding (the masked positions join
-    the softmax's sums as zeros, so not bit for bit), with the same reuse counters; the KV
-    the policy keeps is every token's."""
+    and an eager last layer's bundle (its past a copy, bit-identical between arena and arrays)
+    agree to float32 rounding, with the same reuse counters; the KV the policy keeps is every
+    token's, bit for bit."""
     frames = episode_frames(10)
-    in_place = OnnxPolicy(in_place_last_bundle, kv_in_place=True, **kwargs)
-    copied = OnnxPolicy(in_place_last_bundle, kv_in_place=False, **kwargs)
-    eager = OnnxPolicy(fp32_bundle, **kwargs)
+    in_place = OnnxPolicy(fp32_bundle, kv_in_place=True, **kwargs)
+    copied = OnnxPolicy(fp32_bundle, kv_in_place=False, **kwargs)
+    eager = OnnxPolicy(eager_last_bundle, **kwargs)
     layers = in_place.bundle.dims.num_layers
     assert in_place.runner.last_in_place and not eager.runner.last_in_place
     assert in_place.runner.shared_layers == frozenset(range(layers - 1))
@@ -388,8 +401,12 @@ def test_in_place_last_layer_matches_its_copies_and_the_eager_form(
         assert (a.tokens_recomputed, a.tokens_reused) == (c.tokens_recomputed, c.tokens_reused)
     assert in_place._arena.capacity > in_place._arena.length  # a buffer longer than its past
     for (k, v), (k2, v2) in zip(in_place._kv, copied._kv, strict=True):
-        assert k.shape == k2.shape and v.shape == v2.shape
-        np.testing.assert_allclose(k, k2, rtol=0, atol=1e-5 * np.abs(k2).max())
+        np.testing.assert_array_equal(k, k2)
+        np.testing.assert_array_equal(v, v2)
+    assert eager.kv_in_place and not eager.runner.last_in_place  # its last layer's past copied
+    on_copies = OnnxPolicy(eager_last_bundle, kv_in_place=False, **kwargs)
+    for a, b in zip(run(eager, frames), run(on_copies, frames), strict=True):
+        np.testing.assert_array_equal(a.logits, b.logits)
 
 
 # ---------------------------------------------------------------------------- input checks
