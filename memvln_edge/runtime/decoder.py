@@ -15,6 +15,13 @@ past input and the present output. GroupQueryAttention then reads the first P po
 copies no KV at all, where a past of P tokens otherwise costs a contiguous copy of the reused
 prefix and GroupQueryAttention's own copy of it into a new present (two copies of every reused
 token's KV on every step). The arithmetic is the same: the same kernel over the same values.
+
+The exporter's last layer (one query) is not GroupQueryAttention. In its default in-place form
+(``optimizer.last_layer_attention: in-place``; ``DecoderRunner.last_in_place``, told by the
+graph's present dim) its past input is the arena's whole buffer, bound as it is (positions from
+P on masked out inside the graph), and its present is the n new tokens' KV, which the runner
+writes after the P cached ones; fed arrays, the runner appends it to the past. An eager last
+layer (earlier bundles) reads a contiguous copy of its past and returns a Concat of it.
 """
 
 from __future__ import annotations
@@ -261,8 +268,9 @@ class DecoderRunner:
     def _run_in(self, feeds: dict[str, Any], arena: KVArena) -> tuple[np.ndarray, np.ndarray]:
         """One run with every GroupQueryAttention layer's past input and present output bound to
         the arena's buffers (the same memory: GroupQueryAttention's shared-buffer mode). The
-        other layers (the exporter's last layer, eager: its one query sees every key) read a
-        contiguous copy of their past and their new tokens' KV is copied into the arena."""
+        exporter's last layer (its one query sees every key) reads its buffer as it is when
+        in-place, a contiguous copy of its past when eager; either way its new tokens' KV is
+        copied into the arena."""
         import onnxruntime as ort
 
         binding = self.session.io_binding()
