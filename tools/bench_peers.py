@@ -19,8 +19,8 @@ so reruns skip it:
 
 Then, each round, every runtime takes its turn (the order reversed every other round) on (a) a
 2,300-token prefill, (b) one token at 2,300 context, (c) the vision tower on one frame per side.
-llama.cpp runs through llama-bench and llama-mtmd-cli, ours through tools/profile_decoder.py (the
-KV in place where the runtime holds it so) and the runtime's vision session, onnxruntime-genai and
+llama.cpp runs through llama-bench and llama-mtmd-cli, ours through tools/profile_decoder.py
+--no-profile (the KV in place where the runtime holds it so, onnxruntime's profiler off) and the runtime's vision session, onnxruntime-genai and
 OpenVINO through this file's --worker mode under --peers-python (a separate venv: the peers
 never enter our requirements). Progress on stderr; the last stdout line is one JSON object. A
 ratio is the peer's rate (tokens/s or images/s) over ours at the matched precision, per round
@@ -260,6 +260,9 @@ def ours_decoder(bundle: Path, decode: bool) -> float:
         else ["--new", PREFILL, "--past", 0, "--runs", PREFILL_RUNS]
     )
     args += ["--kv", "runtime"]  # the KV as OnnxPolicy holds it (in place where fused)
+    # Timed as the peers are, without a profiler: onnxruntime's per-node events cost a one-token
+    # step about a fifth (runs before 2026-12-25's fourth session timed ours under it).
+    args += ["--no-profile"]
     out = run(
         [sys.executable, ROOT / "tools/profile_decoder.py", bundle, *args, "--threads", THREADS]
     )

@@ -39,6 +39,12 @@ def main(argv: list[str] | None = None) -> int:
         "GroupQueryAttention reads and writes in place (fused bundles), both, taking turns, or "
         "as OnnxPolicy holds it for this bundle (in place where fused)",
     )
+    parser.add_argument(
+        "--no-profile",
+        action="store_true",
+        help="time the steps only, with onnxruntime's profiler off (its per-node events cost a "
+        "one-token step about a tenth; the JSON line then has no ops table)",
+    )
     args = parser.parse_args(argv)
     for key in ("new", "chunks", "threads", "runs"):
         if getattr(args, key) < 1:
@@ -69,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     prof_dir = tempfile.mkdtemp(prefix="memvln-profile-")
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = args.threads
-    opts.enable_profiling = True
+    opts.enable_profiling = not args.no_profile
     opts.profile_file_prefix = str(Path(prof_dir) / "decoder")
     opts.log_severity_level = 3
     if exact_u8s8_needed():  # as the runtime's sessions (8-bit int8 weights, no VNNI)
@@ -119,12 +125,12 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             step(mode)
             times[mode].append((time.perf_counter() - t0) * 1000.0)
-    events = json.loads(Path(sess.end_profiling()).read_text())
+    events = [] if args.no_profile else json.loads(Path(sess.end_profiling()).read_text())
     per_op: collections.Counter = collections.Counter()
     for e in events:
         if e.get("cat") == "Node" and e["name"].endswith("_kernel_time"):
             per_op[e["args"]["op_name"]] += e["dur"]
-    total = sum(per_op.values())
+    total = sum(per_op.values()) or 1
     steps = (args.runs + 1) * len(modes)  # the profiler also saw the warm-ups
     table = {
         op: {"ms_per_step": us / steps / 1000.0, "share": us / total}
@@ -149,7 +155,8 @@ def main(argv: list[str] | None = None) -> int:
                     m: {"median": float(np.median(t)), "min": float(np.min(t))}
                     for m, t in times.items()
                 },
-                "ops": table,
+                "profiled": not args.no_profile,
+                "ops": None if args.no_profile else table,
             }
         )
     )
