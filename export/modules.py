@@ -467,8 +467,6 @@ class DecoderLayer(nn.Module):
         self.up_proj = _linear(state, m + "up_proj", False)
         self.down_proj = _linear(state, m + "down_proj", False)
         self.heads, self.kv_heads, self.head_dim = dims.num_heads, dims.num_kv_heads, dims.head_dim
-        if attention == "in-place" and not last_only:
-            raise ValueError("in-place attention is for the last layer only")
         self.one_query = last_only and attention in ("eager", "in-place")
         self.attention = ATTENTION[attention](dims, self.one_query)
         self.last_only = last_only

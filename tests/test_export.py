@@ -241,10 +241,9 @@ def test_in_place_last_layer_reads_its_buffer_and_returns_new_kv(exports, eager_
     in_place_last_bundle = exports("fp32")
     m, me = B.load_manifest(in_place_last_bundle), B.load_manifest(eager_last_bundle)
     assert me.optimizer["last_layer_attention"] == "eager" and me.parity["passed"] is True
-    for name in B.past_names(me.dims.num_layers - 1) + B.present_names(me.dims.num_layers - 1):
-        assert {
-            t.name: t.shape for t in me.graphs["decoder"].inputs + me.graphs["decoder"].outputs
-        }[name][2] in ("past", "total")
+    eager = {t.name: t.shape for t in me.graphs["decoder"].inputs + me.graphs["decoder"].outputs}
+    last_kv = B.past_names(me.dims.num_layers - 1) + B.present_names(me.dims.num_layers - 1)
+    assert [eager[n][2] for n in last_kv] == ["past", "past", "total", "total"]
     assert m.optimizer["last_layer_attention"] == "in-place"
     last = m.dims.num_layers - 1
     ins, outs = m.graphs["decoder"].inputs, m.graphs["decoder"].outputs

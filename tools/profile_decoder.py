@@ -72,11 +72,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     d = bundle.dims
-    prof_dir = tempfile.mkdtemp(prefix="memvln-profile-")
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = args.threads
     opts.enable_profiling = not args.no_profile
-    opts.profile_file_prefix = str(Path(prof_dir) / "decoder")
+    if opts.enable_profiling:
+        opts.profile_file_prefix = str(Path(tempfile.mkdtemp(prefix="memvln-profile-")) / "decoder")
     opts.log_severity_level = 3
     if exact_u8s8_needed():  # as the runtime's sessions (8-bit int8 weights, no VNNI)
         opts.add_session_config_entry(*EXACT_U8S8)
