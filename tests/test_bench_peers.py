@@ -91,3 +91,22 @@ def test_size_makes_its_own_checkpoint_so_ckpt_and_bundle_are_refused(bench):
     bad = bench.check_args(bench.parse_args(["--size", "4b", "--layers", "4", "--peers", ""]))
     assert bad == ["--layers '4': expected TEXT,VISION positive integers"]
     assert bench.check_args(bench.parse_args(["--size", "2b", "--peers", ""])) == []
+
+
+def test_openvino_precision_flag_checked_and_its_rows_matched(bench, tmp_path):
+    (tmp_path / "config.json").write_text("{}")
+    argv = ["--ckpt", str(tmp_path), "--bundle", "int4=x", "--peers", ""]
+    problems = bench.check_args(bench.parse_args([*argv, "--openvino-precision", "f32,f16"]))
+    assert "--openvino-precision 'f16': expected some of default, f32, bf16" in problems
+    problems = bench.check_args(bench.parse_args([*argv, "--openvino-precision", "f32,f32"]))
+    assert "--openvino-precision 'f32,f32': expected distinct values" in problems
+    # an `openvino int4 f32` row is compared with ours int4 like the default row
+    res = {
+        "ours int4": {"prefill_tps": [100.0, 100.0]},
+        "openvino int4": {"prefill_tps": [110.0, 90.0]},
+        "openvino int4 f32": {"prefill_tps": [50.0, 60.0]},
+    }
+    out = bench.ratio_table(res, {"int4": "int4"}, [])
+    assert out["openvino int4 f32/ours int4 prefill_tps"]["rounds"] == [0.5, 0.6]
+    assert out["openvino int4/ours int4 prefill_tps"]["median"] == pytest.approx(1.0)
+    assert bench.ov_suffix("default") == "" and bench.ov_suffix("f32") == " f32"

@@ -15,7 +15,11 @@ so reruns skip it:
   block_size=32 accuracy_level=4 prune_lm_head=true. Text decoder only: the builder writes no
   vision graph and drops DeepStack.
 - OpenVINO: `optimum-cli export openvino --task image-text-to-text --weight-format int4
-  --group-size 32 --ratio 1.0` and `--weight-format int8`.
+  --group-size 32 --ratio 1.0` and `--weight-format int8`. It compiles at its CPU plugin's
+  default inference precision, which is bfloat16 on a CPU with AVX512_BF16 or AMX and float32
+  elsewhere (the JSON line's `openvino_inference_precision` says which it ran);
+  `--openvino-precision default,f32` also times it at float32, what ours and the transformers
+  reference compute in, as rows named `openvino int4 f32` (text rows and fidelity).
 
 Then, each round, every runtime takes its turn (the order reversed every other round) on (a) a
 2,300-token prefill, (b) one token at 2,300 context, (c) the vision tower on one frame per side.
@@ -83,6 +87,14 @@ MATCH = {
     "openvino int4": "int4",
     "openvino int8 recompute": "int8",
     "openvino int4 recompute": "int4",
+}
+OV_PRECISIONS = ("default", "f32", "bf16")
+# OpenVINO at an inference precision other than its default: `openvino int4 f32` and so on
+MATCH |= {
+    f"openvino {role} {prec}{tail}": role
+    for role in ("int8", "int4")
+    for prec in OV_PRECISIONS[1:]
+    for tail in ("", " recompute")
 }
 
 
@@ -240,14 +252,28 @@ def convert_openvino(py: str, ckpt: Path, dest: Path) -> dict:
     return out
 
 
+# the inference precision each OpenVINO model compiled at, as its workers reported it
+OV_COMPILED: dict[str, str] = {}
+
+
 def worker(
-    py: str, peer: str, model: Path, metric: str, runs: int, side: int = 0, step=(0, 0)
+    py: str,
+    peer: str,
+    model: Path,
+    metric: str,
+    runs: int,
+    side: int = 0,
+    step=(0, 0),
+    precision: str = "default",
 ) -> list[float]:
-    """Milliseconds per timed run, from this file's --worker mode in the peers' venv."""
+    """Milliseconds per timed run, from this file's --worker mode in the peers' venv (OpenVINO
+    at `precision`: its plugin's default, or an INFERENCE_PRECISION_HINT)."""
     cmd = [py, Path(__file__).resolve(), "--worker", peer, "--model", model, "--metric", metric]
-    cmd += ["--past", step[0], "--new", step[1]]
-    out = run([*cmd, "--runs", runs, "--threads", THREADS, "--side", side])
-    return last_json(out)["ms"]
+    cmd += ["--past", step[0], "--new", step[1], "--ov-precision", precision]
+    reply = last_json(run([*cmd, "--runs", runs, "--threads", THREADS, "--side", side]))
+    if reply.get("inference_precision"):
+        OV_COMPILED[f"{model} {precision}"] = reply["inference_precision"]
+    return reply["ms"]
 
 
 # --------------------------------------------------------------------- ours
@@ -321,15 +347,34 @@ def _ov_last_token_logits(model) -> None:
     model.validate_nodes_and_infer_types()
 
 
-def _ov_text(
-    model_dir: Path, metric: str, runs: int, threads: int, past: int = 0, new: int = 0
-) -> list[float]:
+def _ov_language_model(model_dir: Path, threads: int, precision: str):
+    """(the compiled language model, the model, the precision it computes in): OpenVINO's
+    default (bfloat16 where the CPU has AVX512_BF16 or AMX) or an INFERENCE_PRECISION_HINT."""
     import openvino as ov
 
     core = ov.Core()
     model = core.read_model(model_dir / "openvino_language_model.xml")
     _ov_last_token_logits(model)
-    cm = core.compile_model(model, "CPU", {"INFERENCE_NUM_THREADS": threads})
+    config: dict = {"INFERENCE_NUM_THREADS": threads}
+    if precision != "default":
+        config["INFERENCE_PRECISION_HINT"] = precision
+    cm = core.compile_model(model, "CPU", config)
+    hint = cm.get_property("INFERENCE_PRECISION_HINT")  # an openvino Type: f32, bf16
+    return cm, model, getattr(hint, "get_type_name", hint.__str__)()
+
+
+def _ov_text(
+    model_dir: Path,
+    metric: str,
+    runs: int,
+    threads: int,
+    past: int = 0,
+    new: int = 0,
+    precision: str = "default",
+) -> tuple[list[float], str]:
+    import openvino as ov
+
+    cm, model, compiled = _ov_language_model(model_dir, threads, precision)
     req = cm.create_infer_request()
     hidden = model.input("inputs_embeds").get_partial_shape()[2].get_length()
     n_deep = json.loads((model_dir / "config.json").read_text())["vision_config"]
@@ -357,12 +402,12 @@ def _ov_text(
         for _ in range(runs + 1):
             req.reset_state()
             times.append(timed(feed(PREFILL, 0, True)))
-        return times[1:]
+        return times[1:], compiled
     if metric == "step_recompute":  # the step's whole sequence from an empty state
         for _ in range(runs + 1):
             req.reset_state()
             times.append(timed(feed(past + new, 0, True)))
-        return times[1:]
+        return times[1:], compiled
     if metric == "step":  # N new (visual) tokens over a P-token prefix kept from the last step
         req.reset_state()
         req.infer(feed(past, 0, True))
@@ -374,14 +419,14 @@ def _ov_text(
                 state.state = ov.Tensor(kept)
             req.infer(inputs)
             times.append((time.perf_counter() - t0) * 1000.0)
-        return times[1:]
+        return times[1:], compiled
     req.reset_state()
     req.infer(feed(DEPTH, 0, True))
     # successive tokens at DEPTH, DEPTH+1, ... as llama-bench -d does: restoring the state would
     # re-quantise the u8 KV cache inside the timed call
     for i in range(runs + 1):
         times.append(timed(feed(1, DEPTH + i, False)))
-    return times[1:]
+    return times[1:], compiled
 
 
 def _ov_vision(model_dir: Path, side: int, runs: int, threads: int) -> list[float]:
@@ -460,16 +505,11 @@ def _replay_steps(steps_dir: Path) -> list[dict]:
     return [dict(np.load(f)) for f in sorted(steps_dir.glob("step*.npz"))]
 
 
-def _ov_fidelity(model_dir: Path, steps_dir: Path, threads: int) -> list[list[float]]:
+def _ov_fidelity(
+    model_dir: Path, steps_dir: Path, threads: int, precision: str = "default"
+) -> list[list[float]]:
     """The ten action logits of each replayed step, a full prefill from an empty state."""
-    import openvino as ov
-
-    core = ov.Core()
-    model = core.read_model(model_dir / "openvino_language_model.xml")
-    _ov_last_token_logits(model)
-    req = core.compile_model(
-        model, "CPU", {"INFERENCE_NUM_THREADS": threads}
-    ).create_infer_request()
+    req = _ov_language_model(model_dir, threads, precision)[0].create_infer_request()
     out = []
     for st in _replay_steps(steps_dir):
         req.reset_state()
@@ -535,19 +575,26 @@ def worker_main(a: argparse.Namespace) -> int:
         return 2
     if a.worker == "ort-genai" and a.metric in ("prefill", "decode", "step"):
         ms = _genai_text(a.model, a.metric, a.runs, a.threads, a.past, a.new)
+    compiled = None
+    if a.worker == "ort-genai" and a.metric in ("prefill", "decode", "step"):
+        ms = _genai_text(a.model, a.metric, a.runs, a.threads, a.past, a.new)
     elif a.worker == "openvino" and a.metric in ("prefill", "decode", "step", "step_recompute"):
-        ms = _ov_text(a.model, a.metric, a.runs, a.threads, a.past, a.new)
+        ms, compiled = _ov_text(a.model, a.metric, a.runs, a.threads, a.past, a.new, a.ov_precision)
     elif a.worker == "openvino" and a.metric == "vision":
         ms = _ov_vision(a.model, a.side, a.runs, a.threads)
+    elif a.worker == "openvino" and a.metric == "fidelity":
+        logits = _ov_fidelity(a.model, a.steps_dir, a.threads, a.ov_precision)
+        print(json.dumps({"peer": a.worker, "metric": a.metric, "logits": logits}))
+        return 0
     elif a.metric == "fidelity":
-        fn = _ov_fidelity if a.worker == "openvino" else _genai_fidelity
-        logits = fn(a.model, a.steps_dir, a.threads)
+        logits = _genai_fidelity(a.model, a.steps_dir, a.threads)
         print(json.dumps({"peer": a.worker, "metric": a.metric, "logits": logits}))
         return 0
     else:
         print(f"error: {a.worker} has no --metric {a.metric}", file=sys.stderr)
         return 2
-    print(json.dumps({"peer": a.worker, "metric": a.metric, "ms": ms}))
+    reply = {"peer": a.worker, "metric": a.metric, "ms": ms}
+    print(json.dumps(reply | ({"inference_precision": compiled} if compiled else {})))
     return 0
 
 
@@ -691,6 +738,11 @@ def agreement(ref: list[list[float]], model: list[list[float]]) -> dict:
 # ---------------------------------------------------------------------- harness
 
 
+def ov_suffix(precision: str) -> str:
+    """The row-name suffix of an OpenVINO inference precision ('' for its default)."""
+    return "" if precision == "default" else f" {precision}"
+
+
 def summary(values: list[float]) -> dict:
     med, lo, hi = float(np.median(values)), float(min(values)), float(max(values))
     return {"median": med, "min": lo, "max": hi, "rounds": values}
@@ -756,6 +808,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--work", type=Path, default=Path.home() / ".cache/memvln-peers")
     ap.add_argument("--no-vision", action="store_true")
     ap.add_argument(
+        "--openvino-precision",
+        default="default",
+        help="OpenVINO's inference precisions to time, comma-separated: default (its CPU "
+        "plugin's choice: bfloat16 where the CPU has AVX512_BF16 or AMX), f32, bf16; each "
+        "but the first is an extra row (`openvino int4 f32`) in the prefill, one-token and "
+        "fidelity results",
+    )
+    ap.add_argument(
         "--worker", choices=("ort-genai", "openvino", "versions"), help=argparse.SUPPRESS
     )
     ap.add_argument("--model", type=Path, help=argparse.SUPPRESS)
@@ -770,6 +830,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--steps-dir", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--past", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--new", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--ov-precision", default="default", help=argparse.SUPPRESS)
     ap.add_argument(
         "--episode-steps",
         type=int,
@@ -836,6 +897,14 @@ def check_peers(a: argparse.Namespace) -> list[str]:
                 for p in [*need, a.llama_dir / "convert_hf_to_gguf.py"]
                 if not p.exists()
             ]
+    precisions = [p for p in a.openvino_precision.split(",") if p]
+    problems += [
+        f"--openvino-precision {p!r}: expected some of {', '.join(OV_PRECISIONS)}"
+        for p in precisions
+        if p not in OV_PRECISIONS
+    ]
+    if not precisions or len(set(precisions)) != len(precisions):
+        problems.append(f"--openvino-precision {a.openvino_precision!r}: expected distinct values")
     needs_py = {"ort-genai", "openvino"} & set(peers)
     if needs_py and not (a.peers_python and Path(a.peers_python).exists()):
         problems.append(f"--peers-python {a.peers_python}: expected the peers venv's python")
@@ -863,6 +932,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {'; '.join(problems)}", file=sys.stderr)
         return 2
     peers = [p for p in a.peers.split(",") if p]
+    ov_precisions = [p for p in a.openvino_precision.split(",") if p]
     if a.size:  # our checkpoint and default bundles of it, made once into --work
         from tools.common import bundle_once, checkpoint_once
 
@@ -919,15 +989,15 @@ def main(argv: list[str] | None = None) -> int:
             if q in gguf:
                 out.append((f"llama.cpp {q}", lambda q=q: llama_tps(gguf[q], decode)))
             for peer in ("ort-genai", "openvino"):
-                if (d := models.get(f"{peer} {role}")) is not None:
-                    out.append(
-                        (
-                            f"{peer} {role}",
-                            lambda p=peer, d=d: (
-                                n / (np.median(worker(a.peers_python, p, d, metric, runs)) / 1000.0)
-                            ),
-                        )
-                    )
+                if (d := models.get(f"{peer} {role}")) is None:
+                    continue
+                for prec in ov_precisions if peer == "openvino" else ["default"]:
+
+                    def tps(p=peer, d=d, prec=prec) -> float:
+                        ms = worker(a.peers_python, p, d, metric, runs, precision=prec)
+                        return n / (np.median(ms) / 1000.0)
+
+                    out.append((f"{peer} {role}{ov_suffix(prec)}", tps))
         if "F16" in gguf:
             out.append(("llama.cpp F16", lambda: llama_tps(gguf["F16"], decode)))
         return out
@@ -985,8 +1055,13 @@ def main(argv: list[str] | None = None) -> int:
             return lambda: llama_step_ms(a.llama_dir, gguf[q], past, new)
 
         def venv(peer: str, d: Path, metric: str = "step"):
-            runs = worker(a.peers_python, peer, d, metric, VISION_RUNS, step=(past, new))
+            prec = ov_precisions[0] if peer == "openvino" else "default"
+            runs = worker(
+                a.peers_python, peer, d, metric, VISION_RUNS, step=(past, new), precision=prec
+            )
             return float(np.median(runs))
+
+        ov = ov_suffix(ov_precisions[0])
 
         out = []
         for role in [r for r in roles if r == base_role(r)]:
@@ -996,10 +1071,11 @@ def main(argv: list[str] | None = None) -> int:
             for peer in ("ort-genai", "openvino"):
                 if (d := models.get(f"{peer} {role}")) is not None:
                     vis = "openvino vision int8" if peer == "openvino" else None
-                    out.append((f"{peer} {role}", lambda p=peer, d=d: venv(p, d), vis))
+                    label = f"{peer} {role}" + (ov if peer == "openvino" else "")
+                    out.append((label, lambda p=peer, d=d: venv(p, d), vis))
             if (d := models.get(f"openvino {role}")) is not None:  # no cache at all
                 fn = lambda d=d: venv("openvino", d, "step_recompute")  # noqa: E731
-                out.append((f"openvino {role} recompute", fn, "openvino vision int8"))
+                out.append((f"openvino {role}{ov} recompute", fn, "openvino vision int8"))
         return out
 
     def episode_round(r: int) -> None:
@@ -1052,10 +1128,12 @@ def main(argv: list[str] | None = None) -> int:
         for key, d in models.items():
             peer, prec = key.split(" ")
             if peer == "openvino" or prec.endswith("-embeds"):
-                label = key.replace("-embeds", " (no DeepStack)")
                 cmd = [a.peers_python, Path(__file__).resolve(), "--worker", peer, "--model", d]
-                out = run([*cmd, "--metric", "fidelity", "--steps-dir", fdir])
-                logits[label] = last_json(out)["logits"]
+                cmd += ["--metric", "fidelity", "--steps-dir", fdir]
+                for ov_prec in ov_precisions if peer == "openvino" else ["default"]:
+                    label = key.replace("-embeds", " (no DeepStack)") + ov_suffix(ov_prec)
+                    out = run([*cmd, "--ov-precision", ov_prec])
+                    logits[label] = last_json(out)["logits"]
         fidelity = {k: agreement(ref, v) for k, v in logits.items()}
         fidelity["reference actions"] = np.asarray(ref).argmax(1).tolist()
         for k, v in fidelity.items():
@@ -1098,6 +1176,7 @@ def main(argv: list[str] | None = None) -> int:
         "host": host_description(),
         "llama_cpp": llama_info,
         "peer_versions": versions,
+        "openvino_inference_precision": dict(sorted(OV_COMPILED.items())),
         "seconds": round(time.time() - t_start, 1),
     }
     print(json.dumps(result))
