@@ -8,7 +8,10 @@ The 2B geometry's MLP up-projection by default (a 512-token prefill chunk, hidde
 prefill's mixed visual and text token scales). Formats, as the export writes them
 (memvln_export.quantize): fp32; dynamic int8 (quantize_dynamic, per-channel 7-bit weights,
 per-tensor uint8 activations); MatMulNBits 4 and 8 bits, blocks of 32 and 128, accuracy_level 0
-(float compute) and 4 (int8 activations per block). The runs take turns (every format once per
+(float compute) and 4 (int8 activations per block), and 4 bits in blocks of 32 at
+accuracy_level 3 (bfloat16 compute asked for); and a bfloat16 MatMul (the arithmetic OpenVINO's
+CPU plugin picks on a CPU with AVX512_BF16 or AMX). A format onnxruntime's CPU provider cannot
+run here is reported as unavailable, with its error. The runs take turns (every format once per
 round), so a shared machine's load weighs on all alike; the median of the rounds after the first
 is reported, as a ratio to fp32 and to dynamic int8. SQNR is against a float64 product. Ends
 with one JSON line.
@@ -64,7 +67,35 @@ def formats(w: np.ndarray, work: Path) -> dict:
                 q = nbits.MatMulNBitsQuantizer(_matmul(w), algo_config=config)
                 q.process()
                 models[f"nbits{bits}_b{block}_acc{level}"] = q.model.model
+    config = nbits.DefaultWeightOnlyQuantConfig(
+        block_size=32, is_symmetric=True, bits=4, accuracy_level=3
+    )
+    q = nbits.MatMulNBitsQuantizer(_matmul(w), algo_config=config)
+    q.process()
+    models["nbits4_b32_acc3"] = q.model.model
+    models["bf16"] = _bf16_matmul(w)
     return models
+
+
+def _bf16_matmul(w: np.ndarray):
+    """x (float32) -> bfloat16 -> MatMul with bfloat16 weights -> float32."""
+    from onnx import TensorProto, helper
+
+    k, n = w.shape
+    bits = (w.view(np.uint32) >> 16).astype(np.uint16)  # truncated to bfloat16
+    weight = helper.make_tensor("w", TensorProto.BFLOAT16, [k, n], bits.tobytes(), raw=True)
+    graph = helper.make_graph(
+        [
+            helper.make_node("Cast", ["x"], ["xb"], to=TensorProto.BFLOAT16),
+            helper.make_node("MatMul", ["xb", "w"], ["yb"]),
+            helper.make_node("Cast", ["yb"], ["y"], to=TensorProto.FLOAT),
+        ],
+        "bf16_matmul",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["m", k])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["m", n])],
+        [weight],
+    )
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -91,10 +122,14 @@ def main(argv: list[str] | None = None) -> int:
     ref = x.astype(np.float64) @ w.astype(np.float64)
     with tempfile.TemporaryDirectory() as tmp:
         models = formats(w, Path(tmp))
-    sessions = {
-        name: ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
-        for name, m in models.items()
-    }
+    sessions, unavailable = {}, {}
+    for name, m in models.items():
+        try:
+            sessions[name] = ort.InferenceSession(
+                m.SerializeToString(), providers=["CPUExecutionProvider"]
+            )
+        except Exception as exc:  # a kernel this build's CPU provider does not have
+            unavailable[name] = str(exc).strip().splitlines()[0][:200]
     times: dict[str, list[float]] = {name: [] for name in sessions}
     for _ in range(args.repeats + 1):
         for name, s in sessions.items():
@@ -118,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         "rounds": args.repeats,
         "machine": host_description(),
         "formats": rows,
+        "unavailable": unavailable,
     }
     print(json.dumps(summary))
     return 0
