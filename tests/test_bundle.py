@@ -17,22 +17,18 @@ from memvln_edge import bundle as B
 from memvln_edge.checkpoint import load_checkpoint
 from memvln_edge.errors import BundleError
 from memvln_edge.memory import select_frames
-from memvln_export.quantize import QuantConfig
-from memvln_export.tiny import make_checkpoint
-from memvln_export.writer import ExportOptions, export_bundle
 
 
 @pytest.fixture(scope="session")
-def ckpt(tmp_path_factory) -> Path:
-    return make_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny", size="tiny", seed=1)
+def ckpt(tiny_ckpt) -> Path:
+    return tiny_ckpt
 
 
 @pytest.fixture(scope="session")
-def exported(tmp_path_factory, ckpt) -> Path:
-    # Parity is tested in test_export.py; here only the written contract matters.
-    out = tmp_path_factory.mktemp("bundles") / "fp32"
-    export_bundle(ExportOptions(ckpt, out, QuantConfig("fp32"), validate=False, text_head=True))
-    return out
+def exported(fp32_bundle) -> Path:
+    """conftest's fp32 bundle with the text head (read only here: edits go to bundle_copy);
+    parity is tested in test_export.py, here only the written contract matters."""
+    return fp32_bundle
 
 
 @pytest.fixture

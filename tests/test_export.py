@@ -19,22 +19,25 @@ import pytest
 from memvln_edge import bundle as B
 from memvln_edge.errors import MemVLNError, SettingError
 from memvln_export import cli, writer
-from memvln_export.tiny import make_checkpoint
 
 
 @pytest.fixture(scope="session")
-def ckpt(tmp_path_factory) -> Path:
-    return make_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny", size="tiny", seed=0)
+def ckpt(tiny_ckpt) -> Path:
+    """conftest's tiny checkpoint (seed 0): one build, and its fp32 export shared below."""
+    return tiny_ckpt
 
 
 @pytest.fixture(scope="session")
-def exports(tmp_path_factory, ckpt):
-    """precision -> bundle dir, exported once per session through the CLI entry point."""
+def exports(tmp_path_factory, ckpt, request):
+    """precision -> bundle dir, exported once per session through the CLI entry point (plain
+    fp32 is conftest's fp32_bundle: the same command, without --quiet)."""
     root = tmp_path_factory.mktemp("bundles")
     made: dict[str, Path] = {}
 
     def get(precision: str, *extra: str) -> Path:
         key = precision + "".join(extra)
+        if key == "fp32" and key not in made:
+            made[key] = request.getfixturevalue("fp32_bundle")
         if key not in made:
             out = root / key.replace(",", "_").replace("-", "")
             assert (
