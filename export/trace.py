@@ -10,13 +10,18 @@ After export every node is renamed to a path-style name from its module scope
 from __future__ import annotations
 
 import contextlib
+import functools
+import hashlib
 import logging
+import os
 import re
+import shutil
 import warnings
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from memvln_edge import bundle as B
@@ -34,7 +39,110 @@ class TracedGraph:
     external_data: bool
 
 
+# MEMVLN_TRACE_CACHE=DIR: keep every traced part in DIR under a digest of all that decides
+# its graph (below), and copy it from there when the same part is traced again: a second
+# export of one checkpoint at another precision skips the vision tower's tracing and, without
+# SmoothQuant folding, the decoder's. Unset (the default), nothing is kept.
+TRACE_CACHE_ENV = "MEMVLN_TRACE_CACHE"
+
+
 def _export(
+    module: torch.nn.Module,
+    args: tuple,
+    dynamic_shapes: tuple,
+    inputs,
+    outputs,
+    path: Path,
+    external: bool = True,
+) -> bool:
+    cache = os.environ.get(TRACE_CACHE_ENV)
+    if not cache:
+        return _trace(module, args, dynamic_shapes, inputs, outputs, path, external)
+    key = part_digest(module, args, dynamic_shapes, inputs, outputs, path.name, external)
+    entry = Path(cache) / key
+    files = [path.name] + ([path.name + ".data"] if external else [])
+    if all((entry / f).is_file() for f in files):
+        for f in files:
+            shutil.copyfile(entry / f, path.parent / f)
+        return external
+    _trace(module, args, dynamic_shapes, inputs, outputs, path, external)
+    staging = Path(cache) / f".{key}.{os.getpid()}"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    for f in files:
+        shutil.copyfile(path.parent / f, staging / f)
+    try:  # atomic: another process may have put the same entry there meanwhile
+        staging.rename(entry)
+    except OSError:
+        shutil.rmtree(staging, ignore_errors=True)
+    return external
+
+
+def part_digest(module, args, dynamic_shapes, inputs, outputs, name: str, external: bool) -> str:
+    """sha256 over what decides a traced part: every submodule's class and plain attributes,
+    every parameter and buffer (name, dtype, shape, bytes), the example inputs' dtypes and
+    shapes and their dynamic dims, the I/O contract, the file name (its external data's
+    location is written inside), torch's version and this package's source."""
+    h = hashlib.sha256()
+
+    def put(*items) -> None:
+        for item in items:
+            h.update(repr(item).encode())
+            h.update(b"\0")
+
+    def tensor(t: torch.Tensor) -> None:
+        t = t.detach().cpu().contiguous()
+        put(str(t.dtype), tuple(t.shape))
+        h.update(t.view(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+
+    def value(v, depth: int = 0) -> None:
+        if isinstance(v, torch.Tensor):
+            tensor(v)
+        elif isinstance(v, np.ndarray):
+            tensor(torch.from_numpy(np.ascontiguousarray(v)))
+        elif isinstance(v, (list, tuple)):
+            put(type(v).__name__, len(v))
+            for x in v:
+                value(x, depth)
+        elif callable(v) and hasattr(v, "__qualname__"):
+            put(getattr(v, "__module__", ""), v.__qualname__)
+        elif type(v).__repr__ is object.__repr__ and hasattr(v, "__dict__") and depth < 4:
+            # a plain helper object (an attention strategy, say): its class and attributes,
+            # not its address
+            put(type(v).__module__, type(v).__qualname__)
+            for k in sorted(vars(v)):
+                put(k)
+                value(vars(v)[k], depth + 1)
+        else:
+            put(v)  # an address in it makes every digest differ: a miss, never a wrong hit
+
+    put(torch.__version__, name, external, _source_digest())
+    for mod_name, mod in module.named_modules(remove_duplicate=False):
+        put(mod_name, type(mod).__module__, type(mod).__qualname__)
+        for k in sorted(vars(mod)):
+            if not k.startswith("_"):
+                put(k)
+                value(vars(mod)[k])
+    for n, t in [*module.named_parameters(remove_duplicate=False),
+                 *module.named_buffers(remove_duplicate=False)]:  # fmt: skip
+        put(n)
+        tensor(t)
+    for a, dims in zip(args, dynamic_shapes, strict=True):
+        put(str(a.dtype), tuple(a.shape), sorted((k, repr(d)) for k, d in (dims or {}).items()))
+    put(list(inputs), list(outputs))
+    return h.hexdigest()
+
+
+@functools.cache
+def _source_digest() -> str:
+    """sha256 of this package's sources (what traces a part and the modules it traces)."""
+    h = hashlib.sha256()
+    for f in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(f.name.encode() + f.read_bytes())
+    return h.hexdigest()
+
+
+def _trace(
     module: torch.nn.Module,
     args: tuple,
     dynamic_shapes: tuple,

@@ -11,6 +11,22 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
 
 
+@pytest.fixture(scope="session", autouse=True)
+def trace_cache(tmp_path_factory):
+    """Every export in the suite (subprocesses too) shares one MEMVLN_TRACE_CACHE: a part that
+    an earlier export traced (the same module, weights and I/O) is copied, not traced again.
+    tests/test_trace_cache.py checks that a copy is byte for byte what tracing writes."""
+    from memvln_export.trace import TRACE_CACHE_ENV
+
+    before = os.environ.get(TRACE_CACHE_ENV)
+    os.environ[TRACE_CACHE_ENV] = str(tmp_path_factory.mktemp("trace-cache"))
+    yield
+    if before is None:
+        os.environ.pop(TRACE_CACHE_ENV, None)
+    else:
+        os.environ[TRACE_CACHE_ENV] = before
+
+
 @pytest.fixture(scope="session")
 def tiny_ckpt(tmp_path_factory):
     """A random 'tiny' MemVLN checkpoint (seed 0), built once per session."""
