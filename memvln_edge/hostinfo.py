@@ -14,6 +14,9 @@ from pathlib import Path
 
 # CPU features that change which int8 / fp16 kernels onnxruntime and torch pick: x86, then Arm's
 # int8 dot product (asimddp; a Jetson Orin's Cortex-A78AE has it) and int8 matrix multiply (i8mm).
+# avx512_bf16 decides a peer's arithmetic, not ours: OpenVINO's CPU plugin computes in bfloat16
+# by default where it (or AMX) is present (docs/peers.md); onnxruntime's CPU provider has no
+# bfloat16 MatMul on x86.
 KERNEL_FLAGS = (
     "avx2",
     "avx512f",
@@ -21,6 +24,7 @@ KERNEL_FLAGS = (
     "avx512_vnni",
     "avx_vnni",
     "avx512_fp16",
+    "avx512_bf16",
     "amx_tile",
     "asimddp",
     "i8mm",

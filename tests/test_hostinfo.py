@@ -26,10 +26,10 @@ def test_cpu_without_vnni(tmp_path):
 
 def test_cpu_with_amx(tmp_path):
     path = tmp_path / "cpuinfo"
-    path.write_text(CPUINFO.replace("avx512_fp16", "avx512_fp16 avx512_vnni amx_tile"))
+    path.write_text(CPUINFO.replace("avx512_fp16", "avx512_fp16 avx512_bf16 avx512_vnni amx_tile"))
     info = host_description(path)
     assert info["int8_acceleration"] is True
-    assert {"avx512_vnni", "amx_tile"} <= set(info["cpu_flags"])
+    assert {"avx512_vnni", "amx_tile", "avx512_bf16"} <= set(info["cpu_flags"])
     assert "int8 dot-product instructions" in host_line(info)
 
 
