@@ -60,20 +60,23 @@ def _export(
         return _trace(module, args, dynamic_shapes, inputs, outputs, path, external)
     key = part_digest(module, args, dynamic_shapes, inputs, outputs, path.name, external)
     entry = Path(cache) / key
+    # the graph, and its external data where the trace wrote any
     files = [path.name] + ([path.name + ".data"] if external else [])
-    if all((entry / f).is_file() for f in files):
+    if (entry / path.name).is_file():
         for f in files:
-            shutil.copyfile(entry / f, path.parent / f)
+            if (entry / f).is_file():
+                shutil.copyfile(entry / f, path.parent / f)
         return external
     _trace(module, args, dynamic_shapes, inputs, outputs, path, external)
     staging = Path(cache) / f".{key}.{os.getpid()}"
-    shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir(parents=True)
-    for f in files:
-        shutil.copyfile(path.parent / f, staging / f)
-    try:  # atomic: another process may have put the same entry there meanwhile
-        staging.rename(entry)
-    except OSError:
+    try:
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
+        for f in files:
+            if (path.parent / f).is_file():
+                shutil.copyfile(path.parent / f, staging / f)
+        staging.rename(entry)  # atomic: another export may have put the same entry there
+    except OSError:  # that, or a cache that cannot be written: this export goes on without it
         shutil.rmtree(staging, ignore_errors=True)
     return external
 

@@ -61,3 +61,12 @@ def test_a_cached_part_is_what_tracing_writes_and_changes_miss(tmp_path, monkeyp
     (tmp_path / "renamed").mkdir()
     _trace(Scaled(w, 2.0), tmp_path / "renamed" / "other.onnx")
     assert len([d for d in cache.iterdir() if not d.name.startswith(".")]) == 4
+
+
+def test_a_cache_that_cannot_be_written_is_passed_by(tmp_path, monkeypatch):
+    (tmp_path / "a-file").write_text("not a directory")
+    monkeypatch.setenv(trace.TRACE_CACHE_ENV, str(tmp_path / "a-file" / "cache"))
+    (tmp_path / "out").mkdir()
+    _trace(Scaled(torch.randn(4, 8), 2.0), tmp_path / "out" / "part.onnx")
+    assert (tmp_path / "out" / "part.onnx").is_file()
+    assert not list(tmp_path.glob("a-file*/**/.*"))
