@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from tools import bench_peers
@@ -110,3 +112,21 @@ def test_openvino_precision_flag_checked_and_its_rows_matched(bench, tmp_path):
     assert out["openvino int4 f32/ours int4 prefill_tps"]["rounds"] == [0.5, 0.6]
     assert out["openvino int4/ours int4 prefill_tps"]["median"] == pytest.approx(1.0)
     assert bench.ov_suffix("default") == "" and bench.ov_suffix("f32") == " f32"
+
+
+def test_a_worker_times_its_peer_once(bench, tmp_path, monkeypatch, capsys):
+    calls = []
+    monkeypatch.setattr(bench, "_genai_text", lambda *a: calls.append(a) or [1.0, 2.0])
+    monkeypatch.setattr(bench, "_ov_text", lambda *a: calls.append(a) or ([3.0], "bf16"))
+    for peer in ("ort-genai", "openvino"):
+        argv = ["--worker", peer, "--model", str(tmp_path), "--metric", "prefill"]
+        assert bench.main(argv) == 0
+    assert len(calls) == 2
+    replies = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert replies[0]["ms"] == [1.0, 2.0] and "inference_precision" not in replies[0]
+    assert replies[1] == {
+        "peer": "openvino",
+        "metric": "prefill",
+        "ms": [3.0],
+        "inference_precision": "bf16",
+    }

@@ -507,9 +507,11 @@ def _replay_steps(steps_dir: Path) -> list[dict]:
 
 def _ov_fidelity(
     model_dir: Path, steps_dir: Path, threads: int, precision: str = "default"
-) -> list[list[float]]:
-    """The ten action logits of each replayed step, a full prefill from an empty state."""
-    req = _ov_language_model(model_dir, threads, precision)[0].create_infer_request()
+) -> tuple[list[list[float]], str]:
+    """The ten action logits of each replayed step, a full prefill from an empty state, and
+    the precision the model compiled at."""
+    cm, _, compiled = _ov_language_model(model_dir, threads, precision)
+    req = cm.create_infer_request()
     out = []
     for st in _replay_steps(steps_dir):
         req.reset_state()
@@ -525,7 +527,7 @@ def _ov_fidelity(
             }
         )
         out.append(req.get_tensor("logits").data[0, -1, st["action_ids"]].tolist())
-    return out
+    return out, compiled
 
 
 def _genai_fidelity(model_dir: Path, steps_dir: Path, threads: int) -> list[list[float]]:
@@ -573,8 +575,6 @@ def worker_main(a: argparse.Namespace) -> int:
     if a.model is None or not a.model.is_dir():
         print(f"error: --model {a.model}: not a directory", file=sys.stderr)
         return 2
-    if a.worker == "ort-genai" and a.metric in ("prefill", "decode", "step"):
-        ms = _genai_text(a.model, a.metric, a.runs, a.threads, a.past, a.new)
     compiled = None
     if a.worker == "ort-genai" and a.metric in ("prefill", "decode", "step"):
         ms = _genai_text(a.model, a.metric, a.runs, a.threads, a.past, a.new)
@@ -583,8 +583,9 @@ def worker_main(a: argparse.Namespace) -> int:
     elif a.worker == "openvino" and a.metric == "vision":
         ms = _ov_vision(a.model, a.side, a.runs, a.threads)
     elif a.worker == "openvino" and a.metric == "fidelity":
-        logits = _ov_fidelity(a.model, a.steps_dir, a.threads, a.ov_precision)
-        print(json.dumps({"peer": a.worker, "metric": a.metric, "logits": logits}))
+        logits, compiled = _ov_fidelity(a.model, a.steps_dir, a.threads, a.ov_precision)
+        reply = {"peer": a.worker, "metric": a.metric, "logits": logits}
+        print(json.dumps(reply | {"inference_precision": compiled}))
         return 0
     elif a.metric == "fidelity":
         logits = _genai_fidelity(a.model, a.steps_dir, a.threads)
@@ -812,8 +813,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default="default",
         help="OpenVINO's inference precisions to time, comma-separated: default (its CPU "
         "plugin's choice: bfloat16 where the CPU has AVX512_BF16 or AMX), f32, bf16; each "
-        "but the first is an extra row (`openvino int4 f32`) in the prefill, one-token and "
-        "fidelity results",
+        "is a row (`openvino int4`, `openvino int4 f32`) in the prefill, one-token and "
+        "fidelity results; the MemVLN step uses the first, the vision rows always the default",
     )
     ap.add_argument(
         "--worker", choices=("ort-genai", "openvino", "versions"), help=argparse.SUPPRESS
@@ -1132,8 +1133,10 @@ def main(argv: list[str] | None = None) -> int:
                 cmd += ["--metric", "fidelity", "--steps-dir", fdir]
                 for ov_prec in ov_precisions if peer == "openvino" else ["default"]:
                     label = key.replace("-embeds", " (no DeepStack)") + ov_suffix(ov_prec)
-                    out = run([*cmd, "--ov-precision", ov_prec])
-                    logits[label] = last_json(out)["logits"]
+                    reply = last_json(run([*cmd, "--ov-precision", ov_prec]))
+                    logits[label] = reply["logits"]
+                    if reply.get("inference_precision"):
+                        OV_COMPILED[f"{d} {ov_prec}"] = reply["inference_precision"]
         fidelity = {k: agreement(ref, v) for k, v in logits.items()}
         fidelity["reference actions"] = np.asarray(ref).argmax(1).tolist()
         for k, v in fidelity.items():
