@@ -10,12 +10,16 @@ After export every node is renamed to a path-style name from its module scope
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import hashlib
+import inspect
 import logging
 import os
 import re
 import shutil
+import sys
+import tempfile
 import warnings
 from collections import Counter
 from dataclasses import dataclass
@@ -58,26 +62,30 @@ def _export(
     cache = os.environ.get(TRACE_CACHE_ENV)
     if not cache:
         return _trace(module, args, dynamic_shapes, inputs, outputs, path, external)
-    key = part_digest(module, args, dynamic_shapes, inputs, outputs, path.name, external)
-    entry = Path(cache) / key
-    # the graph, and its external data where the trace wrote any
-    files = [path.name] + ([path.name + ".data"] if external else [])
-    if (entry / path.name).is_file():
-        for f in files:
-            if (entry / f).is_file():
-                shutil.copyfile(entry / f, path.parent / f)
-        return external
-    _trace(module, args, dynamic_shapes, inputs, outputs, path, external)
-    staging = Path(cache) / f".{key}.{os.getpid()}"
     try:
-        shutil.rmtree(staging, ignore_errors=True)
-        staging.mkdir(parents=True)
+        key = part_digest(module, args, dynamic_shapes, inputs, outputs, path.name, external)
+        entry = Path(cache) / key
+        # the graph, and its external data where the trace wrote any
+        files = [path.name] + ([path.name + ".data"] if external else [])
+        if (entry / path.name).is_file():
+            for f in files:
+                if (entry / f).is_file():
+                    shutil.copyfile(entry / f, path.parent / f)
+            return external
+    except OSError:  # a cache that cannot be read: trace as without one
+        return _trace(module, args, dynamic_shapes, inputs, outputs, path, external)
+    _trace(module, args, dynamic_shapes, inputs, outputs, path, external)
+    staging = None
+    try:
+        Path(cache).mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{key}.", dir=cache))
         for f in files:
             if (path.parent / f).is_file():
                 shutil.copyfile(path.parent / f, staging / f)
         staging.rename(entry)  # atomic: another export may have put the same entry there
     except OSError:  # that, or a cache that cannot be written: this export goes on without it
-        shutil.rmtree(staging, ignore_errors=True)
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
     return external
 
 
@@ -85,7 +93,11 @@ def part_digest(module, args, dynamic_shapes, inputs, outputs, name: str, extern
     """sha256 over what decides a traced part: every submodule's class and plain attributes,
     every parameter and buffer (name, dtype, shape, bytes), the example inputs' dtypes and
     shapes and their dynamic dims, the I/O contract, the file name (its external data's
-    location is written inside), torch's version and this package's source."""
+    location is written inside), the exporter's packages' versions and this package's source.
+    A value of a kind it cannot hash by content (a closure, a bound method, a module with
+    hooks, an object with its own repr) makes the digest unique: a miss, never a wrong hit.
+    What it cannot see: a function of export/ replaced at run time (monkeypatched); run such
+    an export without the cache."""
     h = hashlib.sha256()
 
     def put(*items) -> None:
@@ -93,35 +105,58 @@ def part_digest(module, args, dynamic_shapes, inputs, outputs, name: str, extern
             h.update(repr(item).encode())
             h.update(b"\0")
 
+    def unique() -> None:
+        h.update(os.urandom(16))
+
     def tensor(t: torch.Tensor) -> None:
         t = t.detach().cpu().contiguous()
         put(str(t.dtype), tuple(t.shape))
         h.update(t.view(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
 
     def value(v, depth: int = 0) -> None:
-        if isinstance(v, torch.Tensor):
+        if depth > 6:
+            unique()
+        elif v is None or isinstance(v, (bool, int, float, str, bytes, torch.dtype)):
+            put(type(v).__name__, v)
+        elif isinstance(v, torch.Tensor):
             tensor(v)
         elif isinstance(v, np.ndarray):
             tensor(torch.from_numpy(np.ascontiguousarray(v)))
         elif isinstance(v, (list, tuple)):
             put(type(v).__name__, len(v))
             for x in v:
-                value(x, depth)
-        elif callable(v) and hasattr(v, "__qualname__"):
-            put(getattr(v, "__module__", ""), v.__qualname__)
-        elif type(v).__repr__ is object.__repr__ and hasattr(v, "__dict__") and depth < 4:
+                value(x, depth + 1)
+        elif isinstance(v, dict):
+            put("dict", len(v))
+            for k in sorted(v, key=repr):
+                value(k, depth + 1)
+                value(v[k], depth + 1)
+        elif inspect.isclass(v):
+            put(v.__module__, v.__qualname__)
+        elif inspect.isfunction(v) and not v.__closure__:  # no captured values
+            code = v.__code__
+            put(v.__module__, v.__qualname__, code.co_code, code.co_consts, v.__defaults__)
+        elif dataclasses.is_dataclass(v) and not isinstance(v, type):
+            put(type(v).__module__, type(v).__qualname__)
+            for f in dataclasses.fields(v):
+                put(f.name)
+                value(getattr(v, f.name), depth + 1)
+        elif type(v).__repr__ is object.__repr__ and hasattr(v, "__dict__"):
             # a plain helper object (an attention strategy, say): its class and attributes,
-            # not its address
+            # not its address (a bound method or a partial has a repr of its own: a miss)
             put(type(v).__module__, type(v).__qualname__)
             for k in sorted(vars(v)):
                 put(k)
                 value(vars(v)[k], depth + 1)
         else:
-            put(v)  # an address in it makes every digest differ: a miss, never a wrong hit
+            unique()
 
-    put(torch.__version__, name, external, _source_digest())
+    put(_versions(), name, external, _source_digest())
     for mod_name, mod in module.named_modules(remove_duplicate=False):
         put(mod_name, type(mod).__module__, type(mod).__qualname__)
+        hooks = [getattr(mod, k) for k in vars(mod) if k.startswith("_") and "hook" in k]
+        if any(hooks):
+            unique()
         for k in sorted(vars(mod)):
             if not k.startswith("_"):
                 put(k)
@@ -134,6 +169,20 @@ def part_digest(module, args, dynamic_shapes, inputs, outputs, name: str, extern
         put(str(a.dtype), tuple(a.shape), sorted((k, repr(d)) for k, d in (dims or {}).items()))
     put(list(inputs), list(outputs))
     return h.hexdigest()
+
+
+@functools.cache
+def _versions() -> tuple:
+    """Python's and the exporter's packages' versions (torch, onnxscript, onnx_ir, onnx)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    found = [sys.version]
+    for pkg in ("torch", "onnxscript", "onnx-ir", "onnx"):
+        try:
+            found.append(f"{pkg}=={version(pkg)}")
+        except PackageNotFoundError:
+            found.append(f"{pkg} absent")
+    return tuple(found)
 
 
 @functools.cache
