@@ -513,8 +513,17 @@ def default_attention(precision: str, profile, int4_form: str | None = None) -> 
     return "eager" if on_gpu and not half else "fused"
 
 
+# The signal main() was interrupted by. The interrupt its handler raises can be lost: Python
+# ignores an exception raised inside a weakref callback or finaliser (it prints "Exception
+# ignored in ..."), and torch's exporter wraps one raised mid-trace in an error of its own. So
+# main() also raises it again at the export's next stage, and reads a wrapped one as this.
+_signalled: int | None = None
+
+
 def _terminate(signum, _frame):
-    # SIGTERM unwinds like Ctrl-C so the temp dir is removed before exiting.
+    # SIGTERM and SIGINT unwind so the temp dir is removed before exiting.
+    global _signalled
+    _signalled = signum
     raise KeyboardInterrupt(f"signal {signum}")
 
 
@@ -556,10 +565,15 @@ def main(argv: list[str] | None = None) -> int:
     except MemVLNError as exc:
         print(f"error: {flagged(exc, FLAGS)}", file=sys.stderr)
         return 2
-    previous = signal.signal(signal.SIGTERM, _terminate) if _main_thread() else None
+    global _signalled
+    _signalled = None
+    signals = (signal.SIGTERM, signal.SIGINT) if _main_thread() else ()
+    previous = {s: signal.signal(s, _terminate) for s in signals}
     try:
 
         def stage(msg: str) -> None:
+            if _signalled is not None:  # an interrupt something swallowed: stop here
+                raise KeyboardInterrupt(f"signal {_signalled}")
             if not args.quiet:
                 print(f"memvln-export: {msg}", file=sys.stderr, flush=True)
 
@@ -573,12 +587,18 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
-    except KeyboardInterrupt as exc:
+    except KeyboardInterrupt:
         print(f"error: interrupted; nothing was written at {opts.out}", file=sys.stderr)
-        return 143 if "signal" in str(exc) else 130
+        return 128 + (_signalled or signal.SIGINT)
+    except Exception:
+        if _signalled is None:
+            raise  # a bug: its traceback
+        # the interrupt, wrapped by a library (torch's exporter, mid-trace)
+        print(f"error: interrupted; nothing was written at {opts.out}", file=sys.stderr)
+        return 128 + _signalled
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
     parity = result.parity
     print(
         json.dumps(

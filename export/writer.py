@@ -424,6 +424,7 @@ def _export_bundle(opts: ExportOptions, on_stage=None) -> ExportResult:
                     f"bundle ({size / 1e9:.2f} GB) is kept at {keep} with its parity report; "
                     f"accept it with: memvln-export --accept {keep}"
                 )
+        stage(f"checking the bundle as the runtime reads it, then moving it to {opts.out}")
         B.load_manifest(tmp)  # the runtime's own check, before the bundle becomes visible
     return ExportResult(opts.out, manifest, parity, time.perf_counter() - t0)
 

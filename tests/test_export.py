@@ -3,6 +3,7 @@ dynamic decoder lengths, the atomic-write guarantee and the CLI's bad-input hand
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -18,7 +19,7 @@ import pytest
 
 from memvln_edge import bundle as B
 from memvln_edge.errors import MemVLNError, SettingError
-from memvln_export import cli, writer
+from memvln_export import cli, trace, writer
 
 
 @pytest.fixture(scope="session")
@@ -799,14 +800,17 @@ def test_killed_export_leaves_no_bundle_and_the_next_run_cleans_up(ckpt, tmp_pat
         "--fp32",
         "--quiet",
     ]
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    # without the suite's trace cache: every part traced, so the export is still at work when
+    # its partial bundle is seen and signalled
+    env = {k: v for k, v in os.environ.items() if k != trace.TRACE_CACHE_ENV}
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env)
     partial = _wait_for_partial(tmp_path, proc)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(60) == 143
     assert proc.stderr.read().strip().splitlines()[-1].startswith("error: interrupted")
     assert not out.exists() and not partial.exists()
 
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env)
     partial = _wait_for_partial(tmp_path, proc)
     proc.kill()  # SIGKILL: nothing can clean up in-process
     proc.wait(60)
@@ -814,6 +818,34 @@ def test_killed_export_leaves_no_bundle_and_the_next_run_cleans_up(ckpt, tmp_pat
     with writer.atomic_dir(out) as tmp:  # what the next export does first
         (tmp / "x").write_text("new")
     assert not partial.exists() and (out / "x").read_text() == "new"
+
+
+@pytest.mark.parametrize("after", ["a stage", "a wrapped error"])
+def test_a_swallowed_sigterm_still_stops_the_export(ckpt, tmp_path, monkeypatch, capsys, after):
+    """The interrupt SIGTERM raises can be lost (Python ignores one raised in a weakref
+    callback; torch's exporter wraps one raised mid-trace): the export still stops at its next
+    stage, or reads the wrapped error as the interrupt, exit 143, nothing written."""
+    out = tmp_path / "b"
+
+    def fake(opts, on_stage=None):
+        with writer.atomic_dir(opts.out, opts.overwrite) as tmp:
+            (tmp / "decoder.onnx").write_bytes(b"half a graph")
+            # the handler's interrupt, swallowed as a weakref callback's would be
+            with contextlib.suppress(KeyboardInterrupt):
+                signal.raise_signal(signal.SIGTERM)
+            if after == "a stage":
+                on_stage("validating against transformers")
+            else:
+                raise RuntimeError("Failed to export the model (KeyboardInterrupt)")
+            raise AssertionError("the export went on after SIGTERM")
+
+    monkeypatch.setattr(cli, "export_bundle", fake)
+    before = signal.getsignal(signal.SIGTERM)
+    assert cli.main(["--ckpt", str(ckpt), "--out", str(out), "--fp32", "--quiet"]) == 143
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: interrupted; nothing was written at {out}"]
+    assert not out.exists() and not list(tmp_path.glob(".b.partial-*"))
+    assert signal.getsignal(signal.SIGTERM) is before
 
 
 def test_overwrite_replaces_atomically_and_keeps_the_old_bundle_on_failure(tmp_path):
