@@ -568,6 +568,8 @@ def main(argv: list[str] | None = None) -> int:
     global _signalled
     _signalled = None
     signals = (signal.SIGTERM, signal.SIGINT) if _main_thread() else ()
+    # a SIGINT its parent set to be ignored (nohup, `cmd &`) stays ignored
+    signals = [s for s in signals if s == signal.SIGTERM or signal.getsignal(s) != signal.SIG_IGN]
     previous = {s: signal.signal(s, _terminate) for s in signals}
     try:
 
