@@ -111,7 +111,8 @@ def part_digest(module, args, dynamic_shapes, inputs, outputs, name: str, extern
     def tensor(t: torch.Tensor) -> None:
         t = t.detach().cpu().contiguous()
         put(str(t.dtype), tuple(t.shape))
-        h.update(t.view(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        if t.numel():  # the tensor's own buffer: no copy of a large layer's weights
+            h.update(t.view(-1).view(torch.uint8).numpy())
 
     def value(v, depth: int = 0) -> None:
         if depth > 6:
