@@ -67,6 +67,9 @@ def host_description(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict:
         "cpu_flags": [f for f in KERNEL_FLAGS if f in flags],
         "int8_acceleration": bool(flags & INT8_FLAGS),
     }
+    # set by tools/mask_cpu.py: CPUID and /proc/cpuinfo hide features this CPU has
+    if os.environ.get("MEMVLN_MASK_CPU"):
+        info["cpu_mask"] = os.environ["MEMVLN_MASK_CPU"]
     try:
         import onnxruntime as ort
 
@@ -93,4 +96,5 @@ def host_line(info: dict | None = None) -> str:
     info = info or host_description()
     flags = ", ".join(info["cpu_flags"]) or "no listed SIMD flags"
     accel = "int8 dot-product instructions" if info["int8_acceleration"] else "no VNNI/AMX"
-    return f"{info['cpu']} ({info['logical_cores']} cores; {flags}; {accel})"
+    mask = f"; CPUID masked to {info['cpu_mask']}" if info.get("cpu_mask") else ""
+    return f"{info['cpu']} ({info['logical_cores']} cores; {flags}; {accel}{mask})"

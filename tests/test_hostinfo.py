@@ -22,6 +22,17 @@ def test_cpu_without_vnni(tmp_path):
     assert isinstance(info["providers_available"], list)  # empty without onnxruntime
     line = host_line(info)
     assert "no VNNI/AMX" in line and "avx512bw" in line
+    assert "cpu_mask" not in info and "masked" not in line
+
+
+def test_a_masked_cpu_says_so(tmp_path, monkeypatch):
+    """tools/mask_cpu.py's runs carry the mask in every JSON line and host line."""
+    path = tmp_path / "cpuinfo"
+    path.write_text(CPUINFO)
+    monkeypatch.setenv("MEMVLN_MASK_CPU", "avx2")
+    info = host_description(path)
+    assert info["cpu_mask"] == "avx2"
+    assert host_line(info).endswith("; no VNNI/AMX; CPUID masked to avx2)")
 
 
 def test_cpu_with_amx(tmp_path):
