@@ -61,3 +61,31 @@ def test_block_rounding_matches_onnxruntimes_int4_grids():
     asym = sim_quant.block_weights(w, 4, zero_point=True)
     assert (asym - w).abs().max() <= (w.max() - w.min()) / 15  # within a step of the 16 levels
     assert (asym - w).abs().max() < (sym.reshape(1, 64) - w).abs().max()
+
+
+def test_gptq_rounding_beats_nearest_on_correlated_inputs():
+    """+g: on inputs with a shared direction (as a frame's tokens have), GPTQ's rounding leaves
+    a fraction of round-to-nearest's output error, on other inputs from the same distribution."""
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    k, n = 256, 64
+    mix = torch.randn(k, k, generator=g) * 0.2 + torch.eye(k)
+    shared = torch.randn(k, generator=g) * 3.0
+
+    def inputs(count):
+        return torch.randn(count, k, generator=g) @ mix + shared
+
+    w = torch.randn(n, k, generator=g) * 0.02
+    cal, test = inputs(2048), inputs(512)
+    q = sim_quant.gptq_weights(w, cal.T @ cal, bits=7)
+    scale = w.abs().amax(1, keepdim=True) / 63
+    assert torch.all(torch.abs(torch.round(q / scale) * scale - q) < 1e-4 * scale)  # on the grid
+    assert torch.all(torch.round(q / scale).abs() <= 63)
+    rtn = torch.clamp(torch.round(w / scale), -63, 63) * scale
+    err_gptq = ((test @ (w - q).T) ** 2).sum()
+    err_rtn = ((test @ (w - rtn).T) ** 2).sum()
+    assert err_gptq < 0.5 * err_rtn
+    assert sim_quant.parse_config("w7a8+g/fp")[0] == ("gptq", 7, 8, False, None)
+    with pytest.raises(ValueError, match="expected W of 2..8"):
+        sim_quant.parse_config("w0a8+g/fp")

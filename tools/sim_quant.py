@@ -13,6 +13,11 @@ Each config is TEXT/VISION, each side one of:
     ...+C bias correction: the weights' rounding error times the input's mean over the tokens
           of a calibration episode (other frames and instruction) added to the output
     ...+c the same with the mean of the call's own tokens (an oracle: the bound on +C)
+    ...+g the weights rounded by GPTQ (Frantar et al., 2022) instead of to nearest: column by
+          column along K, each column's rounding error spread over the columns not yet rounded
+          through the inverse Hessian of the layer's inputs, H = X^T X over the calibration
+          episode's tokens (damped by 1% of its mean diagonal); the per-channel scales are
+          round-to-nearest's. Only for wWaA with W > 0
     bW    W-bit weights and int8 activations in blocks of 32 along K (MatMulNBits,
           accuracy_level 4: the `blockwise` recipe); symmetric, 4 bits rounded as onnxruntime's
           MatMulNBits quantiser does (-8..7, the largest magnitude on -8)
@@ -48,7 +53,7 @@ import time
 
 import numpy as np
 
-SIDE = re.compile(r"^(?:w(\d)a(\d)|b(\d)(z?)|fp)(\+[scC]+)?$")
+SIDE = re.compile(r"^(?:w(\d)a(\d)|b(\d)(z?)|fp)(\+[scCg]+)?$")
 SCOPE = re.compile(r"^(?:(attn|mlp)|L(\d+)(?:\.(attn|mlp))?)$")
 
 
@@ -65,6 +70,8 @@ def parse_spec(text: str) -> tuple | None:
     if text.startswith("fp"):
         return None
     if m.group(3):
+        if "g" in flags:
+            raise ValueError(f"{text!r}: +g is for wWaA (per-channel weights)")
         kind = "zblock" if m.group(4) else "block"
         if not 2 <= int(m.group(3)) <= 8:
             raise ValueError(f"{text!r}: bits must be 2..8")
@@ -72,7 +79,9 @@ def parse_spec(text: str) -> tuple | None:
     w, a = int(m.group(1)), int(m.group(2))
     if not (w == 0 or 2 <= w <= 8) or not (a == 0 or 2 <= a <= 8):
         raise ValueError(f"{text!r}: bits must be 2..8 (0: that operand stays float32)")
-    return ("channel", w, a, shift, correct)
+    if "g" in flags and not w:
+        raise ValueError(f"{text!r}: +g rounds weights; expected W of 2..8")
+    return ("gptq" if "g" in flags else "channel", w, a, shift, correct)
 
 
 def parse_side(text: str):
@@ -144,6 +153,46 @@ def block_weights(w, bits: int, zero_point: bool):
     return (torch.clamp(torch.round(wb / scale), -qw, qw) * scale).reshape(w.shape)
 
 
+def gptq_weights(w, hessian, bits: int, damp: float = 0.01, block: int = 128):
+    """`w` [N, K] rounded to symmetric per-output-channel `bits`-bit values by GPTQ's column
+    order (no reordering) against inputs with Gram matrix `hessian` [K, K]. Returns the
+    dequantised weights (w's dtype)."""
+    import torch
+
+    weight = w.detach().to(torch.float64).clone()
+    h = hessian.to(torch.float64).clone()
+    k = h.shape[0]
+    qmax = 2 ** (bits - 1) - 1
+    scale = (weight.abs().amax(1).clamp_min(1e-30) / qmax).unsqueeze(1)  # [N, 1]: RTN's
+    dead = torch.diag(h) == 0
+    h[dead, dead] = 1.0
+    weight[:, dead] = 0.0
+    h += damp * torch.diag(h).mean() * torch.eye(k, dtype=h.dtype)
+    hinv = torch.linalg.cholesky(torch.cholesky_inverse(torch.linalg.cholesky(h)), upper=True)
+    out = torch.zeros_like(weight)
+    for i1 in range(0, k, block):
+        i2 = min(i1 + block, k)
+        w1 = weight[:, i1:i2].clone()
+        err1 = torch.zeros_like(w1)
+        h1 = hinv[i1:i2, i1:i2]
+        for i in range(i2 - i1):
+            col = w1[:, i : i + 1]
+            q = torch.clamp(torch.round(col / scale), -qmax, qmax) * scale
+            out[:, i1 + i : i1 + i + 1] = q
+            e = (col - q) / h1[i, i]
+            w1[:, i:] -= e @ h1[i : i + 1, i:]
+            err1[:, i : i + 1] = e
+        weight[:, i2:] -= err1 @ hinv[i1:i2, i2:]
+    return out.to(w.dtype)
+
+
+def hessian_key(name: str) -> str:
+    """Linears that read the same input share one Gram matrix (q/k/v, gate/up)."""
+    head, _, last = name.rpartition(".")
+    shared = {"q_proj": "qkv", "k_proj": "qkv", "v_proj": "qkv", "gate_proj": "gu", "up_proj": "gu"}
+    return f"{head}.{shared.get(last, last)}"
+
+
 def sqnr(ref: np.ndarray, x: np.ndarray) -> float:
     ref, x = ref.astype(np.float64), x.astype(np.float64)
     noise = ((ref - x) ** 2).sum()
@@ -201,7 +250,9 @@ def main(argv: list[str] | None = None) -> int:
     active: dict[str, tuple | None] = {"text": None, "vision": None}
     linear_forward = torch.nn.Linear.forward
     means: dict[str, tuple] = {}  # module -> (sum of inputs over tokens, tokens): calibration
-    recording = {"on": False}
+    grams: dict[str, torch.Tensor] = {}  # hessian_key -> X^T X over the calibration tokens (+g)
+    gptq_cache: dict[tuple, torch.Tensor] = {}  # (module, bits) -> its GPTQ-rounded weights
+    recording = {"on": False, "grams": False}
 
     def fake_forward(self, x):
         side = side_for(
@@ -213,13 +264,23 @@ def main(argv: list[str] | None = None) -> int:
             flat = x.detach().reshape(-1, x.shape[-1]).double()
             total, count = means.get(self._sim_name, (0.0, 0))
             means[self._sim_name] = (total + flat.sum(0), count + flat.shape[0])
+            key = hessian_key(self._sim_name)
+            if recording["grams"] and (key, x.data_ptr()) not in recording["seen"]:
+                recording["seen"].add((key, x.data_ptr()))  # an input the Linears share: once
+                g = flat.float()
+                grams[key] = grams[key] + g.T @ g if key in grams else g.T @ g
         if side is None:
             return linear_forward(self, x)
         kind, wbits, abits, shift, correct = side
         w = self.weight
-        if kind == "channel":
+        if kind in ("channel", "gptq"):
             wq = w
-            if wbits:
+            if kind == "gptq":
+                cached = (self._sim_name, wbits)
+                if cached not in gptq_cache:
+                    gptq_cache[cached] = gptq_weights(w, grams[hessian_key(self._sim_name)], wbits)
+                wq = gptq_cache[cached]
+            elif wbits:
                 qw = 2 ** (wbits - 1) - 1
                 sw = w.abs().amax(1, keepdim=True).clamp_min(1e-30) / qw
                 wq = torch.clamp(torch.round(w / sw), -qw, qw) * sw
@@ -279,7 +340,13 @@ def main(argv: list[str] | None = None) -> int:
     def specs(side):
         return side.values() if isinstance(side, dict) else [side]
 
-    if any(
+    wants_grams = any(
+        spec and spec[0] == "gptq"
+        for config in configs.values()
+        for side in config
+        for spec in specs(side)
+    )
+    if wants_grams or any(
         spec and spec[4] == "calibrated"
         for config in configs.values()
         for side in config
@@ -291,10 +358,11 @@ def main(argv: list[str] | None = None) -> int:
         seed = args.seed + CALIBRATION_SEED_OFFSET
         cal = Episode(ckpt, model, seed, None, pyramid)
         cal.policy.reset(" ".join(random.Random(seed).choices(INSTRUCTION_WORDS, k=8)) + ".")
-        recording["on"] = True
+        recording["on"], recording["grams"] = True, wants_grams
         for _ in range(args.calibration_steps):
+            recording["seen"] = set()
             run(cal.policy.build_inputs(cal.frame())[0], (None, None))
-        recording["on"] = False
+        recording["on"] = recording["grams"] = False
         means = {k: (v[0].float(), v[1]) for k, v in means.items()}
 
     sums = {c: {"logits": [], "hidden": [], "vision": [], "agree": 0} for c in configs}
