@@ -8,7 +8,10 @@ The 2B geometry's MLP up-projection by default (a 512-token prefill chunk, hidde
 prefill's mixed visual and text token scales). Formats, as the export writes them
 (memvln_export.quantize): fp32; dynamic int8 (quantize_dynamic, per-channel 7-bit weights,
 per-tensor uint8 activations); MatMulNBits 4 and 8 bits, blocks of 32 and 128, accuracy_level 0
-(float compute) and 4 (int8 activations per block), and 4 bits in blocks of 32 at
+(float compute) and 4 (int8 activations per block); the `token` recipe's per-token int8
+(memvln_export.pertoken: per-row uint8 activations, per-channel weights) with 8-bit weights
+(`token_w8`, the default; on an x86 CPU without VNNI its session gets the runtime's exact-u8s8
+entry, as memvln-edge's sessions do) and 7-bit (`token_w7`); 4 bits in blocks of 32 at
 accuracy_level 3 (bfloat16 compute asked for); and a bfloat16 MatMul (the arithmetic OpenVINO's
 CPU plugin picks on a CPU with AVX512_BF16 or AMX). A format onnxruntime's CPU provider cannot
 run here is reported as unavailable, with its error. The runs take turns (every format once per
@@ -33,7 +36,7 @@ def _matmul(w: np.ndarray):
 
     k, n = w.shape
     graph = helper.make_graph(
-        [helper.make_node("MatMul", ["x", "w"], ["y"])],
+        [helper.make_node("MatMul", ["x", "w"], ["y"], name="matmul")],
         "matmul",
         [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["m", k])],
         [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["m", n])],
@@ -73,6 +76,12 @@ def formats(w: np.ndarray, work: Path) -> dict:
     q = nbits.MatMulNBitsQuantizer(_matmul(w), algo_config=config)
     q.process()
     models["nbits4_b32_acc3"] = q.model.model
+    from memvln_export import pertoken
+
+    for bits in (8, 7):
+        base = _matmul(w)
+        base.opset_import[0].version = 18  # ReduceMax's axes as an input, as the bundles'
+        models[f"token_w{bits}"] = pertoken.rewrite(base, ["matmul"], weight_bits=bits)
     models["bf16"] = _bf16_matmul(w)
     return models
 
@@ -112,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     import onnxruntime as ort
 
     from memvln_edge.hostinfo import host_description
+    from memvln_edge.runtime.sessions import EXACT_U8S8, exact_u8s8_needed
 
     rng = np.random.default_rng(0)
     w = (rng.standard_normal((args.k, args.n)) * 0.02).astype(np.float32)
@@ -124,9 +134,12 @@ def main(argv: list[str] | None = None) -> int:
         models = formats(w, Path(tmp))
     sessions, unavailable = {}, {}
     for name, m in models.items():
+        opts = ort.SessionOptions()
+        if name.startswith("token_") and exact_u8s8_needed():
+            opts.add_session_config_entry(*EXACT_U8S8)
         try:
             sessions[name] = ort.InferenceSession(
-                m.SerializeToString(), providers=["CPUExecutionProvider"]
+                m.SerializeToString(), opts, providers=["CPUExecutionProvider"]
             )
         except Exception as exc:  # a kernel this build's CPU provider does not have
             unavailable[name] = str(exc).strip().splitlines()[0][:200]
@@ -152,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         "outliers": args.outliers,
         "rounds": args.repeats,
         "machine": host_description(),
+        "exact_u8s8_entry": exact_u8s8_needed(),
         "formats": rows,
         "unavailable": unavailable,
     }
