@@ -11,7 +11,11 @@ per-tensor uint8 activations); MatMulNBits 4 and 8 bits, blocks of 32 and 128, a
 (float compute) and 4 (int8 activations per block); the `token` recipe's per-token int8
 (memvln_export.pertoken: per-row uint8 activations, per-channel weights) with 8-bit weights
 (`token_w8`, the default; on an x86 CPU without VNNI its session gets the runtime's exact-u8s8
-entry, as memvln-edge's sessions do) and 7-bit (`token_w7`); 4 bits in blocks of 32 at
+entry, as memvln-edge's sessions do) and 7-bit (`token_w7`), and two 8-bit forms that would
+keep x86's u8 x s8 kernel without VNNI exact without that entry: `token_w8_split`, the 8-bit
+weights as two halves within -64..64 (ceil and floor of w/2) in two MatMuls whose sums add up,
+and `token_w8_pairs`, 8-bit weights with every same-sign pair along K moved onto |a| + |b| <= 128
+(vpmaddubsw sums pairs into int16: 255 x 128 cannot saturate it); 4 bits in blocks of 32 at
 accuracy_level 3 (bfloat16 compute asked for); and a bfloat16 MatMul (the arithmetic OpenVINO's
 CPU plugin picks on a CPU with AVX512_BF16 or AMX). A format onnxruntime's CPU provider cannot
 run here is reported as unavailable, with its error. The runs take turns (every format once per
@@ -82,8 +86,68 @@ def formats(w: np.ndarray, work: Path) -> dict:
         base = _matmul(w)
         base.opset_import[0].version = 18  # ReduceMax's axes as an input, as the bundles'
         models[f"token_w{bits}"] = pertoken.rewrite(base, ["matmul"], weight_bits=bits)
+    models["token_w8_split"] = _split_halves(models["token_w8"])
+    models["token_w8_pairs"] = _pair_bounded(models["token_w8"], w)
     models["bf16"] = _bf16_matmul(w)
     return models
+
+
+def pair_bounded(w: np.ndarray) -> np.ndarray:
+    """w [K, N] in symmetric per-channel 8 bits, with each same-sign pair of rows (2i, 2i+1)
+    whose magnitudes sum past 128 moved to the nearest integer pair on the bound."""
+    scale = np.abs(w).max(axis=0) / 127
+    r = w / np.where(scale > 0, scale, 1)
+    q = np.clip(np.rint(r), -127, 127)
+    k = q.shape[0] // 2 * 2
+    a, b = q[0:k:2], q[1:k:2]
+    bad = (np.sign(a) == np.sign(b)) & (np.abs(a) + np.abs(b) > 128)
+    excess = (np.abs(r[0:k:2]) + np.abs(r[1:k:2]) - 128) / 2
+    na = np.clip(np.rint(np.abs(r[0:k:2]) - excess), 0, 128)
+    q[0:k:2] = np.where(bad, np.sign(a) * na, a)
+    q[1:k:2] = np.where(bad, np.sign(b) * (128 - na), b)
+    return q.astype(np.int8)
+
+
+def _pair_bounded(token, w: np.ndarray):
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.ModelProto()
+    model.CopyFrom(token)
+    for init in model.graph.initializer:
+        if init.name.endswith("_pertoken_int8"):
+            init.CopyFrom(numpy_helper.from_array(pair_bounded(w), init.name))
+    return model
+
+
+def _split_halves(token):
+    """The token graph with its int8 weights q as ceil(q/2) and floor(q/2) in two MatMuls."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    model = onnx.ModelProto()
+    model.CopyFrom(token)
+    g = model.graph
+    init = next(i for i in g.initializer if i.name.endswith("_pertoken_int8"))
+    q = numpy_helper.to_array(init).astype(np.int16)
+    hi, lo = np.ceil(q / 2).astype(np.int8), np.floor(q / 2).astype(np.int8)
+    init.CopyFrom(numpy_helper.from_array(hi, init.name))
+    g.initializer.append(numpy_helper.from_array(lo, init.name + "_lo"))
+    mm = next(n for n in g.node if n.op_type == "MatMulIntegerToFloat")
+    col = mm.output[0]
+    second = helper.make_node(
+        "MatMulIntegerToFloat",
+        [mm.input[0], init.name + "_lo", *mm.input[2:]],
+        [col + "_lo"],
+        domain="com.microsoft",
+    )
+    both = helper.make_node("Add", [col, col + "_lo"], [col + "_sum"])
+    for n in g.node:
+        n.input[:] = [col + "_sum" if i == col else i for i in n.input]
+    at = list(g.node).index(mm) + 1
+    g.node.insert(at, both)
+    g.node.insert(at, second)
+    return model
 
 
 def _bf16_matmul(w: np.ndarray):
@@ -135,7 +199,8 @@ def main(argv: list[str] | None = None) -> int:
     sessions, unavailable = {}, {}
     for name, m in models.items():
         opts = ort.SessionOptions()
-        if name.startswith("token_") and exact_u8s8_needed():
+        # as the runtime's sessions; the split and pair-bounded forms are exact without it
+        if name in ("token_w8", "token_w7") and exact_u8s8_needed():
             opts.add_session_config_entry(*EXACT_U8S8)
         try:
             sessions[name] = ort.InferenceSession(
