@@ -89,3 +89,30 @@ def test_gptq_rounding_beats_nearest_on_correlated_inputs():
     assert sim_quant.parse_config("w7a8+g/fp")[0] == ("gptq", 7, 8, False, None)
     with pytest.raises(ValueError, match="expected W of 2..8"):
         sim_quant.parse_config("w0a8+g/fp")
+
+
+def test_grouped_gptq_keeps_each_block_on_sixteen_levels_and_beats_nearest():
+    """+g on bW / bWz: every block of 32 along K stays on one 4-bit grid (at most 16 values per
+    row and block), and the output error on held-out inputs is below block_weights' rounding."""
+    import torch
+
+    g = torch.Generator().manual_seed(1)
+    k, n = 128, 32
+    mix = torch.randn(k, k, generator=g) * 0.2 + torch.eye(k)
+    shared = torch.randn(k, generator=g) * 3.0
+
+    def inputs(count):
+        return torch.randn(count, k, generator=g) @ mix + shared
+
+    w = torch.randn(n, k, generator=g) * 0.02
+    cal, test = inputs(1024), inputs(256)
+    for zero_point, group in ((False, "sym"), (True, "zp")):
+        q = sim_quant.gptq_weights(w, cal.T @ cal, bits=4, group=group)
+        blocks = q.reshape(n, k // 32, 32)
+        levels = max(len(torch.unique(blocks[r, b])) for r in range(n) for b in range(k // 32))
+        assert levels <= 16
+        rtn = sim_quant.block_weights(w, 4, zero_point)
+        err_gptq = ((test @ (w - q).T) ** 2).sum()
+        err_rtn = ((test @ (w - rtn).T) ** 2).sum()
+        assert err_gptq < 0.7 * err_rtn, (group, float(err_gptq / err_rtn))
+    assert sim_quant.parse_config("w8a8,mlp=b4z+g/fp")[0][(None, "mlp")][0] == "gptq_zblock"

@@ -16,8 +16,9 @@ Each config is TEXT/VISION, each side one of:
     ...+g the weights rounded by GPTQ (Frantar et al., 2022) instead of to nearest: column by
           column along K, each column's rounding error spread over the columns not yet rounded
           through the inverse Hessian of the layer's inputs, H = X^T X over the calibration
-          episode's tokens (damped by 1% of its mean diagonal); the per-channel scales are
-          round-to-nearest's. Only for wWaA with W > 0
+          episode's tokens (damped by 1% of its mean diagonal). wWaA: the per-channel scales
+          are round-to-nearest's; bW / bWz: each block's scale (and zero point) is taken from
+          the block's weights as GPTQ reaches it, as GPTQ's grouped form does
     bW    W-bit weights and int8 activations in blocks of 32 along K (MatMulNBits,
           accuracy_level 4: the `blockwise` recipe); symmetric, 4 bits rounded as onnxruntime's
           MatMulNBits quantiser does (-8..7, the largest magnitude on -8)
@@ -70,9 +71,9 @@ def parse_spec(text: str) -> tuple | None:
     if text.startswith("fp"):
         return None
     if m.group(3):
-        if "g" in flags:
-            raise ValueError(f"{text!r}: +g is for wWaA (per-channel weights)")
         kind = "zblock" if m.group(4) else "block"
+        if "g" in flags:
+            kind = "gptq_" + kind
         if not 2 <= int(m.group(3)) <= 8:
             raise ValueError(f"{text!r}: bits must be 2..8")
         return (kind, int(m.group(3)), 8, shift, correct)
@@ -153,10 +154,11 @@ def block_weights(w, bits: int, zero_point: bool):
     return (torch.clamp(torch.round(wb / scale), -qw, qw) * scale).reshape(w.shape)
 
 
-def gptq_weights(w, hessian, bits: int, damp: float = 0.01, block: int = 128):
-    """`w` [N, K] rounded to symmetric per-output-channel `bits`-bit values by GPTQ's column
-    order (no reordering) against inputs with Gram matrix `hessian` [K, K]. Returns the
-    dequantised weights (w's dtype)."""
+def gptq_weights(w, hessian, bits: int, damp: float = 0.01, block: int = 128, group=None):
+    """`w` [N, K] rounded by GPTQ's column order (no reordering) against inputs with Gram
+    matrix `hessian` [K, K]: symmetric per-output-channel `bits`-bit values, or with `group`
+    ("sym" or "zp") in blocks of 32 along K rounded as block_weights rounds them, each block's
+    grid set from its weights when GPTQ reaches it. Returns the dequantised weights."""
     import torch
 
     weight = w.detach().to(torch.float64).clone()
@@ -177,13 +179,36 @@ def gptq_weights(w, hessian, bits: int, damp: float = 0.01, block: int = 128):
         h1 = hinv[i1:i2, i1:i2]
         for i in range(i2 - i1):
             col = w1[:, i : i + 1]
-            q = torch.clamp(torch.round(col / scale), -qmax, qmax) * scale
+            if group is not None and (i1 + i) % 32 == 0:  # the block's grid, from its weights now
+                gs, gz, lo, hi = block_grid(w1[:, i : i + 32], bits, group == "zp")
+            if group is not None:
+                q = (torch.clamp(torch.round(col / gs) + gz, lo, hi) - gz) * gs
+            else:
+                q = torch.clamp(torch.round(col / scale), -qmax, qmax) * scale
             out[:, i1 + i : i1 + i + 1] = q
             e = (col - q) / h1[i, i]
             w1[:, i:] -= e @ h1[i : i + 1, i:]
             err1[:, i : i + 1] = e
         weight[:, i2:] -= err1 @ hinv[i1:i2, i2:]
     return out.to(w.dtype)
+
+
+def block_grid(wb, bits: int, zero_point: bool):
+    """One block's grid [N, 32] as block_weights sets it: (scale [N, 1], zero point [N, 1],
+    lowest and highest integer); dequantised = (q - zero point) * scale."""
+    import torch
+
+    if zero_point:
+        top = 2**bits - 1
+        lo, hi = wb.amin(-1, keepdim=True).clamp_max(0), wb.amax(-1, keepdim=True).clamp_min(0)
+        scale = ((hi - lo) / top).clamp_min(1e-30)
+        return scale, torch.clamp(torch.round(-lo / scale), 0, top), 0, top
+    zero = torch.zeros_like(wb[:, :1])
+    if bits == 4:
+        peak = torch.gather(wb, -1, wb.abs().argmax(-1, keepdim=True))
+        return torch.where(peak == 0, torch.ones_like(peak), peak / -8), zero, -8, 7
+    qw = 2 ** (bits - 1) - 1
+    return wb.abs().amax(-1, keepdim=True).clamp_min(1e-30) / qw, zero, -qw, qw
 
 
 def hessian_key(name: str) -> str:
@@ -298,7 +323,15 @@ def main(argv: list[str] | None = None) -> int:
             k = w.shape[1]
             if k % 32:
                 return linear_forward(self, x)
-            wq = block_weights(w, wbits, kind == "zblock")
+            if kind.startswith("gptq_"):
+                cached = (self._sim_name, wbits, kind)
+                if cached not in gptq_cache:
+                    group = "zp" if kind == "gptq_zblock" else "sym"
+                    h = grams[hessian_key(self._sim_name)]
+                    gptq_cache[cached] = gptq_weights(w, h, wbits, group=group)
+                wq = gptq_cache[cached]
+            else:
+                wq = block_weights(w, wbits, kind == "zblock")
             xb = x.reshape(*x.shape[:-1], k // 32, 32)
             sa = xb.abs().amax(-1, keepdim=True).clamp_min(1e-30) / 127
             xq = (torch.clamp(torch.round(xb / sa), -127, 127) * sa).reshape(x.shape)
@@ -341,7 +374,7 @@ def main(argv: list[str] | None = None) -> int:
         return side.values() if isinstance(side, dict) else [side]
 
     wants_grams = any(
-        spec and spec[0] == "gptq"
+        spec and spec[0].startswith("gptq")
         for config in configs.values()
         for side in config
         for spec in specs(side)
