@@ -42,8 +42,6 @@ def _can_mask() -> str | None:
         return str(exc)
     if not (shutil.which("cc") or shutil.which("gcc")):
         return "no C compiler"
-    if os.geteuid() != 0:
-        return "mount namespaces need root here"
     return None
 
 
@@ -55,6 +53,7 @@ import json, numpy as np, onnxruntime as ort
 from onnx import TensorProto, helper, numpy_helper
 from memvln_edge.hostinfo import host_description
 from memvln_edge.runtime.sessions import exact_u8s8_needed
+from numpy._core._multiarray_umath import __cpu_features__ as numpy_cpu
 K = 64
 node = helper.make_node("MatMulInteger", ["A", "B"], ["Y"])
 graph = helper.make_graph([node], "g", [helper.make_tensor_value_info("A", TensorProto.UINT8, [4, K])],
@@ -64,7 +63,8 @@ model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
 model.ir_version = 8
 s = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
 y = s.run(None, {"A": np.full((4, K), 255, np.uint8)})[0]
-print(json.dumps({"y": int(y[0, 0]), "host": host_description(), "exact_u8s8": exact_u8s8_needed()}))
+print(json.dumps({"y": int(y[0, 0]), "host": host_description(), "exact_u8s8": exact_u8s8_needed(),
+    "numpy_avx512f": numpy_cpu["AVX512F"]}))
 """
 EXACT = 255 * 127 * 64
 SATURATED = 32767 * 32
@@ -72,7 +72,8 @@ SATURATED = 32767 * 32
 
 def _probe(*prefix: str) -> dict:
     done = subprocess.run(
-        [*prefix, sys.executable, "-c", PROBE],
+        # faulthandler on, as under pytest: its SIGSEGV handler must not take CPUID's faults
+        [*prefix, sys.executable, "-X", "faulthandler", "-c", PROBE],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -99,8 +100,36 @@ def test_under_the_mask_onnxruntime_takes_the_kernel_without_vnni(profile, tmp_p
     assert masked["exact_u8s8"] is True
     flags = masked["host"]["cpu_flags"]
     assert "avx512_vnni" not in flags and "avx_vnni" not in flags
+    # numpy reads CPUID itself: AVX-512 gone under avx2 only
+    assert masked["numpy_avx512f"] is (profile != "avx2")
     if profile == "avx2":
         assert not any(f.startswith("avx512") for f in flags)
+
+
+@pytest.mark.skipif(_can_mask() is not None, reason=f"cannot mask CPUID here: {_can_mask()}")
+def test_the_commands_own_faults_and_exit_status_come_through(tmp_path):
+    crash = "import faulthandler, ctypes; faulthandler.enable(); ctypes.string_at(0)"
+    done = subprocess.run(
+        [sys.executable, "-m", "tools.mask_cpu", "--cache", str(tmp_path), "--",
+         sys.executable, "-c", crash],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 128 + 11  # SIGSEGV, as without the mask
+    assert "Fatal Python error: Segmentation fault" in done.stderr  # faulthandler still ran
+    done = subprocess.run(
+        [sys.executable, "-m", "tools.mask_cpu", "--cache", str(tmp_path), "--", "sh", "-c", "exit 3"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 3
+    shim = mask_cpu.shim_path(tmp_path)
+    done = subprocess.run(
+        ["true"], env={**os.environ, "LD_PRELOAD": str(shim), "MEMVLN_MASK_CPU": "sse"},
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert done.returncode == 2
+    assert done.stderr.strip() == (
+        "mask_cpu: MEMVLN_MASK_CPU=sse is unknown; expected avx2 or avx512-novnni"
+    )
 
 
 def test_mask_cpu_refuses_bad_input_in_one_line(tmp_path):

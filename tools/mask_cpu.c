@@ -8,12 +8,18 @@
  * on this one: the instruction set is the other CPU's, the core, caches and clock are this one's.
  *
  * The setting is per thread, inherited by threads and forks, reset by execve (the preload arms it
- * again in the new image). Profiles (MEMVLN_MASK_CPU):
- *   avx2            no AVX-512 of any kind, no VNNI (AVX-512 or VEX), no AMX
- *   avx512-novnni   AVX-512 F/CD/BW/DQ/VL kept; no VNNI, BF16, FP16, AMX
+ * again in the new image). The handler stays installed: a SIGSEGV handler the program installs
+ * later (Python's faulthandler, under pytest or -X faulthandler) is recorded through the
+ * sigaction/signal wrappers below and called for real faults only. A thread that blocks SIGSEGV
+ * and then runs CPUID dies of it (the kernel does not deliver a blocked synchronous fault).
+ * Profiles (MEMVLN_MASK_CPU):
+ *   avx2            no AVX-512 or AVX10 of any kind, no VNNI (AVX-512 or VEX), no AMX
+ *   avx512-novnni   Skylake-SP's AVX-512: F, CD, BW, DQ, VL kept; no VNNI, BF16, FP16, IFMA,
+ *                   VBMI(2), BITALG, VPOPCNTDQ, VP2INTERSECT, AVX10 or AMX
  */
 #define _GNU_SOURCE
 #include <asm/prctl.h>
+#include <dlfcn.h>
 #include <signal.h>
 #include <stdint.h>
 #include <stdio.h>
@@ -23,8 +29,10 @@
 #include <ucontext.h>
 #include <unistd.h>
 
-static struct sigaction previous;
-static int profile; /* 1: avx2, 2: avx512-novnni */
+static struct sigaction previous; /* the program's own SIGSEGV disposition */
+static int profile;                /* 0: off, 1: avx2, 2: avx512-novnni */
+typedef int (*sigaction_fn)(int, const struct sigaction *, struct sigaction *);
+static sigaction_fn real_sigaction;
 
 /* leaf 7 subleaf 0 */
 #define B_AVX512F (1u << 16)
@@ -40,6 +48,8 @@ static int profile; /* 1: avx2, 2: avx512-novnni */
 #define C_AVX512VNNI (1u << 11)
 #define C_AVX512BITALG (1u << 12)
 #define C_AVX512VPOPCNTDQ (1u << 14)
+#define D_AVX512_4VNNIW (1u << 2)
+#define D_AVX512_4FMAPS (1u << 3)
 #define D_AVX512VP2INTERSECT (1u << 8)
 #define D_AMX_BF16 (1u << 22)
 #define D_AVX512FP16 (1u << 23)
@@ -50,7 +60,9 @@ static int profile; /* 1: avx2, 2: avx512-novnni */
 #define A1_AVX512BF16 (1u << 5)
 #define A1_AMX_FP16 (1u << 21)
 #define D1_AVXVNNIINT8 (1u << 4)
+#define D1_AMX_COMPLEX (1u << 8)
 #define D1_AVXVNNIINT16 (1u << 10)
+#define D1_AVX10 (1u << 19)
 
 static void mask(uint32_t leaf, uint32_t sub, uint32_t r[4]) {
     if (leaf != 7) return;
@@ -58,17 +70,17 @@ static void mask(uint32_t leaf, uint32_t sub, uint32_t r[4]) {
         if (profile == 1) {
             r[1] &= ~(B_AVX512F | B_AVX512DQ | B_AVX512IFMA | B_AVX512PF | B_AVX512ER |
                       B_AVX512CD | B_AVX512BW | B_AVX512VL);
-            r[2] &= ~(C_AVX512VBMI | C_AVX512VBMI2 | C_AVX512BITALG | C_AVX512VPOPCNTDQ);
-            r[3] &= ~D_AVX512VP2INTERSECT;
+            r[3] &= ~(D_AVX512_4VNNIW | D_AVX512_4FMAPS);
         } else {
-            r[1] &= ~B_AVX512IFMA;
-            r[2] &= ~(C_AVX512VBMI | C_AVX512VBMI2 | C_AVX512BITALG);
+            r[1] &= ~(B_AVX512IFMA | B_AVX512PF | B_AVX512ER);
         }
+        r[2] &= ~(C_AVX512VBMI | C_AVX512VBMI2 | C_AVX512BITALG | C_AVX512VPOPCNTDQ);
+        r[3] &= ~D_AVX512VP2INTERSECT;
         r[2] &= ~C_AVX512VNNI;
         r[3] &= ~(D_AMX_BF16 | D_AVX512FP16 | D_AMX_TILE | D_AMX_INT8);
     } else if (sub == 1) {
         r[0] &= ~(A1_AVXVNNI | A1_AVX512BF16 | A1_AMX_FP16);
-        r[3] &= ~(D1_AVXVNNIINT8 | D1_AVXVNNIINT16);
+        r[3] &= ~(D1_AVXVNNIINT8 | D1_AMX_COMPLEX | D1_AVXVNNIINT16 | D1_AVX10);
     }
 }
 
@@ -76,7 +88,9 @@ static void on_segv(int sig, siginfo_t *info, void *ctx) {
     ucontext_t *uc = ctx;
     greg_t *g = uc->uc_mcontext.gregs;
     const unsigned char *ip = (const unsigned char *)g[REG_RIP];
-    if (ip && ip[0] == 0x0f && ip[1] == 0xa2) {
+    /* CPUID faulting arrives as a general-protection fault (SI_KERNEL) at a mapped instruction;
+     * a page fault (SEGV_MAPERR: maybe at RIP itself) must not be read through */
+    if (info && info->si_code == SI_KERNEL && ip[0] == 0x0f && ip[1] == 0xa2) {
         uint32_t leaf = (uint32_t)g[REG_RAX], sub = (uint32_t)g[REG_RCX], r[4];
         syscall(SYS_arch_prctl, ARCH_SET_CPUID, 1);
         __asm__ volatile("cpuid" : "=a"(r[0]), "=b"(r[1]), "=c"(r[2]), "=d"(r[3]) : "a"(leaf), "c"(sub));
@@ -98,7 +112,30 @@ static void on_segv(int sig, siginfo_t *info, void *ctx) {
         previous.sa_handler(sig);
         return;
     }
-    signal(SIGSEGV, SIG_DFL);
+    /* default: returning re-runs the faulting instruction under SIG_DFL, which dumps as usual */
+    struct sigaction dfl;
+    memset(&dfl, 0, sizeof dfl);
+    dfl.sa_handler = SIG_DFL;
+    real_sigaction(SIGSEGV, &dfl, NULL);
+}
+
+/* The program's SIGSEGV handlers are recorded, not installed, while the mask is armed. */
+int sigaction(int sig, const struct sigaction *act, struct sigaction *old) {
+    if (!real_sigaction) real_sigaction = (sigaction_fn)dlsym(RTLD_NEXT, "sigaction");
+    if (sig != SIGSEGV || !profile) return real_sigaction(sig, act, old);
+    if (old) *old = previous;
+    if (act) previous = *act;
+    return 0;
+}
+
+sighandler_t signal(int sig, sighandler_t handler) {
+    struct sigaction act, old;
+    memset(&act, 0, sizeof act);
+    act.sa_handler = handler;
+    act.sa_flags = SA_RESTART;
+    sigemptyset(&act.sa_mask);
+    if (sigaction(sig, &act, &old) != 0) return SIG_ERR;
+    return old.sa_handler;
 }
 
 __attribute__((constructor)) static void arm(void) {
@@ -110,12 +147,13 @@ __attribute__((constructor)) static void arm(void) {
         fprintf(stderr, "mask_cpu: MEMVLN_MASK_CPU=%s is unknown; expected avx2 or avx512-novnni\n", p);
         _exit(2);
     }
+    if (!real_sigaction) real_sigaction = (sigaction_fn)dlsym(RTLD_NEXT, "sigaction");
     struct sigaction sa;
     memset(&sa, 0, sizeof sa);
     sa.sa_sigaction = on_segv;
     sa.sa_flags = SA_SIGINFO | SA_NODEFER;
     sigemptyset(&sa.sa_mask);
-    sigaction(SIGSEGV, &sa, &previous);
+    real_sigaction(SIGSEGV, &sa, &previous);
     if (syscall(SYS_arch_prctl, ARCH_SET_CPUID, 0) != 0) {
         perror("mask_cpu: arch_prctl(ARCH_SET_CPUID, 0): this kernel or CPU has no CPUID faulting");
         _exit(2);

@@ -17,13 +17,17 @@ to be drawn again. This wrapper makes the command see a CPU without the chosen f
 
 What it is not: the other CPU. Its cores, caches, memory and clock stay this machine's, so a
 ratio measured under the mask says which kernels cost what here, not what the other host would
-time. Profiles: `avx2` (no AVX-512, VNNI or AMX: the AVX2-only EPYC of earlier sessions) and
-`avx512-novnni` (AVX-512 F/CD/BW/DQ/VL kept, no VNNI, BF16, FP16 or AMX: the "Intel Xeon
-Processor @ 2.00GHz" of 2026-12-15/16).
+time. Profiles: `avx2` (no AVX-512, AVX10, VNNI or AMX: the AVX2-only EPYC of earlier sessions;
+glibc's own string functions are also told to leave AVX-512 alone, GLIBC_TUNABLES, since ld.so
+reads CPUID before the shim is loaded) and `avx512-novnni` (Skylake-SP's AVX-512, F/CD/BW/DQ/VL,
+kept; no VNNI, BF16, FP16, IFMA, VBMI, BITALG, VPOPCNTDQ, VP2INTERSECT, AVX10 or AMX: the
+"Intel Xeon Processor @ 2.00GHz" of 2026-12-15/16, whose cpuinfo lists those flags). A SIGSEGV
+handler the command installs (Python's faulthandler, pytest's) still sees its real faults.
 
 Needs x86-64 Linux whose /proc/cpuinfo lists `cpuid_fault`, a C compiler (cc) and unshare(1)
 with mount namespaces (root, or unprivileged user namespaces). The command's exit status is
-passed through; a missing prerequisite is one line and exit 2.
+passed through (128 + N when a signal N ended it); a missing prerequisite is one line and
+exit 2.
 """
 
 from __future__ import annotations
@@ -56,6 +60,12 @@ _VNNI_AND_AMX = {
     "avx512vbmi",
     "avx512_vbmi2",
     "avx512_bitalg",
+    "avx512_vpopcntdq",
+    "avx512_vp2intersect",
+    "avx512pf",
+    "avx512er",
+    "amx_complex",
+    "avx10",
 }
 
 
@@ -123,6 +133,26 @@ def check_host(cpuinfo: Path = Path("/proc/cpuinfo")) -> None:
         )
     if not shutil.which("unshare") or not shutil.which("mount"):
         raise MaskError("unshare(1) and mount(8) are needed (util-linux); expected them on PATH")
+    probe = subprocess.run([*_namespace(), "true"], capture_output=True, text=True)
+    if probe.returncode != 0:
+        first = (probe.stderr.strip().splitlines() or [f"exit {probe.returncode}"])[0]
+        raise MaskError(
+            f"cannot open a private mount namespace ({first}); expected root or unprivileged "
+            "user namespaces"
+        )
+
+
+# glibc's ifunc choices (memcpy, strlen, libm) are made by ld.so before the shim is loaded
+GLIBC_AVX512 = (
+    "glibc.cpu.hwcaps=-AVX512F,-AVX512CD,-AVX512BW,-AVX512DQ,-AVX512ER,-AVX512PF,-AVX512VL"
+)
+
+
+def _namespace() -> list[str]:
+    ns = ["unshare", "--mount", "--propagation", "private"]
+    if os.geteuid() != 0:
+        ns.insert(1, "--map-root-user")
+    return ns
 
 
 def command(profile: str, argv: list[str], shim: Path, cpuinfo_copy: Path) -> tuple[list, dict]:
@@ -130,11 +160,12 @@ def command(profile: str, argv: list[str], shim: Path, cpuinfo_copy: Path) -> tu
     env = dict(os.environ)
     env["MEMVLN_MASK_CPU"] = profile
     env["LD_PRELOAD"] = " ".join(p for p in (str(shim), env.get("LD_PRELOAD", "")) if p)
-    ns = ["unshare", "--mount", "--propagation", "private"]
-    if os.geteuid() != 0:
-        ns.insert(1, "--map-root-user")
+    if profile == "avx2":
+        env["GLIBC_TUNABLES"] = ":".join(
+            t for t in (env.get("GLIBC_TUNABLES", ""), GLIBC_AVX512) if t
+        )
     script = 'mount --bind "$0" /proc/cpuinfo && exec "$@"'
-    return [*ns, "sh", "-c", script, str(cpuinfo_copy), *argv], env
+    return [*_namespace(), "sh", "-c", script, str(cpuinfo_copy), *argv], env
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -165,9 +196,10 @@ def main(argv: list[str] | None = None) -> int:
         copy.write_text(masked_cpuinfo(Path("/proc/cpuinfo").read_text(), args.profile))
         line, env = command(args.profile, cmd, shim, copy)
         try:
-            return subprocess.run(line, env=env).returncode
+            rc = subprocess.run(line, env=env).returncode
         except KeyboardInterrupt:
             return 130
+        return 128 - rc if rc < 0 else rc
 
 
 if __name__ == "__main__":
