@@ -26,13 +26,16 @@ def test_configs_parse_and_bad_ones_are_refused(capsys):
 def test_coarser_rounding_costs_sqnr_and_float_costs_nothing(tiny_ckpt, capsys):
     code = sim_quant.main(
         [str(tiny_ckpt), "--steps", "1", "--config", "fp/fp", "--config", "w8a8/w8a8",
-         "--config", "w3a3/w3a3", "--config", "w8a8/w8a8+c"]
+         "--config", "w3a3/w3a3", "--config", "w8a8/w8a8+c", "--config", "w3a0/w3a0",
+         "--config", "w3a0+g/w3a0+g"]
     )  # fmt: skip
     assert code == 0
     rows = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["configs"]
     assert rows["fp/fp"]["logits_db"] == float("inf")
     assert rows["w8a8/w8a8"]["logits_db"] > rows["w3a3/w3a3"]["logits_db"] + 10
     assert rows["w8a8/w8a8+c"]["vision_db"] > rows["w8a8/w8a8"]["vision_db"]
+    # GPTQ's rounding through main (calibration Grams, shared inputs): above nearest's at 3 bits
+    assert rows["w3a0+g/w3a0+g"]["vision_db"] > rows["w3a0/w3a0"]["vision_db"] + 1
 
 
 def test_scoped_sides_pick_the_most_specific_spec():

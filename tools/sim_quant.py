@@ -66,6 +66,8 @@ def parse_spec(text: str) -> tuple | None:
     if not m:
         raise ValueError(f"{text!r}; expected wWaA, bW, bWz or fp")
     flags = m.group(5) or ""
+    if text.startswith("fp") and flags:
+        raise ValueError(f"{text!r}: fp takes no modifiers")
     shift = "s" in flags
     correct = "oracle" if "c" in flags else "calibrated" if "C" in flags else None
     if text.startswith("fp"):
@@ -158,12 +160,15 @@ def gptq_weights(w, hessian, bits: int, damp: float = 0.01, block: int = 128, gr
     """`w` [N, K] rounded by GPTQ's column order (no reordering) against inputs with Gram
     matrix `hessian` [K, K]: symmetric per-output-channel `bits`-bit values, or with `group`
     ("sym" or "zp") in blocks of 32 along K rounded as block_weights rounds them, each block's
-    grid set from its weights when GPTQ reaches it. Returns the dequantised weights."""
+    grid set from its weights when GPTQ reaches it. The Gram matrix is of the float inputs
+    (the recipes' activation rounding is not in it). Returns the dequantised weights."""
     import torch
 
     weight = w.detach().to(torch.float64).clone()
     h = hessian.to(torch.float64).clone()
     k = h.shape[0]
+    if group is not None and k % 32:
+        raise ValueError(f"grouped GPTQ needs K a multiple of 32, got {k}")
     qmax = 2 ** (bits - 1) - 1
     scale = (weight.abs().amax(1).clamp_min(1e-30) / qmax).unsqueeze(1)  # [N, 1]: RTN's
     dead = torch.diag(h) == 0
@@ -232,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--validation-frames", default=None, help="e.g. 1,1,2")
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--calibration-steps", type=int, default=2, help="for +C")
+    parser.add_argument("--calibration-steps", type=int, default=2, help="for +C and +g")
     args = parser.parse_args(argv)
     try:
         configs = {c: parse_config(c) for c in args.config}
