@@ -852,3 +852,17 @@ def test_forks_share_sessions_and_keep_their_own_episodes(fp32_bundle, frames):
         np.testing.assert_array_equal(b.step(f).logits, solo["turn left at the door."][i])
     assert a.counters.decoder_calls == b.counters.decoder_calls == 6
     assert base.counters.decoder_calls == 0 and base._kv is None
+
+
+def test_info_says_what_8_bit_weights_cost_without_vnni(fp32_bundle):
+    from memvln_edge.runtime.info import bundle_info, cpu_kernel_notes
+
+    graphs = {"decoder": ("per_token_int8", 8), "vision": ("per_token_int8", 8)}
+    (note,) = cpu_kernel_notes(graphs, exact_u8s8=True)
+    assert "decoder, vision" in note and "exact u8 x u8" in note and "--int8-weight-bits 7" in note
+    assert cpu_kernel_notes(graphs, exact_u8s8=False) == []  # VNNI/AMX, or not x86
+    seven = {"decoder": ("per_token_int8", 7), "vision": ("per_token_int8", 8)}
+    assert "of vision run" in cpu_kernel_notes(seven, exact_u8s8=True)[0]
+    assert cpu_kernel_notes({"decoder": ("dynamic_int8", None)}, exact_u8s8=True) == []
+    info = bundle_info(fp32_bundle)  # fp32: nothing to say, on any CPU; the host recorded
+    assert info["cpu_kernel_notes"] == [] and info["host"]["logical_cores"]

@@ -6,11 +6,16 @@ from pathlib import Path
 from typing import Any
 
 from memvln_edge.bundle import Bundle
+from memvln_edge.hostinfo import host_description
 from memvln_edge.memory import tokens_per_frame, visual_token_budget
 from memvln_edge.profiles import load_profile
 from memvln_edge.runtime import memplan
 from memvln_edge.runtime.install_hint import install_hint
-from memvln_edge.runtime.sessions import available_providers, resolve_providers
+from memvln_edge.runtime.sessions import (
+    available_providers,
+    exact_u8s8_needed,
+    resolve_providers,
+)
 from memvln_edge.sizes import RELEASED
 from memvln_edge.spec import PyramidConfig
 
@@ -62,6 +67,23 @@ def placement_warnings(
             "(static int8), --fp16 or --int4 (MatMulNBits has CUDA kernels)"
         )
     return out
+
+
+def cpu_kernel_notes(graphs: dict[str, tuple[str, int | None]], exact_u8s8: bool) -> list[str]:
+    """What this CPU's int8 kernels make of the bundle's per-token int8 graphs: on x86 without
+    VNNI or AMX (`exact_u8s8`, memvln_edge.runtime.sessions.exact_u8s8_needed) 8-bit weights
+    run on onnxruntime's exact u8 x u8 kernel, slower than the u8 x s8 one 7-bit weights keep.
+    `graphs`: name -> (quantisation method, weight bits or None)."""
+    slow = [n for n, (method, bits) in graphs.items() if method == "per_token_int8" and bits == 8]
+    if not exact_u8s8 or not slow:
+        return []
+    return [
+        f"this CPU has no int8 dot-product instructions (VNNI/AMX): the 8-bit weights of "
+        f"{', '.join(sorted(slow))} run on onnxruntime's exact u8 x u8 kernel (a step measured "
+        "1.20-1.30x the per-tensor recipe's on such CPUs, 1.06x with VNNI: docs/export.md, "
+        '"Without VNNI"); export --int8-weight-bits 7 is faster here where the checkpoint '
+        "passes its gate with it"
+    ]
 
 
 def bundle_info(bundle_dir: str | Path, profile_name: str = "cpu") -> dict[str, Any]:
@@ -130,6 +152,14 @@ def bundle_info(bundle_dir: str | Path, profile_name: str = "cpu") -> dict[str, 
                 for g in bundle.manifest.graphs.values()
                 if g.kind == "decoder"
             ),
+        ),
+        "host": host_description(),
+        "cpu_kernel_notes": cpu_kernel_notes(
+            {
+                name: (g.quantisation.method, g.quantisation.options.get("weight_bits"))
+                for name, g in bundle.manifest.graphs.items()
+            },
+            exact_u8s8_needed(),
         ),
         "session": {
             "threads": {"intra_op": profile.threads.intra_op, "inter_op": profile.threads.inter_op},
