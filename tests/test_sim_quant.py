@@ -66,21 +66,25 @@ def test_block_rounding_matches_onnxruntimes_int4_grids():
     assert (asym - w).abs().max() < (sym.reshape(1, 64) - w).abs().max()
 
 
+def _correlated(seed: int, k: int, n: int, calibration: int, held_out: int):
+    """Weights [n, k] and two draws of inputs with mixed channels and a shared direction."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    mix = torch.randn(k, k, generator=g) * 0.2 + torch.eye(k)
+    shared = torch.randn(k, generator=g) * 3.0
+    w = torch.randn(n, k, generator=g) * 0.02
+    cal = torch.randn(calibration, k, generator=g) @ mix + shared
+    test = torch.randn(held_out, k, generator=g) @ mix + shared
+    return w, cal, test
+
+
 def test_gptq_rounding_beats_nearest_on_correlated_inputs():
     """+g: on inputs with a shared direction (as a frame's tokens have), GPTQ's rounding leaves
     a fraction of round-to-nearest's output error, on other inputs from the same distribution."""
     import torch
 
-    g = torch.Generator().manual_seed(0)
-    k, n = 256, 64
-    mix = torch.randn(k, k, generator=g) * 0.2 + torch.eye(k)
-    shared = torch.randn(k, generator=g) * 3.0
-
-    def inputs(count):
-        return torch.randn(count, k, generator=g) @ mix + shared
-
-    w = torch.randn(n, k, generator=g) * 0.02
-    cal, test = inputs(2048), inputs(512)
+    w, cal, test = _correlated(seed=0, k=256, n=64, calibration=2048, held_out=512)
     q = sim_quant.gptq_weights(w, cal.T @ cal, bits=7)
     scale = w.abs().amax(1, keepdim=True) / 63
     assert torch.all(torch.abs(torch.round(q / scale) * scale - q) < 1e-4 * scale)  # on the grid
@@ -99,16 +103,8 @@ def test_grouped_gptq_keeps_each_block_on_sixteen_levels_and_beats_nearest():
     row and block), and the output error on held-out inputs is below block_weights' rounding."""
     import torch
 
-    g = torch.Generator().manual_seed(1)
-    k, n = 128, 32
-    mix = torch.randn(k, k, generator=g) * 0.2 + torch.eye(k)
-    shared = torch.randn(k, generator=g) * 3.0
-
-    def inputs(count):
-        return torch.randn(count, k, generator=g) @ mix + shared
-
-    w = torch.randn(n, k, generator=g) * 0.02
-    cal, test = inputs(1024), inputs(256)
+    w, cal, test = _correlated(seed=1, k=128, n=32, calibration=1024, held_out=256)
+    k, n = w.shape[1], w.shape[0]
     for zero_point, group in ((False, "sym"), (True, "zp")):
         q = sim_quant.gptq_weights(w, cal.T @ cal, bits=4, group=group)
         blocks = q.reshape(n, k // 32, 32)

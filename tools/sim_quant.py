@@ -139,21 +139,8 @@ def block_weights(w, bits: int, zero_point: bool):
     import torch
 
     wb = w.reshape(w.shape[0], w.shape[1] // 32, 32)
-    if zero_point:
-        top = 2**bits - 1
-        lo, hi = wb.amin(-1, keepdim=True).clamp_max(0), wb.amax(-1, keepdim=True).clamp_min(0)
-        scale = ((hi - lo) / top).clamp_min(1e-30)
-        zp = torch.clamp(torch.round(-lo / scale), 0, top)
-        q = torch.clamp(torch.round(wb / scale) + zp, 0, top)
-        return ((q - zp) * scale).reshape(w.shape)
-    if bits == 4:
-        idx = wb.abs().argmax(-1, keepdim=True)
-        peak = torch.gather(wb, -1, idx)
-        scale = torch.where(peak == 0, torch.ones_like(peak), peak / -8)
-        return (torch.clamp(torch.round(wb / scale), -8, 7) * scale).reshape(w.shape)
-    qw = 2 ** (bits - 1) - 1
-    scale = wb.abs().amax(-1, keepdim=True).clamp_min(1e-30) / qw
-    return (torch.clamp(torch.round(wb / scale), -qw, qw) * scale).reshape(w.shape)
+    scale, zp, lo, hi = block_grid(wb, bits, zero_point)
+    return ((torch.clamp(torch.round(wb / scale) + zp, lo, hi) - zp) * scale).reshape(w.shape)
 
 
 def gptq_weights(w, hessian, bits: int, damp: float = 0.01, block: int = 128, group=None):
@@ -199,8 +186,8 @@ def gptq_weights(w, hessian, bits: int, damp: float = 0.01, block: int = 128, gr
 
 
 def block_grid(wb, bits: int, zero_point: bool):
-    """One block's grid [N, 32] as block_weights sets it: (scale [N, 1], zero point [N, 1],
-    lowest and highest integer); dequantised = (q - zero point) * scale."""
+    """The grid of blocks [..., 32] (block_weights' rules, above): (scale [..., 1], zero point
+    [..., 1], lowest and highest integer); dequantised = (q - zero point) * scale."""
     import torch
 
     if zero_point:
@@ -208,7 +195,7 @@ def block_grid(wb, bits: int, zero_point: bool):
         lo, hi = wb.amin(-1, keepdim=True).clamp_max(0), wb.amax(-1, keepdim=True).clamp_min(0)
         scale = ((hi - lo) / top).clamp_min(1e-30)
         return scale, torch.clamp(torch.round(-lo / scale), 0, top), 0, top
-    zero = torch.zeros_like(wb[:, :1])
+    zero = torch.zeros_like(wb[..., :1])
     if bits == 4:
         peak = torch.gather(wb, -1, wb.abs().argmax(-1, keepdim=True))
         return torch.where(peak == 0, torch.ones_like(peak), peak / -8), zero, -8, 7
