@@ -50,6 +50,11 @@ def _cpuinfo(path: Path) -> tuple[str, set[str]]:
     return model, flags
 
 
+def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> set[str]:
+    """The CPU flags /proc/cpuinfo lists (empty where it cannot be read)."""
+    return _cpuinfo(cpuinfo)[1]
+
+
 def _usable_cores() -> int | None:
     """Cores this process may run on (affinity, so a container's limit), else os.cpu_count()."""
     try:
@@ -87,8 +92,7 @@ def u8s8_pairs_saturate(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
     on x86 (the safe side); False on other architectures (their kernels have no such path)."""
     if platform.machine().lower() not in ("x86_64", "amd64", "i386", "i686"):
         return False
-    _model, flags = _cpuinfo(cpuinfo)
-    return not flags & X86_EXACT_U8S8
+    return not cpu_flags(cpuinfo) & X86_EXACT_U8S8
 
 
 def host_line(info: dict | None = None) -> str:

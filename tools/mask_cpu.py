@@ -121,13 +121,9 @@ def shim_path(cache: Path) -> Path:
 def check_host(cpuinfo: Path = Path("/proc/cpuinfo")) -> None:
     if platform.system() != "Linux" or platform.machine().lower() not in ("x86_64", "amd64"):
         raise MaskError(f"this is {platform.system()} {platform.machine()}; expected x86-64 Linux")
-    flags: set[str] = set()
-    for line in cpuinfo.read_text(errors="replace").splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() == "flags":
-            flags = set(value.split())
-            break
-    if "cpuid_fault" not in flags:
+    from memvln_edge.hostinfo import cpu_flags
+
+    if "cpuid_fault" not in cpu_flags(cpuinfo):
         raise MaskError(
             "/proc/cpuinfo has no cpuid_fault flag; expected a CPU and kernel with CPUID faulting"
         )
@@ -190,6 +186,12 @@ def main(argv: list[str] | None = None) -> int:
         shim = shim_path(args.cache)
     except MaskError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the shim's cache cannot be written
+        print(
+            f"error: --cache {args.cache}: {exc.strerror}; expected a writable folder",
+            file=sys.stderr,
+        )
         return 2
     with tempfile.TemporaryDirectory(prefix="mask-cpu-") as tmp:
         copy = Path(tmp) / "cpuinfo"
